@@ -1,0 +1,48 @@
+"""Build script for vslam_control (ament_python package, also pip-installable)."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = 'vslam_control'
+
+setup(
+    name=package_name,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/config/robots', glob('config/robots/*.urdf')),
+    ],
+    package_data={package_name: ['data/*.yaml', 'data/robots/*.urdf']},
+    include_package_data=True,
+    python_requires='>=3.10',
+    install_requires=[
+        'setuptools',
+        'numpy>=1.24',
+        'pin>=3.0',
+        'matplotlib>=3.6',
+        'pyyaml>=6',
+        'mcap>=1.1',
+        'mcap-ros2-support>=0.5',
+        'rosbags>=0.10',
+        'ros-jazzy-rclpy[fastrtps]',
+        'ros-jazzy-common-interfaces',
+    ],
+    extras_require={
+        'test': ['pytest>=7', 'ruff>=0.4', 'example-robot-data'],
+    },
+    zip_safe=True,
+    maintainer='vslam_control maintainers',
+    maintainer_email='maintainers@vslam-control.org',
+    description='Task-space control of robot manipulators from a hybrid visual SLAM observer (ROS 2 Jazzy).',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'vslam_sim = vslam_control.cli.sim:main',
+        ],
+    },
+)

@@ -1,0 +1,10 @@
+"""The one exception type that user-facing tools turn into a one-line error and exit code 2."""
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid. ``param`` names it as ``section.key``."""
+
+    def __init__(self, param: str, message: str):
+        super().__init__(f'{param}: {message}')
+        self.param = param
+        self.message = message

@@ -1,0 +1,234 @@
+"""Lie-group operations on SO(3), SE(3) and SLAM_n(3) (math spec §1-§3).
+
+Twist ordering in this package is always z = [ω; v] (spec §1). Pinocchio orders
+motions as [v; ω]; :func:`swap_twist` is the one and only place where the two
+orderings are converted.
+
+SO(3)/SE(3) exp/log come from Pinocchio. SLAM_n(3) has no library
+implementation, so it is written here, stored as (R, p, η) with η of shape
+3×n and never as a dense (n+4)×(n+4) matrix on the per-step path. The dense
+forms (:meth:`SlamState.matrix`, :func:`algebra_matrix`, :func:`upsilon`) exist
+for tests and documentation only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+FloatArray = np.ndarray
+
+
+# --------------------------------------------------------------------------- twist ordering
+def swap_twist(x: FloatArray) -> FloatArray:
+    """Convert between Pinocchio's [v; ω] and this package's [ω; v] (spec §1, S = Sᵀ = S⁻¹).
+
+    Works on the leading axis, so it converts a 6-vector or the rows of a 6×n Jacobian.
+    The map is an involution: the same call converts in both directions.
+    """
+    x = np.asarray(x)
+    return np.concatenate((x[3:6], x[0:3]), axis=0)
+
+
+# --------------------------------------------------------------------------- SO(3)
+def hat(w: FloatArray) -> FloatArray:
+    """Γ(w): the skew matrix with hat(w) @ x = w × x."""
+    return pin.skew(np.asarray(w, dtype=float))
+
+
+def vex(a: FloatArray) -> FloatArray:
+    """φ(A) = ½[A₃₂−A₂₃, A₁₃−A₃₁, A₂₁−A₁₂] (spec §1); the inverse of :func:`hat` on skew matrices."""
+    return 0.5 * np.array([a[2, 1] - a[1, 2], a[0, 2] - a[2, 0], a[1, 0] - a[0, 1]])
+
+
+def skew_part(a: FloatArray) -> FloatArray:
+    """skew(A) = ½(A − Aᵀ)."""
+    return 0.5 * (a - a.T)
+
+
+def exp_so3(w: FloatArray) -> FloatArray:
+    """Exp: so(3) → SO(3)."""
+    return pin.exp3(np.asarray(w, dtype=float))
+
+
+def log_so3(r: FloatArray) -> FloatArray:
+    """Log: SO(3) → so(3) as a rotation vector."""
+    return pin.log3(np.asarray(r, dtype=float))
+
+
+def rot(theta: float, axis: FloatArray) -> FloatArray:
+    """Rot(θ, u) = I + sinθ û + (1−cosθ)û², for a unit axis u (spec §1)."""
+    return pin.exp3(float(theta) * np.asarray(axis, dtype=float))
+
+
+def left_jacobian_so3(w: FloatArray) -> FloatArray:
+    """J_l(ω) = I + (1−cosθ)/θ² ω̂ + (θ−sinθ)/θ³ ω̂² (spec §2).
+
+    Pinocchio's Jexp3 is the right Jacobian J_r(ω) = J_l(ω)ᵀ.
+    """
+    return pin.Jexp3(np.asarray(w, dtype=float)).T
+
+
+def rotation_angle(r: FloatArray) -> float:
+    """Geodesic angle of a rotation, in radians, in [0, π]."""
+    c = 0.5 * (np.trace(r) - 1.0)
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def random_rotation(rng: np.random.Generator) -> FloatArray:
+    """A rotation drawn uniformly (Haar measure) on SO(3)."""
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    return pin.Quaternion(q[0], q[1], q[2], q[3]).toRotationMatrix()
+
+
+def rpy_matrix(rpy: FloatArray) -> FloatArray:
+    """Rotation from URDF-style fixed-axis roll, pitch, yaw (R = Rz(y) Ry(p) Rx(r))."""
+    return pin.rpy.rpyToMatrix(np.asarray(rpy, dtype=float))
+
+
+# --------------------------------------------------------------------------- SE(3), [ω; v] ordering
+def se3_exp(z: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """exp of a body twist z = [ω; v]: returns (Exp ω, J_l(ω) v)."""
+    m = pin.exp6(pin.Motion(swap_twist(np.asarray(z, dtype=float))))
+    return m.rotation, m.translation
+
+
+def se3_log(r: FloatArray, p: FloatArray) -> FloatArray:
+    """log of (R, p) as a twist [ω; v]."""
+    return swap_twist(pin.log6(pin.SE3(r, np.asarray(p, dtype=float))).vector)
+
+
+def se3_inverse(r: FloatArray, p: FloatArray) -> tuple[FloatArray, FloatArray]:
+    return r.T, -r.T @ p
+
+
+def se3_compose(r1: FloatArray, p1: FloatArray, r2: FloatArray, p2: FloatArray) -> tuple[FloatArray, FloatArray]:
+    return r1 @ r2, r1 @ p2 + p1
+
+
+def adjoint(r: FloatArray, p: FloatArray) -> FloatArray:
+    """Ad_X = [[R, 0], [p̂R, R]] for X = (R, p), in [ω; v] ordering (spec §1)."""
+    out = np.zeros((6, 6))
+    out[0:3, 0:3] = r
+    out[3:6, 3:6] = r
+    out[3:6, 0:3] = hat(p) @ r
+    return out
+
+
+def adjoint_inverse_apply(r: FloatArray, p: FloatArray, z: FloatArray) -> FloatArray:
+    """Ad_{X⁻¹} z = [Rᵀω; Rᵀ(v − p×ω)] without forming the 6×6 matrix (spec §1)."""
+    w = z[0:3]
+    return np.concatenate((r.T @ w, r.T @ (z[3:6] - np.cross(p, w))))
+
+
+def ad(z: FloatArray) -> FloatArray:
+    """ad_z = [[ω̂, 0], [v̂, ω̂]] (spec §1): the twist bracket, ad_z y = [z, y]."""
+    out = np.zeros((6, 6))
+    wh = hat(z[0:3])
+    out[0:3, 0:3] = wh
+    out[3:6, 3:6] = wh
+    out[3:6, 0:3] = hat(z[3:6])
+    return out
+
+
+def ad_apply(z: FloatArray, y: FloatArray) -> FloatArray:
+    """ad_z y = [ω×ω_y; v×ω_y + ω×v_y] without forming the matrix."""
+    w, v = z[0:3], z[3:6]
+    wy, vy = y[0:3], y[3:6]
+    return np.concatenate((np.cross(w, wy), np.cross(v, wy) + np.cross(w, vy)))
+
+
+def se3_matrix(r: FloatArray, p: FloatArray) -> FloatArray:
+    out = np.eye(4)
+    out[0:3, 0:3] = r
+    out[0:3, 3] = p
+    return out
+
+
+def twist_matrix(z: FloatArray) -> FloatArray:
+    """ẑ = [[ω̂, v], [0, 0]] (spec §1)."""
+    out = np.zeros((4, 4))
+    out[0:3, 0:3] = hat(z[0:3])
+    out[0:3, 3] = z[3:6]
+    return out
+
+
+def phi_bar(b: FloatArray) -> FloatArray:
+    """The paper's φ̄(B) = [φ(B₁₁); ½B₁₂] for a 4×4 B (spec §1). ⟨B, ẑ⟩_F = 2φ̄(B)ᵀz."""
+    return np.concatenate((vex(skew_part(b[0:3, 0:3])), 0.5 * b[0:3, 3]))
+
+
+# --------------------------------------------------------------------------- SLAM_n(3)
+@dataclass
+class SlamState:
+    """X = Ψ(R, p, η) ∈ SLAM_n(3) (spec §2), with η the 3×n landmark matrix."""
+
+    R: FloatArray
+    p: FloatArray
+    eta: FloatArray
+
+    @property
+    def n(self) -> int:
+        return int(self.eta.shape[1])
+
+    def copy(self) -> SlamState:
+        return SlamState(self.R.copy(), self.p.copy(), self.eta.copy())
+
+    def compose(self, other: SlamState) -> SlamState:
+        """Ψ(R₁,p₁,η₁)Ψ(R₂,p₂,η₂) = Ψ(R₁R₂, R₁p₂+p₁, R₁η₂+η₁) (spec §2)."""
+        return SlamState(self.R @ other.R, self.R @ other.p + self.p, self.R @ other.eta + self.eta)
+
+    def inverse(self) -> SlamState:
+        """Ψ(Rᵀ, −Rᵀp, −Rᵀη) (spec §2)."""
+        rt = self.R.T
+        return SlamState(rt, -rt @ self.p, -rt @ self.eta)
+
+    def matrix(self) -> FloatArray:
+        """Dense (n+4)×(n+4) form, for tests only."""
+        n = self.n
+        out = np.eye(n + 4)
+        out[0:3, 0:3] = self.R
+        out[0:3, 3] = self.p
+        out[0:3, 4:] = self.eta
+        return out
+
+    @staticmethod
+    def from_matrix(x: FloatArray) -> SlamState:
+        return SlamState(x[0:3, 0:3].copy(), x[0:3, 3].copy(), x[0:3, 4:].copy())
+
+    @staticmethod
+    def identity(n: int) -> SlamState:
+        return SlamState(np.eye(3), np.zeros(3), np.zeros((3, n)))
+
+
+def slam_exp(omega: FloatArray, v: FloatArray, xi: FloatArray) -> SlamState:
+    """exp V(ω, v, ξ) = Ψ(Exp ω, J_l(ω)v, J_l(ω)ξ) (spec §2); ξ is 3×n."""
+    jl = left_jacobian_so3(omega)
+    return SlamState(exp_so3(omega), jl @ v, jl @ xi)
+
+
+def algebra_matrix(omega: FloatArray, v: FloatArray, xi: FloatArray) -> FloatArray:
+    """Dense V(ω, v, ξ) = [[ω̂, v, ξ], [0, 0, 0], [0, 0, 0]], for tests only."""
+    n = xi.shape[1]
+    out = np.zeros((n + 4, n + 4))
+    out[0:3, 0:3] = hat(omega)
+    out[0:3, 3] = v
+    out[0:3, 4:] = xi
+    return out
+
+
+def slam_adjoint_apply(x: SlamState, omega: FloatArray, v: FloatArray, xi: FloatArray):
+    """Ad_X V(ω,v,ξ) = V(Rω, Rv + p×Rω, Rξᵢ + ηᵢ×Rω) (spec §2)."""
+    rw = x.R @ omega
+    return rw, x.R @ v + np.cross(x.p, rw), x.R @ xi + np.cross(x.eta.T, rw).T
+
+
+def upsilon(b: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Υ(B): Frobenius projection of a dense (n+4)×(n+4) B onto the algebra (spec §2).
+
+    Returns the algebra coordinates (ω, v, ξ) of the projection; tests only.
+    """
+    return vex(skew_part(b[0:3, 0:3])), b[0:3, 3].copy(), b[0:3, 4:].copy()
