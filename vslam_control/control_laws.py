@@ -1,0 +1,738 @@
+"""Robot-independent hybrid task-space control laws on SE(3) (math spec §7).
+
+Given the pose estimate X = (R, p), the measured EE body twist z = [ω; v] and a reference
+(R_d, p_d, z_d, ż_d), :class:`TaskSpaceLaw` returns the commanded body-twist derivative
+a_cmd (spec §7.2) and the hybrid state. Mapping a_cmd to joint torques (spec §8) is done
+elsewhere, so nothing here knows about the robot, and nothing imports rclpy.
+
+Variants (``LawConfig.variant``):
+
+* ``'warped'`` (recommended, spec §7.3): finite modes with angular warping θ_h = k_h Φ_R(R_e);
+  every mode has its unique minimum at X_e = I, ḣ = 0 between jumps, hysteresis δ.
+* ``'auxiliary'`` (spec §7.4): a continuous auxiliary angle θ with flow θ̇ = −k_θ ∂_θU and
+  jumps θ⁺ ∈ Θ (Wang–Tayebi type). Globally correct but slow to return θ → 0.
+* ``'smooth'``: the single potential Φ(X_e); stuck at its undesired critical points (spec §10).
+* ``'paper'``: the paper's (21)–(24) on a finite θ_h grid, ḣ = 0, γ = 0. Kept to reproduce
+  corrections C5/C6/C8/C9: it converges to X_e = X_h⁻¹, not I.
+
+Every potential in this module is of the form Φ(X_θ X_e) with X_θ = (Rot(θ, u), 0), so a single
+evaluator (:class:`_RotatedPhi`) serves all variants. It writes Φ as a function of (sin θ, cos θ)
+through three traces and three dot products computed once per step, which makes evaluating all
+N mode candidates in the jump test almost free (the step must run in a few tens of µs at 1 kHz).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from vslam_control.errors import ConfigError
+from vslam_control.lie import ad_apply, adjoint_inverse_apply, hat, rot, rotation_angle, vex
+
+FloatArray = np.ndarray
+
+VARIANTS = ('warped', 'auxiliary', 'smooth', 'paper')
+#: Variant-specific hysteresis defaults (spec §7.3: δ = 10, §7.4: δ = 8); see :func:`law_config_for`.
+DEFAULT_DELTA = {'warped': 10.0, 'auxiliary': 8.0, 'smooth': 10.0}
+_PARAM = 'controller_node.'
+_INV_SQRT3 = 1.0 / math.sqrt(3.0)
+
+
+# --------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class LawConfig:
+    """Gains and hybrid design of the task-space law (spec §7, §9). Plain tuples so it maps to ROS parameters."""
+
+    variant: str = 'warped'
+    #: 4 numbers = diag(G) = (G₁ diagonal, g₄); or 16 = full symmetric 4×4, row-major (spec §7.3).
+    G: tuple[float, ...] = (40.0, 50.0, 60.0, 100.0)
+    #: diagonal of K_d (6 numbers) or one number broadcast (spec §9).
+    kd: tuple[float, ...] = (20.0,) * 6
+    #: spec §7.2 terms Ad_{X_e⁻¹}ż_d + ad_{z_r}z_e; the paper's printed law has none (C8).
+    feedforward: bool = True
+    #: u, in the eigen-basis of G₁ (spec §7.3); normalised internally. For diagonal G₁ it is u itself.
+    axis: tuple[float, float, float] = (_INV_SQRT3, _INV_SQRT3, _INV_SQRT3)
+    #: k_h per mode (warped, spec §7.3, §9).
+    warp_gains: tuple[float, ...] = (0.005, -0.005)
+    #: hysteresis δ (spec §7.3/§7.4); use :func:`law_config_for` for the variant-specific default.
+    delta: float = 10.0
+    #: Θ (auxiliary, spec §7.4).
+    aux_angles: tuple[float, ...] = (0.0, 2.0944, -2.0944)
+    aux_gamma: float = 5.0
+    aux_k_theta: float = 1.0
+    #: finite θ_h grid replacing the paper's continuum Ξ = [−π/2, π/2] (C5).
+    paper_angles: tuple[float, ...] = field(default_factory=lambda: tuple(np.linspace(-np.pi / 2, np.pi / 2, 7)))
+    #: apply the printed AD_{X_h}^{−T} factor of the paper's eq. (22) (wrong, C6); default: exact ψ(X_hX_e).
+    paper_printed_gradient: bool = False
+
+
+def law_config_for(variant: str, **overrides) -> LawConfig:
+    """A LawConfig with the variant-specific δ default unless ``delta`` is given.
+
+    The paper gives no δ; for ``'paper'`` we use the §9 rule δ ≈ 0.2·mean(eig G₁) of the chosen G.
+    """
+    cfg = replace(LawConfig(variant=variant), **overrides)
+    if 'delta' not in overrides:
+        if variant == 'paper':
+            g1 = _g_matrix(cfg.G)[0:3, 0:3]
+            cfg = replace(cfg, delta=0.2 * float(np.trace(g1)) / 3.0)
+        elif variant in DEFAULT_DELTA:
+            cfg = replace(cfg, delta=DEFAULT_DELTA[variant])
+    return cfg
+
+
+def _g_matrix(g: tuple[float, ...]) -> FloatArray:
+    vals = np.asarray(g, dtype=float).ravel()
+    if vals.size == 4:
+        return np.diag(vals)
+    if vals.size == 16:
+        return vals.reshape(4, 4).copy()
+    raise ConfigError(_PARAM + 'G', f'needs 4 (diagonal) or 16 (full 4x4 row-major) numbers, got {vals.size}')
+
+
+def _kd_vector(kd: tuple[float, ...]) -> FloatArray:
+    vals = np.asarray(kd, dtype=float).ravel()
+    if vals.size == 1:
+        return np.full(6, vals[0])
+    if vals.size == 6:
+        return vals.copy()
+    raise ConfigError(_PARAM + 'kd', f'needs 1 or 6 numbers (diagonal of K_d), got {vals.size}')
+
+
+def axis_in_world(g1: FloatArray, axis: FloatArray) -> FloatArray:
+    """u expressed in the frame of X_e from its coordinates in the eigen-basis of G₁ (spec §7.3).
+
+    For diagonal G₁ the eigen-basis is taken to be the coordinate axes in their given order, so u is
+    returned unchanged. Otherwise the eigenvectors are sorted by ascending eigenvalue, each is signed
+    so that its largest-magnitude entry is positive and the basis is made right-handed (a convention:
+    the spec leaves order and sign of the eigen-basis open).
+    """
+    u = np.asarray(axis, dtype=float)
+    u = u / np.linalg.norm(u)
+    if np.allclose(g1, np.diag(np.diag(g1)), rtol=0.0, atol=1e-12 * max(1.0, np.abs(g1).max())):
+        return u
+    _, vecs = np.linalg.eigh(g1)
+    for k in range(3):
+        if vecs[np.argmax(np.abs(vecs[:, k])), k] < 0:
+            vecs[:, k] = -vecs[:, k]
+    if np.linalg.det(vecs) < 0:
+        vecs[:, 2] = -vecs[:, 2]
+    return vecs @ u
+
+
+# --------------------------------------------------------------------------- potentials (spec §7.3, §7.4)
+class _RotatedPhi:
+    """Φ(X_θX_e) and ψ(X_θX_e) for X_θ = (Rot(θ, u), 0) and a general symmetric G (spec §7.3).
+
+    Φ(Z) = tr(G₁(I−R)) − pᵀ(I−R)g + ½g₄‖p‖² for G = [[G₁, g], [gᵀ, g₄]]. With Rot = I + sû + (1−c)û²,
+    Φ(X_θX_e) is affine in (s, c) = (sin θ, cos θ), with coefficients from :meth:`traces`; that is why
+    the jump test over many candidate θ costs only a few flops per candidate.
+    """
+
+    def __init__(self, g: FloatArray, u: FloatArray):
+        self.G1 = g[0:3, 0:3].copy()
+        self.g = g[0:3, 3].copy()
+        self.g4 = float(g[3, 3])
+        self.coupled = bool(np.any(self.g != 0.0))
+        self.u = np.asarray(u, dtype=float).copy()
+        self.tr_g1 = float(np.trace(self.G1))
+        self.uh = hat(self.u)
+        self.uh2 = self.uh @ self.uh
+        # tr(A R) = Σ (Aᵀ)_ij R_ij: store the transposes so a trace is one vdot.
+        self.a1t = (self.G1 @ self.uh).T.copy()
+        self.a2t = (self.G1 @ self.uh2).T.copy()
+        self.gu1 = self.uh @ self.g
+        self.gu2 = self.uh2 @ self.g
+
+    def traces(self, r: FloatArray, p: FloatArray) -> tuple[float, float, float, float, float, float, float]:
+        """Coefficients of Φ(X_θX_e) in (sin θ, cos θ) for X_e = (r, p) (spec §7.3 expanded by Rodrigues)."""
+        c0 = float(np.vdot(self.G1, r))  # tr(G₁R), G₁ symmetric
+        c1 = float(np.vdot(self.a1t, r))  # tr(G₁ûR)
+        c2 = float(np.vdot(self.a2t, r))  # tr(G₁û²R)
+        if self.coupled:
+            # (Rot p)·g − (Rot p)·(Rot R g) with Rotᵀg = g − sûg + (1−c)û²g
+            d0 = float(p @ self.g - p @ (r @ self.g))
+            d1 = float(p @ self.gu1)
+            d2 = float(p @ self.gu2)
+        else:
+            d0 = d1 = d2 = 0.0
+        return c0, c1, c2, d0, d1, d2, 0.5 * self.g4 * float(p @ p)
+
+    def value(self, tr: tuple, s, c):
+        """Φ(X_θX_e) for (s, c) = (sin θ, cos θ), scalars or arrays (spec §7.3)."""
+        c0, c1, c2, d0, d1, d2, pp = tr
+        omc = 1.0 - c
+        out = self.tr_g1 - c0 - s * c1 - omc * c2 + pp
+        if self.coupled:
+            out = out - (d0 - s * d1 + omc * d2)
+        return out
+
+    def phi_r(self, tr: tuple) -> float:
+        """Φ_R(R_e) = tr(G₁(I − R_e)) (spec §7.3), used by the warping θ_h = k_h Φ_R(R_e)."""
+        return self.tr_g1 - tr[0]
+
+    def rotation(self, s: float, c: float) -> FloatArray:
+        """Rot(θ, u) by Rodrigues from the precomputed û, û² (spec §1)."""
+        return np.eye(3) + s * self.uh + (1.0 - c) * self.uh2
+
+    def psi(self, r: FloatArray, p: FloatArray) -> FloatArray:
+        """ψ(Z) = [2vex(skew((I−Rᵀ)G₁ + Rᵀp gᵀ)); (I−Rᵀ)g + g₄Rᵀp] for Z = (r, p), so U̇ = ψᵀz (spec §7.3).
+
+        skew(G₁) = 0, so 2vex(skew((I−Rᵀ)G₁)) = vex(M − Mᵀ) with M = −RᵀG₁.
+        """
+        rt = r.T
+        rtp = rt @ p
+        m = -rt @ self.G1
+        if self.coupled:
+            m = m + np.outer(rtp, self.g)
+            lin = self.g - rt @ self.g + self.g4 * rtp
+        else:
+            lin = self.g4 * rtp
+        return np.concatenate((vex(m - m.T), lin))
+
+    def psi_r(self, r: FloatArray) -> FloatArray:
+        """ψ_R(R) = 2vex(skew(G₁R)), the gradient of Φ_R (spec §7.3)."""
+        m = self.G1 @ r
+        return vex(m - m.T)
+
+    def psi_rotated(self, r: FloatArray, p: FloatArray, s: float, c: float) -> tuple[FloatArray, FloatArray]:
+        """ψ(X_θX_e) and the rotation block R_T = Rot(θ,u)R_e of X_θX_e (spec §7.3, §7.4)."""
+        rth = self.rotation(s, c)
+        rt_ = rth @ r
+        return self.psi(rt_, rth @ p), rt_
+
+    def u_body(self, r: FloatArray, p: FloatArray) -> FloatArray:
+        """w = Ad_{X_e⁻¹}[u; 0] = [R_eᵀu; −R_eᵀ(p_e×u)]: X_θ⁻¹∂_θX_θ seen through X_e (spec §7.4)."""
+        return np.concatenate((r.T @ self.u, -(r.T @ np.cross(p, self.u))))
+
+
+def _as_g(g) -> FloatArray:
+    g = np.asarray(g, dtype=float)
+    return g if g.shape == (4, 4) else _g_matrix(tuple(g.ravel()))
+
+
+def _unit(u) -> FloatArray:
+    u = np.asarray(u, dtype=float)
+    return u / np.linalg.norm(u)
+
+
+def potential_se3(G, R: FloatArray, p: FloatArray) -> float:
+    """Φ(Z) = ½tr((I−Z)G(I−Z)ᵀ) = tr(G₁(I−R)) − pᵀ(I−R)g + ½g₄‖p‖² (spec §7.3). G: 4×4 or 4/16 numbers."""
+    ev = _RotatedPhi(_as_g(G), np.array([0.0, 0.0, 1.0]))
+    return float(ev.value(ev.traces(np.asarray(R), np.asarray(p)), 0.0, 1.0))
+
+
+def gradient_se3(G, R: FloatArray, p: FloatArray) -> FloatArray:
+    """ψ(Z) = 2φ̄((I−Z⁻¹)G), the 6-vector with Φ̇ = ψᵀz for Ż = Zẑ (spec §1, §7.3)."""
+    ev = _RotatedPhi(_as_g(G), np.array([0.0, 0.0, 1.0]))
+    return ev.psi(np.asarray(R), np.asarray(p))
+
+
+def warped_potential(G, u, k_h: float, R: FloatArray, p: FloatArray) -> float:
+    """U_h(X_e) = Φ(T), T = (Rot(θ_h,u)R_e, Rot(θ_h,u)p_e), θ_h = k_h Φ_R(R_e) (spec §7.3). u in world axes."""
+    ev = _RotatedPhi(_as_g(G), _unit(u))
+    tr = ev.traces(np.asarray(R), np.asarray(p))
+    th = k_h * ev.phi_r(tr)
+    return float(ev.value(tr, math.sin(th), math.cos(th)))
+
+
+def _warped_gradient(ev: _RotatedPhi, k_h: float, r: FloatArray, p: FloatArray, th: float) -> FloatArray:
+    # spec §7.3, general G: ∇U_h = ψ(T) + k_h (ψ(T)·Ad_{X_e⁻¹}[u;0]) [ψ_R(R_e); 0]
+    # (for block-diagonal G this is [ψ_R(R_T) + k_h(ψ_R(R_T)·R_Tᵀu)ψ_R(R_e); g₄R_eᵀp_e] as printed)
+    psi_t, _ = ev.psi_rotated(r, p, math.sin(th), math.cos(th))
+    coef = k_h * float(psi_t @ ev.u_body(r, p))
+    psi_t[0:3] += coef * ev.psi_r(r)
+    return psi_t
+
+
+def warped_gradient(G, u, k_h: float, R: FloatArray, p: FloatArray) -> FloatArray:
+    """∇U_h(X_e), with U̇_h = ∇U_hᵀz_e (spec §7.3). u in world axes."""
+    ev = _RotatedPhi(_as_g(G), _unit(u))
+    r, p = np.asarray(R), np.asarray(p)
+    return _warped_gradient(ev, k_h, r, p, k_h * ev.phi_r(ev.traces(r, p)))
+
+
+def auxiliary_potential(G, u, gamma: float, theta: float, R: FloatArray, p: FloatArray) -> float:
+    """U(X_e, θ) = Φ(X_θX_e) + ½γθ² (spec §7.4); with γ = 0 it is the paper's 𝕌(X_e, h), eq. (21)."""
+    ev = _RotatedPhi(_as_g(G), _unit(u))
+    tr = ev.traces(np.asarray(R), np.asarray(p))
+    return float(ev.value(tr, math.sin(theta), math.cos(theta))) + 0.5 * gamma * theta * theta
+
+
+def auxiliary_gradient(G, u, gamma: float, theta: float, R: FloatArray, p: FloatArray) -> tuple[FloatArray, float]:
+    """(∇_{z_e}U, ∂_θU) = (ψ(Z), ψ(Z)·Ad_{Z⁻¹}[u;0] + γθ), Z = X_θX_e (spec §7.4, no Ad factor: C6)."""
+    ev = _RotatedPhi(_as_g(G), _unit(u))
+    r, p = np.asarray(R), np.asarray(p)
+    psi_z, _ = ev.psi_rotated(r, p, math.sin(theta), math.cos(theta))
+    return psi_z, float(psi_z @ ev.u_body(r, p)) + gamma * theta
+
+
+def paper_potential(G, u, theta_h: float, R: FloatArray, p: FloatArray) -> float:
+    """The paper's 𝕌(X_e, h) = ½tr((I−X_hX_e)G(I−X_hX_e)ᵀ), X_h = (Rot(θ_h,u), 0) (eq. (21), spec C5)."""
+    return auxiliary_potential(G, u, 0.0, theta_h, R, p)
+
+
+def paper_gradient(G, u, theta_h: float, R: FloatArray, p: FloatArray, printed: bool = False) -> FloatArray:
+    """Exact ψ(X_hX_e) (spec C6), or with ``printed`` the paper's AD_{X_h}^{−T}ψ(X_hX_e) of eq. (22) (wrong).
+
+    AD_{X_h}^{−T} = blockdiag(R_h, R_h) for X_h = (R_h, 0).
+    """
+    psi_z, _ = auxiliary_gradient(G, u, 0.0, theta_h, R, p)
+    if printed:
+        r_h = rot(theta_h, _unit(u))
+        psi_z = np.concatenate((r_h @ psi_z[0:3], r_h @ psi_z[3:6]))
+    return psi_z
+
+
+# --------------------------------------------------------------------------- design checks (spec §7.3 (i), (ii); §7.4)
+def _haar_batch(n: int, rng: np.random.Generator) -> FloatArray:
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack(
+        (
+            np.stack((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)), axis=-1),
+            np.stack((2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)), axis=-1),
+            np.stack((2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)), axis=-1),
+        ),
+        axis=1,
+    )
+
+
+def _cond_i_batch(g1: FloatArray, u: FloatArray, k: float, rs: FloatArray) -> FloatArray:
+    # spec §7.3 (i): det of dR_T/dR_e = 1 + k ψ_R(R)·(Rᵀu)
+    m = g1 @ rs
+    psi = np.stack((m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]), axis=-1)
+    rtu = np.einsum('nji,j->ni', rs, u)
+    return 1.0 + k * np.einsum('ni,ni->n', psi, rtu)
+
+
+def _cond_i_min(g1: FloatArray, u: FloatArray, k: float, n_samples: int = 4096, n_refine: int = 6) -> float:
+    """Dense Haar sampling of condition (i), then a pattern search from the best samples (no scipy)."""
+    rng = np.random.default_rng(0)
+    rs = _haar_batch(n_samples, rng)
+    f = _cond_i_batch(g1, u, k, rs)
+    best = np.argsort(f)[:n_refine]
+    out = float(f.min())
+    for idx in best:
+        r = rs[idx]
+        fr = float(f[idx])
+        step = 0.2
+        while step > 1e-7:
+            nbrs = np.stack([r @ rot(sgn * step, e) for e in np.eye(3) for sgn in (1.0, -1.0)])
+            fn = _cond_i_batch(g1, u, k, nbrs)
+            j = int(np.argmin(fn))
+            if fn[j] < fr:
+                r, fr = nbrs[j], float(fn[j])
+            else:
+                step *= 0.5
+        out = min(out, fr)
+    return out
+
+
+def _critical_axes(m: FloatArray) -> list[tuple[int, FloatArray]]:
+    """Axes v of the undesired critical rotations Rot(π, v) of tr(M(I−R)): eigenvectors of M (spec §7.3 (ii)).
+
+    For repeated eigenvalues the critical set is a continuum; it is sampled (eigenvalue index, unit vector).
+    """
+    lam, vecs = np.linalg.eigh(m)
+    scale = max(1.0, float(np.abs(lam).max()))
+    out: list[tuple[int, FloatArray]] = []
+    i = 0
+    while i < 3:
+        j = i + 1
+        while j < 3 and abs(lam[j] - lam[i]) <= 1e-9 * scale:
+            j += 1
+        basis = vecs[:, i:j]
+        if j - i == 1:
+            out.append((i, basis[:, 0]))
+        elif j - i == 2:
+            for a in np.linspace(0.0, np.pi, 24, endpoint=False):
+                out.append((i, basis @ np.array([math.cos(a), math.sin(a)])))
+        else:
+            n = 120
+            for t in range(n):  # Fibonacci points on a hemisphere
+                zc = 1.0 - (t + 0.5) / n
+                rr = math.sqrt(max(0.0, 1.0 - zc * zc))
+                ph = t * math.pi * (3.0 - math.sqrt(5.0))
+                out.append((i, basis @ np.array([rr * math.cos(ph), rr * math.sin(ph), zc])))
+        i = j
+    return out
+
+
+def _fixed_points(f, s_max: float, n_scan: int = 4000) -> list[float]:
+    """All roots s ∈ (0, s_max] of f(s) = 0 by a scan for sign changes and bisection."""
+    ss = np.linspace(1e-9, s_max, n_scan)
+    fs = np.array([f(s) for s in ss])
+    roots = []
+    for a, b, fa, fb in zip(ss[:-1], ss[1:], fs[:-1], fs[1:]):
+        if fa == 0.0:
+            roots.append(float(a))
+        elif fa * fb < 0.0:
+            for _ in range(200):
+                mid = 0.5 * (a + b)
+                fm = f(mid)
+                if fa * fm <= 0.0:
+                    b = mid
+                else:
+                    a, fa = mid, fm
+                if b - a < 1e-15 * max(1.0, s_max):
+                    break
+            roots.append(0.5 * (a + b))
+    return roots
+
+
+def _validate_basic(cfg: LawConfig) -> tuple[FloatArray, FloatArray, FloatArray]:
+    if cfg.variant not in VARIANTS:
+        raise ConfigError(_PARAM + 'variant', f'unknown variant {cfg.variant!r}; expected one of {", ".join(VARIANTS)}')
+    g = _g_matrix(cfg.G)
+    if not np.all(np.isfinite(g)):
+        raise ConfigError(_PARAM + 'G', 'contains a non-finite number')
+    if not np.allclose(g, g.T, rtol=0.0, atol=1e-12 * max(1.0, np.abs(g).max())):
+        raise ConfigError(_PARAM + 'G', 'must be symmetric')
+    lam = np.linalg.eigvalsh(g)
+    if lam.min() <= 0.0:
+        raise ConfigError(_PARAM + 'G', f'must be positive definite (smallest eigenvalue {lam.min():.6g})')
+    kd = _kd_vector(cfg.kd)
+    if not np.all(np.isfinite(kd)) or kd.min() <= 0.0:
+        raise ConfigError(_PARAM + 'kd', f'every entry must be > 0, got {tuple(float(x) for x in kd)}')
+    ax = np.asarray(cfg.axis, dtype=float).ravel()
+    if ax.size != 3 or not np.all(np.isfinite(ax)) or np.linalg.norm(ax) < 1e-12:
+        raise ConfigError(_PARAM + 'axis', 'must be a non-zero 3-vector')
+    if not math.isfinite(cfg.delta) or cfg.delta <= 0.0:
+        raise ConfigError(_PARAM + 'delta', f'must be > 0, got {cfg.delta}')
+    if cfg.variant == 'warped':
+        if len(cfg.warp_gains) < 1 or not np.all(np.isfinite(cfg.warp_gains)):
+            raise ConfigError(_PARAM + 'warp_gains', 'needs at least one finite gain k_h per mode')
+    if cfg.variant == 'auxiliary':
+        if len(cfg.aux_angles) < 1 or not np.all(np.isfinite(cfg.aux_angles)):
+            raise ConfigError(_PARAM + 'aux_angles', 'needs at least one finite jump angle')
+        if not math.isfinite(cfg.aux_gamma) or cfg.aux_gamma < 0.0:
+            raise ConfigError(_PARAM + 'aux_gamma', f'must be >= 0, got {cfg.aux_gamma}')
+        if not math.isfinite(cfg.aux_k_theta) or cfg.aux_k_theta <= 0.0:
+            raise ConfigError(_PARAM + 'aux_k_theta', f'must be > 0, got {cfg.aux_k_theta}')
+    if cfg.variant == 'paper':
+        if len(cfg.paper_angles) < 1 or not np.all(np.isfinite(cfg.paper_angles)):
+            raise ConfigError(_PARAM + 'paper_angles', 'needs at least one finite grid angle')
+    return g, kd, axis_in_world(g[0:3, 0:3], ax)
+
+
+def _schur_g1(g: FloatArray) -> FloatArray:
+    # Eliminating p from ψ(Z) = 0 (p = (I−R)g/g₄) leaves tr((G₁ − ggᵀ/g₄)(I−R)): critical axes are its eigenvectors.
+    return g[0:3, 0:3] - np.outer(g[0:3, 3], g[0:3, 3]) / g[3, 3]
+
+
+def _warped_report(cfg: LawConfig, g: FloatArray, u: FloatArray) -> dict:
+    ev = _RotatedPhi(g, u)
+    ks = [float(k) for k in cfg.warp_gains]
+    g1 = ev.G1
+    max_psi_bound = math.sqrt(2.0) * float(np.linalg.norm(g1))  # ‖ψ_R‖ = √2‖skew(G₁R)‖_F ≤ √2‖G₁‖_F
+    bound_min = 1.0 - max(abs(k) for k in ks) * max_psi_bound
+    sampled = [_cond_i_min(g1, u, k) for k in ks]
+    crit = []
+    gaps = [math.inf] * len(ks)
+    s_max = 2.0 * ev.tr_g1 + 1.0  # Φ_R ≤ 2(tr G₁ − λ_min) < 2 tr G₁
+    for h, k in enumerate(ks):
+        for m_idx, v in _critical_axes(_schur_g1(g)):
+            r_t = rot(math.pi, v)
+            p_t = (np.eye(3) - r_t) @ ev.g / ev.g4
+
+            def resid(s: float, r_t=r_t, k=k) -> float:
+                # spec §7.3 (ii): s = Φ_R(Rot(−k_h s, u) Rot(π, v_m))
+                return ev.tr_g1 - float(np.vdot(g1, rot(-k * s, u) @ r_t)) - s
+
+            for s in _fixed_points(resid, s_max):
+                rth_inv = rot(-k * s, u)
+                r_e, p_e = rth_inv @ r_t, rth_inv @ p_t
+                tr = ev.traces(r_e, p_e)
+                th_all = np.array(ks) * ev.phi_r(tr)
+                u_all = ev.value(tr, np.sin(th_all), np.cos(th_all))
+                grad = _warped_gradient(ev, k, r_e, p_e, k * ev.phi_r(tr))
+                gap = float(u_all[h] - u_all.min())
+                gaps[h] = min(gaps[h], gap)
+                crit.append(
+                    {
+                        'mode': h,
+                        'k_h': k,
+                        'eig_index': m_idx,
+                        'v': v.copy(),
+                        's': s,
+                        'R': r_e,
+                        'p': p_e,
+                        'angle_deg': math.degrees(rotation_angle(r_e)),
+                        'grad_norm': float(np.linalg.norm(grad)),
+                        'U': float(u_all[h]),
+                        'gap': gap,
+                        'best_mode': int(np.argmin(u_all)),
+                    }
+                )
+    return {
+        'variant': 'warped',
+        'delta': cfg.delta,
+        'axis_world': u,
+        'G1_eigenvalues': np.linalg.eigvalsh(g1),
+        'condition_i_bound_min': bound_min,
+        'condition_i_sampled_min': sampled,
+        'condition_i_min': min(sampled),
+        'critical_points': crit,
+        'gaps_per_mode': gaps,
+        'min_gap': min(gaps) if gaps else math.inf,
+    }
+
+
+def _auxiliary_report(cfg: LawConfig, g: FloatArray, u: FloatArray) -> dict:
+    ev = _RotatedPhi(g, u)
+    angles = np.asarray(cfg.aux_angles, dtype=float)
+    pen = 0.5 * cfg.aux_gamma * angles**2
+    lam, vecs = np.linalg.eigh(ev.G1)
+    c = vecs.T @ u  # u in the G₁ eigen-basis
+    crit = []
+    for m_idx, v in _critical_axes(_schur_g1(g)):
+        # spec §7.4: critical points of U(·, θ) with the θ-flow are (Rot(π, v_m), θ = 0)
+        r_e = rot(math.pi, v)
+        p_e = (np.eye(3) - r_e) @ ev.g / ev.g4
+        tr = ev.traces(r_e, p_e)
+        u0 = float(ev.value(tr, 0.0, 1.0))
+        cand = ev.value(tr, np.sin(angles), np.cos(angles)) + pen
+        i, j = [x for x in range(3) if x != m_idx][:2]
+        beta = c[m_idx] ** 2 * (lam[i] + lam[j]) + c[i] ** 2 * (lam[j] - lam[m_idx]) + c[j] ** 2 * (lam[i] - lam[m_idx])
+        crit.append(
+            {
+                'eig_index': m_idx,
+                'v': v.copy(),
+                'R': r_e,
+                'p': p_e,
+                'U': u0,
+                'gap': u0 - float(cand.min()),
+                'best_angle': float(angles[int(np.argmin(cand))]),
+                'beta': float(beta),
+            }
+        )
+    return {
+        'variant': 'auxiliary',
+        'delta': cfg.delta,
+        'axis_world': u,
+        'G1_eigenvalues': lam,
+        'critical_points': crit,
+        'gaps': [cp['gap'] for cp in crit],
+        'min_gap': min(cp['gap'] for cp in crit),
+    }
+
+
+def design_report(cfg: LawConfig) -> dict:
+    """Numbers of the hybrid design (spec §7.3 (i)/(ii), §7.4) for tools to print; raises ConfigError on bad input.
+
+    warped: ``condition_i_bound_min`` (1 − max|k_h|√2‖G₁‖_F, sufficient), ``condition_i_sampled_min`` per mode
+    (dense sampling), ``critical_points`` (R, p, s, angle, ‖∇U_h‖, U_h, gap per mode and eigenvector),
+    ``gaps_per_mode``, ``min_gap``. auxiliary: ``critical_points`` with gap and the closed-form β_m, ``min_gap``.
+    smooth / paper: the G₁ eigenvalues only (the paper's design has no valid gap, C5/C9).
+    """
+    g, _, u = _validate_basic(cfg)
+    if cfg.variant == 'warped':
+        return _warped_report(cfg, g, u)
+    if cfg.variant == 'auxiliary':
+        return _auxiliary_report(cfg, g, u)
+    return {'variant': cfg.variant, 'delta': cfg.delta, 'axis_world': u, 'G1_eigenvalues': np.linalg.eigvalsh(g[0:3, 0:3])}
+
+
+def validate_law_config(cfg: LawConfig) -> dict:
+    """Raise ConfigError (param ``controller_node.<key>``) if the law cannot work as designed; return the report."""
+    rep = design_report(cfg)
+    if cfg.variant == 'warped':
+        if rep['condition_i_bound_min'] <= 0.0 and rep['condition_i_min'] <= 0.0:
+            raise ConfigError(
+                _PARAM + 'warp_gains',
+                f'warping is not a local diffeomorphism: min of 1 + k_h psi_R(R).(R^T u) = {rep["condition_i_min"]:.4g} '
+                '<= 0 (spec 7.3 (i)); reduce |k_h|',
+            )
+        bad = [cp for cp in rep['critical_points'] if cp['grad_norm'] > 1e-6 * max(1.0, cp['U'])]
+        if bad:
+            raise ConfigError(_PARAM + 'warp_gains', f'critical-point computation failed (|grad| = {bad[0]["grad_norm"]:.3g})')
+        if not cfg.delta < rep['min_gap']:
+            raise ConfigError(
+                _PARAM + 'delta',
+                f'{cfg.delta:g} must be below the synergy gap {rep["min_gap"]:.4g} '
+                f'(per mode {", ".join(f"{x:.4g}" for x in rep["gaps_per_mode"])}; spec 7.3 (ii))',
+            )
+    elif cfg.variant == 'auxiliary':
+        if not cfg.delta < rep['min_gap']:
+            raise ConfigError(
+                _PARAM + 'delta',
+                f'{cfg.delta:g} must be below the auxiliary gap {rep["min_gap"]:.4g} '
+                f'(per axis {", ".join(f"{x:.4g}" for x in rep["gaps"])}; spec 7.4)',
+            )
+    return rep
+
+
+# --------------------------------------------------------------------------- the law
+@dataclass(frozen=True)
+class LawOutput:
+    """Result of one :meth:`TaskSpaceLaw.step` (spec §7.5)."""
+
+    a_cmd: FloatArray  # (6,) commanded body-twist derivative [ω̇; v̇] (spec §7.2)
+    potential: float  # U of the mode in force after the jump test (auxiliary: incl. ½γθ²)
+    mode: int  # h after the jump test (auxiliary: index in Θ of the last jump target)
+    jumped: bool
+    error_R: FloatArray  # R_e = R_dᵀR
+    error_p: FloatArray  # p_e = R_dᵀ(p − p_d)
+    error_z: FloatArray = field(default_factory=lambda: np.zeros(6))  # z_e = z − Ad_{X_e⁻¹}z_d
+    theta: float = 0.0  # angle of X_θ used this step (warped: θ_h, auxiliary: θ before its flow, paper: θ_h)
+
+
+class TaskSpaceLaw:
+    """Hybrid task-space law of spec §7: a_cmd = Ad_{X_e⁻¹}ż_d + ad_{z_r}z_e − ∇U_h(X_e) − K_d z_e.
+
+    Stateful only in the hybrid variable (mode h, and θ for the auxiliary variant). All constants
+    are precomputed here so that :meth:`step` does no allocation beyond a few 3-/6-vectors.
+    """
+
+    def __init__(self, cfg: LawConfig | None = None, validate: bool = True):
+        self.cfg = cfg or LawConfig()
+        if validate:
+            self.report = validate_law_config(self.cfg)
+        else:
+            self.report = None
+        g, kd, u = _validate_basic(self.cfg)
+        self._ev = _RotatedPhi(g, u)
+        self._kd = kd
+        self._delta = float(self.cfg.delta)
+        self._ff = bool(self.cfg.feedforward)
+        v = self.cfg.variant
+        self._variant = v
+        if v == 'warped':
+            self._k = np.asarray(self.cfg.warp_gains, dtype=float)
+        elif v == 'auxiliary':
+            self._angles = np.asarray(self.cfg.aux_angles, dtype=float)
+        elif v == 'paper':
+            self._angles = np.asarray(self.cfg.paper_angles, dtype=float)
+        if v in ('auxiliary', 'paper'):
+            self._sin = np.sin(self._angles)
+            self._cos = np.cos(self._angles)
+            self._pen = 0.5 * self.cfg.aux_gamma * self._angles**2 if v == 'auxiliary' else np.zeros_like(self._angles)
+            self._home = int(np.argmin(np.abs(self._angles)))
+        self._gamma = float(self.cfg.aux_gamma)
+        self._k_theta = float(self.cfg.aux_k_theta)
+        self.reset()
+
+    def reset(self, mode: int | None = None, theta: float | None = None) -> None:
+        """Back to the initial hybrid state: mode 0 (warped/smooth), the grid angle nearest 0 (paper/auxiliary).
+
+        The auxiliary θ starts at 0 (the minimum of its penalty) unless given.
+        """
+        if self._variant in ('auxiliary', 'paper'):
+            self._mode = self._home if mode is None else int(mode)
+        else:
+            self._mode = 0 if mode is None else int(mode)
+        if self._variant == 'auxiliary':
+            self._theta = 0.0 if theta is None else float(theta)
+        elif self._variant == 'paper':
+            self._theta = float(self._angles[self._mode])
+        else:
+            self._theta = 0.0
+
+    @property
+    def mode(self) -> int:
+        return self._mode
+
+    @property
+    def theta(self) -> float:
+        """Auxiliary θ (continuous state); paper: θ_h of the current mode; otherwise 0."""
+        return self._theta
+
+    @property
+    def axis(self) -> FloatArray:
+        """u in the frame of X_e (after the eigen-basis mapping)."""
+        return self._ev.u.copy()
+
+    def step(
+        self,
+        R: FloatArray,
+        p: FloatArray,
+        z: FloatArray,
+        R_d: FloatArray,
+        p_d: FloatArray,
+        z_d: FloatArray,
+        zd_dot: FloatArray,
+        dt: float,
+    ) -> LawOutput:
+        """One control step (spec §7.5): errors, jump test first, then a_cmd; auxiliary θ flows over dt."""
+        ev = self._ev
+        r_e = R_d.T @ R  # spec §7.1: X_e = X_d⁻¹X
+        p_e = R_d.T @ (p - p_d)
+        z_r = adjoint_inverse_apply(r_e, p_e, z_d)  # spec §7.1: z_r = Ad_{X_e⁻¹}z_d
+        z_e = z - z_r
+        tr = ev.traces(r_e, p_e)
+        jumped = False
+        v = self._variant
+        dtheta = 0.0
+        if v == 'warped':
+            th_all = self._k * ev.phi_r(tr)  # spec §7.3: θ_h = k_h Φ_R(R_e)
+            u_all = ev.value(tr, np.sin(th_all), np.cos(th_all))  # U_h = Φ(T)
+            h = self._mode
+            best = int(np.argmin(u_all))
+            if u_all[h] - u_all[best] >= self._delta:  # spec §7.3 jump set
+                h, jumped = best, True
+                self._mode = h
+            th = float(th_all[h])
+            pot = float(u_all[h])
+            grad = _warped_gradient(ev, float(self._k[h]), r_e, p_e, th)
+        elif v == 'smooth':
+            th = 0.0
+            pot = float(ev.value(tr, 0.0, 1.0))  # Φ(X_e)
+            grad = ev.psi(r_e, p_e)  # ψ(X_e), spec §7.3
+        elif v == 'auxiliary':
+            th = self._theta
+            u_cur = float(ev.value(tr, math.sin(th), math.cos(th))) + 0.5 * self._gamma * th * th  # spec §7.4
+            u_all = ev.value(tr, self._sin, self._cos) + self._pen
+            best = int(np.argmin(u_all))
+            if u_cur - u_all[best] >= self._delta:  # jump θ⁺ = argmin_{Θ} U
+                th, jumped = float(self._angles[best]), True
+                self._mode = best
+                u_cur = float(u_all[best])
+            pot = u_cur
+            grad, _ = ev.psi_rotated(r_e, p_e, math.sin(th), math.cos(th))  # ∇_z U = ψ(Z), no Ad factor (C6)
+            dtheta = float(grad @ ev.u_body(r_e, p_e)) + self._gamma * th  # ∂_θU = ψ(Z)·Ad_{Z⁻¹}[u;0] + γθ
+            self._theta = th - dt * self._k_theta * dtheta  # θ̇ = −k_θ∂_θU, explicit Euler
+        else:  # paper, eqs. (21)-(24) on a finite grid, ḣ = 0
+            u_all = ev.value(tr, self._sin, self._cos)
+            h = self._mode
+            best = int(np.argmin(u_all))
+            if u_all[h] - u_all[best] >= self._delta:
+                h, jumped = best, True
+                self._mode = h
+            th = float(self._angles[h])
+            self._theta = th
+            pot = float(u_all[h])
+            s, c = self._sin[h], self._cos[h]
+            grad, _ = ev.psi_rotated(r_e, p_e, s, c)  # exact ψ(X_hX_e) (C6)
+            if self.cfg.paper_printed_gradient:
+                r_h = ev.rotation(s, c)  # printed AD_{X_h}^{-T} = blockdiag(R_h, R_h), eq. (22)
+                grad = np.concatenate((r_h @ grad[0:3], r_h @ grad[3:6]))
+        # spec §7.2: a_cmd = Ad_{X_e⁻¹}ż_d + ad_{z_r}z_e − ∇U_h(X_e) − K_d z_e
+        a_cmd = -grad - self._kd * z_e
+        if self._ff:
+            a_cmd += adjoint_inverse_apply(r_e, p_e, zd_dot) + ad_apply(z_r, z_e)
+        return LawOutput(a_cmd, pot, self._mode, jumped, r_e, p_e, z_e, th)
+
+
+__all__ = [
+    'DEFAULT_DELTA',
+    'LawConfig',
+    'LawOutput',
+    'TaskSpaceLaw',
+    'VARIANTS',
+    'auxiliary_gradient',
+    'auxiliary_potential',
+    'axis_in_world',
+    'design_report',
+    'law_config_for',
+    'paper_gradient',
+    'paper_potential',
+    'potential_se3',
+    'gradient_se3',
+    'validate_law_config',
+    'warped_gradient',
+    'warped_potential',
+]

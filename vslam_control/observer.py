@@ -1,0 +1,424 @@
+"""Hybrid geometric VSLAM observer on SLAM_n(3) (math spec §2-§6).
+
+The state is X̂ = Ψ(R̂, p̂, η̂): camera pose and the positions of the map
+landmarks seen so far. Three kinds of measurement enter (spec §2):
+
+* map landmarks: body-frame positions y_i = Rᵀ(η_i − p) of landmarks whose
+  positions are unknown and estimated;
+* anchors: body-frame positions of fiducials with calibrated base-frame
+  positions a_j (not in the state). They fix the gauge of §5 (fix F1);
+* known directions d_l (e.g. gravity from an IMU on the end effector).
+
+Variants (``ObserverConfig.variant``):
+
+* ``hybrid`` (default): flow of §4 plus the jump of §6 about the anchor centroid;
+* ``continuous``: the same flow, never jumps (stalls at the critical points of §6);
+* ``paper``: the paper's eq. (20) as printed but with a scalar gain (C4):
+  every landmark is a map landmark, anchors are ignored, and the jump
+  candidates rotate the estimate about the origin. It shows the gauge problem
+  of §5.2: R̃ stays constant and no jump is ever taken (C1, C2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import ConfigError
+from .lie import SlamState, exp_so3, hat, left_jacobian_so3, rot, se3_exp
+
+VARIANTS = ('hybrid', 'continuous', 'paper')
+FRAME_ORIGINS = ('anchor_centroid', 'base')
+_SECTION = 'observer_node'
+
+
+@dataclass(frozen=True)
+class ObserverConfig:
+    """Observer gains and calibration; spec §4, §6, §9 give the defaults."""
+
+    variant: str = 'hybrid'
+    k_o: float = 2.0                 # scalar observer gain (C4)
+    k_map: float = 2.0               # total map-landmark weight k̄, split over the visible ones (§4, §9)
+    normalise_map_weights: bool = True
+    k_anchor: float = 1.0            # weight of each anchor (§12: anchors carry all rotational information)
+    k_direction: float = 1.0
+    anchor_ids: tuple[int, ...] = ()
+    anchor_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))   # (m,3), base frame
+    directions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))         # (l,3), base frame, unit
+    theta_o: float = 2.0 * math.pi / 3.0
+    delta_fraction: float = 0.5      # δ_o = fraction · (1 − cos θ_o)(λ₁ + λ₂)  (§6)
+    stability_margin: float = 1.0    # enforce h·k_o·ρ < margin per exact step (§4 says < 2, use < 1)
+    flow_step_target: float = 0.5    # h·k_o·ρ aimed for per sub-step: the flow over one frame is split this finely
+    max_substeps: int = 50
+    frame_origin: str = 'anchor_centroid'   # 'anchor_centroid' | 'base': where the correction's frame origin sits
+    camera_period: float = 0.02      # nominal correction period, for the build-time check of §4
+    paper_jump_angle: float = math.pi / 2.0   # θ of the paper's candidates Rot(qθ, ℓ)
+    paper_jump_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    paper_jump_count: int = 3
+    paper_delta: float = 1.0
+
+
+@dataclass
+class CorrectionReport:
+    """What one camera correction did; the observer status topic publishes these fields."""
+
+    potential: float          # U(X̃) from measurements after any jump, before the flow step (§3, C3)
+    potential_before_jump: float
+    jumped: bool
+    visible_map: int
+    visible_anchors: int
+    new_landmarks: int
+    jump_enabled: bool
+    gain_scale: float         # < 1 when the §4 stability bound clamped the gain
+    substeps: int = 1         # exact flow steps this frame was integrated in
+
+
+@dataclass(frozen=True)
+class _AnchorGeometry:
+    """Design constants of §6 for one set of visible anchors and directions."""
+
+    c: np.ndarray
+    eigenvalues: np.ndarray
+    candidates_R: np.ndarray   # (3,3,3) R_j
+    candidates_t: np.ndarray   # (3,3) t_j = (I − R_j)c
+    delta_o: float
+    gap: float                 # worst numerically evaluated decrease at the undesired critical points
+    jump_enabled: bool
+    rho: float                 # spectral radius of W⁻¹H for the anchor/direction part (§4 bound)
+
+
+def anchor_geometry(a: np.ndarray, k_a: np.ndarray, d: np.ndarray, k_d: np.ndarray, theta_o: float,
+                    delta_fraction: float) -> _AnchorGeometry:
+    """Q, its eigenvectors, jump candidates and gaps for anchors a (m,3) and directions d (l,3) (spec §6)."""
+    a1 = (a.T * k_a) @ a + (d.T * k_d) @ d
+    b = k_a @ a if len(a) else np.zeros(3)
+    dsum = float(np.sum(k_a))
+    c = b / dsum if dsum > 0 else np.zeros(3)
+    q = a1 - np.outer(b, b) / dsum if dsum > 0 else a1
+    lam, vecs = np.linalg.eigh(q)
+    bound = (1.0 - math.cos(theta_o)) * (lam[0] + lam[1])
+    delta_o = delta_fraction * bound
+    cand_r = np.stack([rot(theta_o, vecs[:, j]) for j in range(3)])
+    cand_t = np.stack([(np.eye(3) - cand_r[j]) @ c for j in range(3)])
+    scale = max(float(np.trace(q)), 1e-300)
+    enabled = bool(lam[1] > 1e-9 * scale)
+    # Re-evaluate the gap numerically at each undesired critical point X̃* = (Rot(π,v_k), (I−R*)c) (§6).
+    gap = math.inf
+    for k in range(3):
+        rs = rot(math.pi, vecs[:, k])
+        ps = (np.eye(3) - rs) @ c
+        u0 = _error_potential(rs, ps, a, k_a, d, k_d)
+        uj = min(_error_potential(rs @ cand_r[j], rs @ cand_t[j] + ps, a, k_a, d, k_d) for j in range(3))
+        gap = min(gap, u0 - uj)
+    # Stiffest mode of the linearised correction, W⁻¹H with W = diag(2I, I) (Frobenius metric on se(3)), §4.
+    h = np.zeros((6, 6))
+    for aj, kj in zip(a, k_a):
+        bj = np.hstack((-hat(aj), np.eye(3)))
+        h += kj * bj.T @ bj
+    for dl, kl in zip(d, k_d):
+        bl = np.hstack((-hat(dl), np.zeros((3, 3))))
+        h += kl * bl.T @ bl
+    w_isqrt = np.diag([1 / math.sqrt(2.0)] * 3 + [1.0] * 3)
+    rho = float(np.linalg.eigvalsh(w_isqrt @ h @ w_isqrt)[-1]) if (len(a) or len(d)) else 0.0
+    return _AnchorGeometry(c, lam, cand_r, cand_t, delta_o, gap, enabled, rho)
+
+
+def _error_potential(r_e: np.ndarray, p_e: np.ndarray, a: np.ndarray, k_a: np.ndarray, d: np.ndarray,
+                     k_d: np.ndarray) -> float:
+    """U(X̃) = ½ tr((I−X̃)A(I−X̃)ᵀ) restricted to anchors and directions (spec §3)."""
+    ra = a - a @ r_e.T - p_e
+    rd = d - d @ r_e.T
+    return 0.5 * float(np.sum(k_a * np.sum(ra * ra, axis=1)) + np.sum(k_d * np.sum(rd * rd, axis=1)))
+
+
+def validate_observer_config(cfg: ObserverConfig) -> _AnchorGeometry | None:
+    """Check gains and anchor geometry once, at build time; return the all-visible geometry."""
+    if cfg.variant not in VARIANTS:
+        raise ConfigError(f'{_SECTION}.variant', f"unknown variant '{cfg.variant}' (choose one of {', '.join(VARIANTS)})")
+    for key in ('k_o', 'k_map', 'k_anchor', 'k_direction', 'camera_period', 'stability_margin', 'paper_delta',
+                'flow_step_target'):
+        value = getattr(cfg, key)
+        if not (math.isfinite(value) and value > 0):
+            raise ConfigError(f'{_SECTION}.{key}', f'must be a finite number > 0 (got {value})')
+    if cfg.flow_step_target > cfg.stability_margin:
+        raise ConfigError(f'{_SECTION}.flow_step_target', f'must not exceed stability_margin ({cfg.stability_margin})')
+    if not (isinstance(cfg.max_substeps, int) and 1 <= cfg.max_substeps <= 10000):
+        raise ConfigError(f'{_SECTION}.max_substeps', f'must be an integer in [1, 10000] (got {cfg.max_substeps})')
+    if not 0.0 < cfg.theta_o <= math.pi:
+        raise ConfigError(f'{_SECTION}.theta_o', f'must be in (0, π] (got {cfg.theta_o})')
+    if not 0.0 < cfg.delta_fraction < 1.0:
+        raise ConfigError(f'{_SECTION}.delta_fraction', f'must be in (0, 1) (got {cfg.delta_fraction})')
+    a = np.asarray(cfg.anchor_positions, dtype=float).reshape(-1, 3)
+    if len(a) != len(cfg.anchor_ids):
+        raise ConfigError(f'{_SECTION}.anchor_positions',
+                          f'{len(a)} positions for {len(cfg.anchor_ids)} anchor ids')
+    if len(set(cfg.anchor_ids)) != len(cfg.anchor_ids):
+        raise ConfigError(f'{_SECTION}.anchor_ids', 'duplicate anchor ids')
+    d = np.asarray(cfg.directions, dtype=float).reshape(-1, 3)
+    if np.any(~np.isfinite(a)) or np.any(~np.isfinite(d)):
+        raise ConfigError(f'{_SECTION}.anchor_positions', 'non-finite anchor position or direction')
+    if cfg.frame_origin not in FRAME_ORIGINS:
+        raise ConfigError(f'{_SECTION}.frame_origin',
+                          f"unknown frame origin '{cfg.frame_origin}' (choose one of {', '.join(FRAME_ORIGINS)})")
+    if cfg.variant == 'paper':
+        rho = _map_rho(cfg, 1)
+        _check_stability(cfg, rho)
+        return None
+    a = a - correction_origin(cfg)
+    geom = anchor_geometry(a, np.full(len(a), cfg.k_anchor), d, np.full(len(d), cfg.k_direction),
+                           cfg.theta_o, cfg.delta_fraction)
+    if not geom.jump_enabled or not geom.delta_o > 0 or not geom.gap > geom.delta_o:
+        raise ConfigError(f'{_SECTION}.anchor_positions',
+                          f'anchors too few or collinear: synergy gap (1−cos θ_o)(λ₁+λ₂) = '
+                          f'{(1 - math.cos(cfg.theta_o)) * (geom.eigenvalues[0] + geom.eigenvalues[1]):.3g} is not '
+                          'positive; need ≥ 3 non-collinear anchors, or 2 anchors + 1 direction (spec §5.3, §6)')
+    _check_stability(cfg, _map_rho(cfg, 1) + geom.rho)
+    return geom
+
+
+def correction_origin(cfg: ObserverConfig) -> np.ndarray:
+    """Origin of the frame in which the correction is computed.
+
+    The potential U depends only on the inertial residuals ε, which do not change when the inertial
+    origin moves, but the Frobenius metric of the correction Δ does: with the base origin metres away
+    from the anchors, the rotation-translation coupling makes the discrete step of §4 stiff (ρ grows
+    with ‖c‖²). Computing Δ about the anchor centroid keeps the same U, the same critical points and
+    U̇ ≤ 0, and lets the gain be several times larger for the same stability bound.
+    """
+    a = np.asarray(cfg.anchor_positions, dtype=float).reshape(-1, 3)
+    if cfg.variant == 'paper' or cfg.frame_origin == 'base' or len(a) == 0:
+        return np.zeros(3)
+    return a.mean(axis=0)
+
+
+def _map_rho(cfg: ObserverConfig, n_visible: int) -> float:
+    """Spectral bound of the map-landmark modes, max_i k_i + Σ k_i (spec §4)."""
+    if cfg.normalise_map_weights:
+        return cfg.k_map / max(n_visible, 1) + cfg.k_map
+    return cfg.k_map * (n_visible + 1)
+
+
+def _check_stability(cfg: ObserverConfig, rho: float) -> None:
+    value = cfg.camera_period * cfg.k_o * rho / cfg.max_substeps
+    if value >= cfg.stability_margin:
+        raise ConfigError(f'{_SECTION}.k_o',
+                          f'discrete stability bound violated: camera_period·k_o·ρ/max_substeps = {value:.3g} ≥ '
+                          f'{cfg.stability_margin} (spec §4); lower k_o or the weights, or raise max_substeps')
+
+
+class VslamObserver:
+    """The observer of spec §4-§6 with landmarks that come and go.
+
+    Usage per control step: :meth:`propagate` with the measured body twist; on
+    camera steps first :meth:`correct` with that frame's measurements.
+    """
+
+    def __init__(self, cfg: ObserverConfig, R0: np.ndarray, p0: np.ndarray):
+        self._geometry_all = validate_observer_config(cfg)
+        self.cfg = cfg
+        self.state = SlamState(np.array(R0, dtype=float), np.array(p0, dtype=float), np.zeros((3, 0)))
+        self._columns: dict[int, int] = {}
+        self._landmark_ids: list[int] = []
+        self._origin = correction_origin(cfg)
+        self._anchor_pos = {int(i): np.asarray(a, dtype=float) - self._origin
+                            for i, a in zip(cfg.anchor_ids, np.asarray(cfg.anchor_positions).reshape(-1, 3))}
+        if cfg.variant == 'paper':
+            self._anchor_pos = {}   # the paper's observer has landmark-only measurements (C1)
+        self._directions = np.asarray(cfg.directions, dtype=float).reshape(-1, 3)
+        self._geometry_cache: dict[tuple[tuple[int, ...], int], _AnchorGeometry] = {}
+        axis = np.asarray(cfg.paper_jump_axis, dtype=float)
+        self._paper_candidates = [rot(q * cfg.paper_jump_angle, axis / np.linalg.norm(axis))
+                                  for q in range(1, cfg.paper_jump_count + 1)]
+        self._t_last: float | None = None
+        self.jumps = 0
+        self.gain_clamps = 0
+        self.last_report: CorrectionReport | None = None
+
+    # ------------------------------------------------------------------ accessors
+    @property
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.state.R, self.state.p
+
+    @property
+    def landmark_ids(self) -> list[int]:
+        return list(self._landmark_ids)
+
+    def map_positions(self) -> np.ndarray:
+        """Estimated map-landmark positions, (n,3), in the order of :attr:`landmark_ids`."""
+        return self.state.eta.T.copy()
+
+    def design_geometry(self) -> _AnchorGeometry | None:
+        """The §6 constants for the full anchor set (None for the paper variant)."""
+        return self._geometry_all
+
+    # ------------------------------------------------------------------ flow
+    def propagate(self, z: np.ndarray, dt: float) -> None:
+        """X̂ ← X̂ exp(dt V(ω, v, 0)): exact for a body twist held over dt (spec §4)."""
+        dr, dp = se3_exp(dt * np.asarray(z, dtype=float))
+        s = self.state
+        s.p = s.p + s.R @ dp
+        s.R = s.R @ dr
+
+    def correct(self, t: float, ids: np.ndarray, points: np.ndarray,
+                directions: np.ndarray | None = None) -> CorrectionReport:
+        """Apply one camera frame: ids (k,), body-frame points (k,3), measured directions (l,3) (spec §4, §6)."""
+        cfg = self.cfg
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        dt = cfg.camera_period if self._t_last is None else max(t - self._t_last, 0.0)
+        self._t_last = t
+        s = self.state
+        origin = self._origin
+        s.p = s.p - origin                 # work in the correction frame (see correction_origin)
+        s.eta = s.eta - origin[:, None]
+
+        is_anchor = np.fromiter((int(i) in self._anchor_pos for i in ids), dtype=bool, count=len(ids))
+        map_ids = ids[~is_anchor]
+        y = points[~is_anchor].T                      # (3, k_map)
+        anchor_ids = ids[is_anchor]
+        b_anchor = points[is_anchor]                  # (m, 3)
+        a = np.array([self._anchor_pos[int(i)] for i in anchor_ids]).reshape(-1, 3)
+        b_dir = np.zeros((0, 3)) if directions is None else np.asarray(directions, dtype=float).reshape(-1, 3)
+        d = self._directions[: len(b_dir)] if len(b_dir) else np.zeros((0, 3))
+
+        # First sighting: initialise from the current estimate, η̂_i = p̂ + R̂y_i (spec §5.3, F2).
+        cols = np.empty(len(map_ids), dtype=np.int64)
+        new = []
+        for k, lid in enumerate(map_ids):
+            col = self._columns.get(int(lid))
+            if col is None:
+                new.append(k)
+                col = len(self._landmark_ids)
+                self._columns[int(lid)] = col
+                self._landmark_ids.append(int(lid))
+            cols[k] = col
+        if new:
+            init = s.p[:, None] + s.R @ y[:, new]
+            s.eta = np.hstack((s.eta, init))
+
+        n_vis = len(map_ids)
+        k_i = (cfg.k_map / n_vis if cfg.normalise_map_weights else cfg.k_map) if n_vis else 0.0
+        k_a = np.full(len(a), cfg.k_anchor)
+        k_d = np.full(len(d), cfg.k_direction)
+
+        geom = None
+        if cfg.variant != 'paper' and (len(a) or len(d)):
+            geom = self._geometry(tuple(int(i) for i in anchor_ids), len(d), a, k_a, d, k_d)
+
+        u_before = self._potential(s, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
+        jumped = False
+        if cfg.variant == 'hybrid' and geom is not None and geom.jump_enabled:
+            jumped = self._hybrid_jump(u_before, geom, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
+        elif cfg.variant == 'paper' and n_vis:
+            jumped = self._paper_jump(u_before, cols, y, k_i)
+        s = self.state
+        u_now = u_before if not jumped else self._potential(s, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
+
+        # Integrate the flow X̃̇ = X̃Δ(X̃) over dt in exact steps of §4. Between frames X̃ is constant
+        # (propagation is exact), so re-evaluating the residuals of this frame after each sub-step integrates
+        # the continuous flow; each sub-step keeps h·k_o·ρ below the discrete stability bound.
+        rho = (_map_rho(cfg, n_vis) if n_vis else 0.0) + (geom.rho if geom is not None else 0.0)
+        k_o, gain_scale, n_sub = cfg.k_o, 1.0, 1
+        if rho > 0 and dt > 0:
+            n_sub = max(1, math.ceil(dt * k_o * rho / cfg.flow_step_target))
+            if n_sub > cfg.max_substeps:
+                n_sub = cfg.max_substeps
+                if dt / n_sub * k_o * rho >= cfg.stability_margin:
+                    gain_scale = 0.999 * cfg.stability_margin * n_sub / (dt * k_o * rho)
+                    k_o *= gain_scale
+                    self.gain_clamps += 1
+        h = dt / n_sub
+        for _ in range(n_sub if dt > 0 else 0):
+            self._flow_step(h, k_o, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
+
+        s.p = s.p + origin
+        s.eta = s.eta + origin[:, None]
+        report = CorrectionReport(potential=u_now, potential_before_jump=u_before, jumped=jumped,
+                                  visible_map=n_vis, visible_anchors=len(a), new_landmarks=len(new),
+                                  jump_enabled=bool(geom is not None and geom.jump_enabled),
+                                  gain_scale=gain_scale, substeps=n_sub)
+        self.last_report = report
+        return report
+
+    # ------------------------------------------------------------------ internals
+    def _flow_step(self, h, k_o, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> None:
+        """One exact step X̂ ← exp(−hΔ) X̂, Δ = −k_o Υ(M), so that X̃⁺ = X̃ exp(hΔ) (spec §4)."""
+        s = self.state
+        # Inertial residuals ε (spec §3) and the components of Δ (spec §4).
+        eps_map = s.eta[:, cols] - s.p[:, None] - s.R @ y                 # (3, k)
+        eps_anchor = a - s.p - b_anchor @ s.R.T                            # (m, 3)
+        eps_dir = d - b_dir @ s.R.T                                        # (l, 3)
+        w_delta = -0.5 * k_o * (k_a @ np.cross(a, eps_anchor) + k_d @ np.cross(d, eps_dir))
+        v_delta = -k_o * (k_i * np.sum(eps_map, axis=1) + k_a @ eps_anchor)
+        jl = left_jacobian_so3(-h * w_delta)
+        r_c = exp_so3(-h * w_delta)
+        s.R = r_c @ s.R
+        s.p = r_c @ s.p - h * (jl @ v_delta)
+        s.eta = r_c @ s.eta
+        if len(cols):
+            s.eta[:, cols] -= (h * k_o * k_i) * (jl @ eps_map)           # ξ_Δ,i = k_o k_i ε_i
+
+    def _geometry(self, key_ids: tuple[int, ...], n_dir: int, a, k_a, d, k_d) -> _AnchorGeometry:
+        """§6 constants for the visible anchor set, cached by set (spec §12)."""
+        key = (tuple(sorted(key_ids)), n_dir)
+        geom = self._geometry_cache.get(key)
+        if geom is None:
+            order = np.argsort(key_ids)
+            geom = anchor_geometry(a[order], k_a[order], d, k_d, self.cfg.theta_o, self.cfg.delta_fraction)
+            self._geometry_cache[key] = geom
+        return geom
+
+    @staticmethod
+    def _potential(s: SlamState, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> float:
+        """U = ½ Σ k ‖r − X̂b‖² from measurements only (spec §3, C3)."""
+        e_map = s.eta[:, cols] - s.p[:, None] - s.R @ y
+        e_anc = a - s.p - b_anchor @ s.R.T
+        e_dir = d - b_dir @ s.R.T
+        return 0.5 * float(k_i * np.sum(e_map * e_map) + np.sum(k_a * np.sum(e_anc * e_anc, axis=1))
+                           + np.sum(k_d * np.sum(e_dir * e_dir, axis=1)))
+
+    def _hybrid_jump(self, u0, geom: _AnchorGeometry, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> bool:
+        """Jump to the best rigid rotation of the whole estimated scene about c if it lowers U by δ_o (§6)."""
+        s = self.state
+        best_u, best_j = math.inf, -1
+        # Map residuals are invariant under a rigid motion of the whole scene, so only anchors/directions change.
+        u_map = 0.5 * k_i * float(np.sum((s.eta[:, cols] - s.p[:, None] - s.R @ y) ** 2))
+        for j in range(3):
+            rj, tj = geom.candidates_R[j], geom.candidates_t[j]
+            r_hat = rj.T @ s.R
+            p_hat = rj.T @ (s.p - tj)
+            e_anc = a - p_hat - b_anchor @ r_hat.T
+            e_dir = d - b_dir @ r_hat.T
+            uj = u_map + 0.5 * float(np.sum(k_a * np.sum(e_anc * e_anc, axis=1))
+                                     + np.sum(k_d * np.sum(e_dir * e_dir, axis=1)))
+            if uj < best_u:
+                best_u, best_j = uj, j
+        if u0 - best_u < geom.delta_o:
+            return False
+        rj, tj = geom.candidates_R[best_j], geom.candidates_t[best_j]
+        # X̂⁺ = X_j⁻¹ X̂ = Ψ(R_jᵀR̂, R_jᵀ(p̂ − t_j), R_jᵀ(η̂_i − t_j))  (spec §6)
+        s.R = rj.T @ s.R
+        s.p = rj.T @ (s.p - tj)
+        s.eta = rj.T @ (s.eta - tj[:, None])
+        self.jumps += 1
+        return True
+
+    def _paper_jump(self, u0, cols, y, k_i) -> bool:
+        """The paper's eq. (20) jump: X̂⁺ = Ψ(Rot(qθ, ℓ), 0, 0) X̂ when U − min_q U_q ≥ δ.
+
+        With landmark-only measurements U_q = U for every q, so this never fires (spec §5.2, C2).
+        """
+        s = self.state
+        best_u, best_r = math.inf, None
+        for rq in self._paper_candidates:
+            e = rq @ s.eta[:, cols] - rq @ s.p[:, None] - (rq @ s.R) @ y
+            uq = 0.5 * k_i * float(np.sum(e * e))
+            if uq < best_u:
+                best_u, best_r = uq, rq
+        if best_r is None or u0 - best_u < self.cfg.paper_delta:
+            return False
+        s.R, s.p, s.eta = best_r @ s.R, best_r @ s.p, best_r @ s.eta
+        self.jumps += 1
+        return True

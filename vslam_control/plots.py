@@ -1,0 +1,203 @@
+"""Figures of one closed-loop run, laid out like the paper's Figs. 3-7.
+
+The curves come from :func:`vslam_control.metrics.error_series`, the same function that
+feeds :func:`vslam_control.metrics.compute_metrics`, so a figure never disagrees with the
+metrics table. The Agg backend is selected here because the simulation and the bag replay
+run headless (CI, containers, ROS nodes without a display). No rclpy here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use('Agg')
+
+import matplotlib.pyplot as plt  # after matplotlib.use: the backend must be chosen first
+import numpy as np
+
+from vslam_control.metrics import RunLog, error_series
+
+FIGURE_NAMES = (
+    'fig3_trajectory_3d.png',
+    'fig4_estimation_error.png',
+    'fig5_tracking_error.png',
+    'fig6_joint_torques.png',
+    'fig7_potentials.png',
+)
+
+_DPI = 150
+
+
+def _title(log: RunLog, text: str) -> str:
+    return f'{text} — {log.scenario}' if log.scenario else text
+
+
+def _mark_times(ax, times: np.ndarray, color: str, label: str) -> None:
+    """Vertical lines at event times, as ONE collection (a run may have hundreds of jumps)."""
+    times = np.asarray(times, dtype=float).reshape(-1)
+    if times.size:
+        ax.vlines(times, 0.0, 1.0, transform=ax.get_xaxis_transform(), colors=color, linestyles=':',
+                  linewidth=0.8, alpha=0.7, label=label)
+
+
+def _mark_context(ax, log: RunLog, shade_window: bool = True) -> None:
+    """Shade the drawing window and mark the start-up hold release, common to the time plots."""
+    if shade_window:
+        ax.axvspan(log.window[0], log.window[1], color='0.85', alpha=0.5, label='drawing window')
+    if log.hold_release_time is not None:
+        ax.axvline(log.hold_release_time, color='tab:purple', linestyle='-.', linewidth=1.0, label='hold release')
+
+
+def _log_y_if_positive(ax, *series: np.ndarray) -> None:
+    """Log y only when there is positive data, so an exact-zero curve does not break the plot."""
+    if any(np.any(np.asarray(s)[np.isfinite(s)] > 0.0) for s in series):
+        ax.set_yscale('log')
+
+
+def _positive(x: np.ndarray) -> np.ndarray:
+    """Zeros would be dropped silently on a log axis; make that explicit with NaN gaps."""
+    x = np.asarray(x, dtype=float).copy()
+    x[~(x > 0.0)] = np.nan
+    return x
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=_DPI)
+    plt.close(fig)
+    return path
+
+
+def _fig3(log: RunLog, path: Path) -> Path:
+    fig = plt.figure(figsize=(7.0, 6.0))
+    try:
+        ax = fig.add_subplot(projection='3d')
+        pts = [np.asarray(log.p_des), np.asarray(log.p_true), np.asarray(log.p_hat)]
+        ax.plot(*pts[0].T, 'k--', linewidth=1.2, label='desired')
+        ax.plot(*pts[1].T, color='tab:blue', linewidth=1.2, label='true')
+        ax.plot(*pts[2].T, color='tab:orange', linewidth=1.0, alpha=0.8, label='estimated')
+        ax.scatter(*pts[1][0], color='tab:blue', marker='o', s=20, label='start')
+        if log.landmarks is not None and len(log.landmarks):
+            pts.append(np.asarray(log.landmarks))
+            ax.scatter(*pts[-1].T, color='tab:green', marker='^', s=18, label='landmarks (true)')
+        if log.map_estimate is not None and len(log.map_estimate):
+            pts.append(np.asarray(log.map_estimate))
+            ax.scatter(*pts[-1].T, color='tab:red', marker='x', s=18, label='map (estimated)')
+        allp = np.concatenate([p[np.all(np.isfinite(p), axis=1)] for p in pts])
+        span = np.ptp(allp, axis=0) if allp.size else np.ones(3)
+        ax.set_box_aspect(np.maximum(span, 1e-3 * max(float(span.max()), 1e-6)))  # equal scale, no flat axis
+        ax.set_xlabel('x [m]')
+        ax.set_ylabel('y [m]')
+        ax.set_zlabel('z [m]')
+        ax.set_title(_title(log, 'Camera trajectory'))
+        ax.legend(loc='upper left', fontsize='small')
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def _fig4(log: RunLog, err: dict[str, np.ndarray], path: Path) -> Path:
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7.0, 5.5))
+    try:
+        t = np.asarray(log.t)
+        for ax, key, label in (
+            (axes[0], 'position_estimation_m', r'$\|p - \hat p\|$ [m]'),
+            (axes[1], 'rotation_estimation_fro', r'$\|R - \hat R\|_F$'),
+        ):
+            ax.plot(t, _positive(err[key]), color='tab:blue', linewidth=1.0)
+            _log_y_if_positive(ax, err[key])
+            _mark_times(ax, log.observer_jump_times, 'tab:red', 'observer jump')
+            _mark_context(ax, log, shade_window=False)
+            ax.set_ylabel(label)
+            ax.grid(True, which='both', alpha=0.3)
+        axes[0].set_title(_title(log, 'Estimation error'))
+        axes[1].set_xlabel('t [s]')
+        if len(log.observer_jump_times) or log.hold_release_time is not None:
+            axes[0].legend(loc='upper right', fontsize='small')
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def _fig5(log: RunLog, err: dict[str, np.ndarray], path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(7.0, 4.0))
+    try:
+        t = np.asarray(log.t)
+        _mark_context(ax, log)
+        ax.plot(t, 1e3 * err['position_tracking_m'], color='tab:blue', linewidth=1.0, label='position')
+        ax.set_xlabel('t [s]')
+        ax.set_ylabel(r'$\|p - p_d\|$ [mm]', color='tab:blue')
+        ax.grid(True, alpha=0.3)
+        ax2 = ax.twinx()
+        (lo,) = ax2.plot(t, err['orientation_tracking_deg'], color='tab:orange', linewidth=1.0, label='orientation')
+        ax2.set_ylabel(r'$\angle(R_d^\top R)$ [deg]', color='tab:orange')
+        handles, labels = ax.get_legend_handles_labels()
+        ax.legend(handles + [lo], labels + [lo.get_label()], loc='upper right', fontsize='small')
+        ax.set_title(_title(log, 'Tracking error'))
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def _fig6(log: RunLog, path: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(7.0, 4.5))
+    try:
+        t = np.asarray(log.t)
+        tau = np.asarray(log.tau, dtype=float)
+        tau_max = np.asarray(log.tau_max, dtype=float)
+        colors = plt.rcParams['axes.prop_cycle'].by_key()['color']
+        for j, name in enumerate(log.joint_names):
+            c = colors[j % len(colors)]
+            ax.plot(t, tau[:, j], color=c, linewidth=1.0, label=str(name))
+            ax.axhline(tau_max[j], color=c, linestyle='--', linewidth=0.8, alpha=0.6)
+            ax.axhline(-tau_max[j], color=c, linestyle='--', linewidth=0.8, alpha=0.6)
+        _mark_context(ax, log, shade_window=False)
+        ax.set_xlabel('t [s]')
+        ax.set_ylabel(r'$\tau$ [N·m]')
+        ax.set_title(_title(log, 'Joint torques (dashed: effort limits)'))
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc='upper right', fontsize='small', ncol=2)
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def _fig7(log: RunLog, path: Path) -> Path:
+    fig, axes = plt.subplots(2, 1, sharex=True, figsize=(7.0, 5.5))
+    try:
+        t = np.asarray(log.t)
+        for ax, pot, jumps, name in (
+            (axes[0], log.observer_potential, log.observer_jump_times, 'observer'),
+            (axes[1], log.controller_potential, log.controller_jump_times, 'controller'),
+        ):
+            pot = np.asarray(pot, dtype=float)
+            ok = np.isfinite(pot)  # the observer potential is NaN between camera updates: connect the updates
+            ax.plot(t[ok], _positive(pot[ok]), color='tab:blue', linewidth=1.0, label=f'U ({name})')
+            _log_y_if_positive(ax, pot)
+            _mark_times(ax, jumps, 'tab:red', f'{name} jump')
+            ax.set_ylabel(f'{name} potential')
+            ax.grid(True, which='both', alpha=0.3)
+            ax.legend(loc='upper right', fontsize='small')
+        axes[0].set_title(_title(log, 'Potentials'))
+        axes[1].set_xlabel('t [s]')
+        return _save(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def make_figures(log: RunLog, out_dir: str | Path) -> list[Path]:
+    """Write the five figures (names in :data:`FIGURE_NAMES`) into ``out_dir``; return their paths."""
+    log.validate()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    err = error_series(log)
+    paths = [out / name for name in FIGURE_NAMES]
+    return [
+        _fig3(log, paths[0]),
+        _fig4(log, err, paths[1]),
+        _fig5(log, err, paths[2]),
+        _fig6(log, paths[3]),
+        _fig7(log, paths[4]),
+    ]
