@@ -17,7 +17,7 @@ Variants (``LawConfig.variant``):
 
 Every potential in this module is of the form Φ(X_θ X_e) with X_θ = (Rot(θ, u), 0), so a single
 evaluator (:class:`_RotatedPhi`) serves all variants. It writes Φ as a function of (sin θ, cos θ)
-through three traces and three dot products computed once per step, which makes evaluating all
+through coefficients computed once per step by one small matrix product, which makes evaluating all
 N mode candidates in the jump test almost free (the step must run in a few tens of µs at 1 kHz).
 """
 
@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from vslam_control.errors import ConfigError
-from vslam_control.lie import ad_apply, adjoint_inverse_apply, hat, rot, rotation_angle, vex
+from vslam_control.lie import hat, rot, rotation_angle, vex
 
 FloatArray = np.ndarray
 
@@ -38,6 +38,29 @@ VARIANTS = ('warped', 'auxiliary', 'smooth', 'paper')
 DEFAULT_DELTA = {'warped': 10.0, 'auxiliary': 8.0, 'smooth': 10.0}
 _PARAM = 'controller_node.'
 _INV_SQRT3 = 1.0 / math.sqrt(3.0)
+
+
+# --------------------------------------------------------------------------- hot-path helpers
+# np.cross costs ~20 µs per 3-vector call in numpy 2.x (it is generic over broadcasting/axes), which made
+# lie.adjoint_inverse_apply ≈ 32 µs and lie.ad_apply ≈ 85 µs: alone 6× the per-step budget at 1 kHz.
+# These are the same formulas (spec §1) with a scalar cross product; the tests check them against lie.
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
+
+
+def adjoint_inverse_apply_fast(r: FloatArray, p: FloatArray, z: FloatArray) -> FloatArray:
+    """Ad_{X⁻¹}z = [Rᵀω; Rᵀ(v − p×ω)] (spec §1), as :func:`vslam_control.lie.adjoint_inverse_apply`."""
+    w = z[0:3]
+    return np.concatenate((r.T @ w, r.T @ (z[3:6] - _cross(p, w))))
+
+
+def ad_apply_fast(z: FloatArray, y: FloatArray) -> FloatArray:
+    """ad_z y = [ω×ω_y; v×ω_y + ω×v_y] (spec §1), as :func:`vslam_control.lie.ad_apply`."""
+    w, v = z[0:3], z[3:6]
+    wy = y[0:3]
+    return np.concatenate((_cross(w, wy), _cross(v, wy) + _cross(w, y[3:6])))
 
 
 # --------------------------------------------------------------------------- configuration
@@ -123,12 +146,22 @@ def axis_in_world(g1: FloatArray, axis: FloatArray) -> FloatArray:
 
 
 # --------------------------------------------------------------------------- potentials (spec §7.3, §7.4)
-class _RotatedPhi:
-    """Φ(X_θX_e) and ψ(X_θX_e) for X_θ = (Rot(θ, u), 0) and a general symmetric G (spec §7.3).
+class _Loaded:
+    """Per-step quantities of X_e = (R_e, p_e) from which every Φ(X_θX_e), ψ(X_θX_e) follows (see _RotatedPhi)."""
 
-    Φ(Z) = tr(G₁(I−R)) − pᵀ(I−R)g + ½g₄‖p‖² for G = [[G₁, g], [gᵀ, g₄]]. With Rot = I + sû + (1−c)û²,
-    Φ(X_θX_e) is affine in (s, c) = (sin θ, cos θ), with coefficients from :meth:`traces`; that is why
-    the jump test over many candidate θ costs only a few flops per candidate.
+    __slots__ = ('b0', 'b1', 'b2', 'c0', 'c1', 'c2', 'q', 'rtu', 'rtg', 'd0', 'd1', 'd2', 'pp')
+
+
+class _RotatedPhi:
+    """Φ(X_θX_e) and ψ(X_θX_e) for X_θ = (Rot(θ, u), 0) and a general symmetric G (spec §7.3, §7.4).
+
+    Φ(Z) = tr(G₁(I−R)) − pᵀ(I−R)g + ½g₄‖p‖² for G = [[G₁, g], [gᵀ, g₄]], and
+    ψ(Z) = [ψ_R(R_Z) + g×q; g − R_Zᵀg + g₄q] with q = R_Zᵀp_Z, ψ_R(R) = 2vex(skew(G₁R)) (spec §7.3; the
+    printed 2vex(skew((I−Rᵀ)G₁ + Rᵀp gᵀ)) rewritten with skew(G₁) = 0 and qgᵀ − gqᵀ = (g×q)^).
+    With Rot = I + sû + (1−c)û² every term is affine in (s, c) = (sin θ, cos θ) with coefficients that
+    are linear in vec(R_e): one 12×9 matrix product per step (:meth:`load`) gives them all, and R_Zᵀp_Z =
+    R_eᵀp_e does not depend on θ. That is why evaluating all N jump candidates costs a few flops each
+    and the whole law runs in a few tens of µs (small numpy calls cost ~1 µs each).
     """
 
     def __init__(self, g: FloatArray, u: FloatArray):
@@ -140,72 +173,77 @@ class _RotatedPhi:
         self.tr_g1 = float(np.trace(self.G1))
         self.uh = hat(self.u)
         self.uh2 = self.uh @ self.uh
-        # tr(A R) = Σ (Aᵀ)_ij R_ij: store the transposes so a trace is one vdot.
-        self.a1t = (self.G1 @ self.uh).T.copy()
-        self.a2t = (self.G1 @ self.uh2).T.copy()
-        self.gu1 = self.uh @ self.g
-        self.gu2 = self.uh2 @ self.g
+        # rows 0-8: ψ_R(R), ψ_R(ûR), ψ_R(û²R); rows 9-11: tr(G₁R), tr(G₁ûR), tr(G₁û²R), all linear in vec(R)
+        lin = np.zeros((12, 9))
+        for idx in range(9):
+            e = np.zeros(9)
+            e[idx] = 1.0
+            e = e.reshape(3, 3)
+            for blk, m in enumerate((e, self.uh @ e, self.uh2 @ e)):
+                lin[3 * blk : 3 * blk + 3, idx] = self.psi_r(m)
+                lin[9 + blk, idx] = np.trace(self.G1 @ m)
+        self._lin = lin
+        # R_eᵀ[u, g, ûg, û²g]: R_Tᵀu = R_eᵀu and R_Tᵀg = R_eᵀ(g − sûg + (1−c)û²g)
+        self._w = np.column_stack((self.u, self.g, self.uh @ self.g, self.uh2 @ self.g))
 
-    def traces(self, r: FloatArray, p: FloatArray) -> tuple[float, float, float, float, float, float, float]:
-        """Coefficients of Φ(X_θX_e) in (sin θ, cos θ) for X_e = (r, p) (spec §7.3 expanded by Rodrigues)."""
-        c0 = float(np.vdot(self.G1, r))  # tr(G₁R), G₁ symmetric
-        c1 = float(np.vdot(self.a1t, r))  # tr(G₁ûR)
-        c2 = float(np.vdot(self.a2t, r))  # tr(G₁û²R)
+    def psi_r(self, r: FloatArray) -> FloatArray:
+        """ψ_R(R) = 2vex(skew(G₁R)), the gradient of Φ_R (spec §7.3); valid for any 3×3 argument (linear)."""
+        m = self.G1 @ r
+        return vex(m - m.T)
+
+    def load(self, r: FloatArray, p: FloatArray) -> _Loaded:
+        """All θ-independent coefficients for X_e = (r, p)."""
+        st = _Loaded()
+        y = self._lin @ r.ravel()
+        st.b0, st.b1, st.b2 = y[0:3], y[3:6], y[6:9]
+        st.c0, st.c1, st.c2 = y[9:12].tolist()
+        rt = r.T
+        st.q = rt @ p  # R_Zᵀp_Z = R_eᵀp_e for every θ
+        rw = rt @ self._w
+        st.rtu = rw[:, 0]
+        st.rtg = rw[:, 1:4]
         if self.coupled:
-            # (Rot p)·g − (Rot p)·(Rot R g) with Rotᵀg = g − sûg + (1−c)û²g
-            d0 = float(p @ self.g - p @ (r @ self.g))
-            d1 = float(p @ self.gu1)
-            d2 = float(p @ self.gu2)
+            pg = (p @ self._w[:, 1:4]).tolist()  # p·g, p·ûg, p·û²g
+            st.d0 = pg[0] - float(st.q @ self.g)  # p·g − p·(R_e g); pᵀ_T(I−R_T)g = d0 − s d1 + (1−c) d2
+            st.d1, st.d2 = pg[1], pg[2]
         else:
-            d0 = d1 = d2 = 0.0
-        return c0, c1, c2, d0, d1, d2, 0.5 * self.g4 * float(p @ p)
+            st.d0 = st.d1 = st.d2 = 0.0
+        st.pp = 0.5 * self.g4 * float(p @ p)
+        return st
 
-    def value(self, tr: tuple, s, c):
-        """Φ(X_θX_e) for (s, c) = (sin θ, cos θ), scalars or arrays (spec §7.3)."""
-        c0, c1, c2, d0, d1, d2, pp = tr
+    def value(self, st: _Loaded, s, c):
+        """Φ(X_θX_e) for (s, c) = (sin θ, cos θ), scalars or arrays (spec §7.3 expanded by Rodrigues)."""
         omc = 1.0 - c
-        out = self.tr_g1 - c0 - s * c1 - omc * c2 + pp
+        out = self.tr_g1 - st.c0 - s * st.c1 - omc * st.c2 + st.pp
         if self.coupled:
-            out = out - (d0 - s * d1 + omc * d2)
+            out = out - (st.d0 - s * st.d1 + omc * st.d2)
         return out
 
-    def phi_r(self, tr: tuple) -> float:
+    def phi_r(self, st: _Loaded) -> float:
         """Φ_R(R_e) = tr(G₁(I − R_e)) (spec §7.3), used by the warping θ_h = k_h Φ_R(R_e)."""
-        return self.tr_g1 - tr[0]
+        return self.tr_g1 - st.c0
 
     def rotation(self, s: float, c: float) -> FloatArray:
         """Rot(θ, u) by Rodrigues from the precomputed û, û² (spec §1)."""
         return np.eye(3) + s * self.uh + (1.0 - c) * self.uh2
 
-    def psi(self, r: FloatArray, p: FloatArray) -> FloatArray:
-        """ψ(Z) = [2vex(skew((I−Rᵀ)G₁ + Rᵀp gᵀ)); (I−Rᵀ)g + g₄Rᵀp] for Z = (r, p), so U̇ = ψᵀz (spec §7.3).
-
-        skew(G₁) = 0, so 2vex(skew((I−Rᵀ)G₁)) = vex(M − Mᵀ) with M = −RᵀG₁.
-        """
-        rt = r.T
-        rtp = rt @ p
-        m = -rt @ self.G1
+    def psi(self, st: _Loaded, s: float = 0.0, c: float = 1.0) -> FloatArray:
+        """ψ(X_θX_e) (spec §7.3; §7.4 ∇_{z_e}U = ψ(Z), no Ad factor, C6). θ = 0 gives ψ(X_e)."""
+        omc = 1.0 - c
+        out = np.empty(6)
+        out[0:3] = st.b0 + s * st.b1 + omc * st.b2  # ψ_R(R_T)
+        out[3:6] = self.g4 * st.q
         if self.coupled:
-            m = m + np.outer(rtp, self.g)
-            lin = self.g - rt @ self.g + self.g4 * rtp
-        else:
-            lin = self.g4 * rtp
-        return np.concatenate((vex(m - m.T), lin))
+            out[0:3] += _cross(self.g, st.q)
+            out[3:6] += self.g - st.rtg @ np.array((1.0, -s, omc))
+        return out
 
-    def psi_r(self, r: FloatArray) -> FloatArray:
-        """ψ_R(R) = 2vex(skew(G₁R)), the gradient of Φ_R (spec §7.3)."""
-        m = self.G1 @ r
-        return vex(m - m.T)
-
-    def psi_rotated(self, r: FloatArray, p: FloatArray, s: float, c: float) -> tuple[FloatArray, FloatArray]:
-        """ψ(X_θX_e) and the rotation block R_T = Rot(θ,u)R_e of X_θX_e (spec §7.3, §7.4)."""
-        rth = self.rotation(s, c)
-        rt_ = rth @ r
-        return self.psi(rt_, rth @ p), rt_
-
-    def u_body(self, r: FloatArray, p: FloatArray) -> FloatArray:
-        """w = Ad_{X_e⁻¹}[u; 0] = [R_eᵀu; −R_eᵀ(p_e×u)]: X_θ⁻¹∂_θX_θ seen through X_e (spec §7.4)."""
-        return np.concatenate((r.T @ self.u, -(r.T @ np.cross(p, self.u))))
+    def u_body(self, st: _Loaded) -> FloatArray:
+        """w = Ad_{X_e⁻¹}[u; 0] = [R_eᵀu; −R_eᵀ(p_e×u)] = [R_eᵀu; (R_eᵀu)×q] (spec §7.4)."""
+        out = np.empty(6)
+        out[0:3] = st.rtu
+        out[3:6] = _cross(st.rtu, st.q)
+        return out
 
 
 def _as_g(g) -> FloatArray:
@@ -221,52 +259,53 @@ def _unit(u) -> FloatArray:
 def potential_se3(G, R: FloatArray, p: FloatArray) -> float:
     """Φ(Z) = ½tr((I−Z)G(I−Z)ᵀ) = tr(G₁(I−R)) − pᵀ(I−R)g + ½g₄‖p‖² (spec §7.3). G: 4×4 or 4/16 numbers."""
     ev = _RotatedPhi(_as_g(G), np.array([0.0, 0.0, 1.0]))
-    return float(ev.value(ev.traces(np.asarray(R), np.asarray(p)), 0.0, 1.0))
+    return float(ev.value(ev.load(np.asarray(R, dtype=float), np.asarray(p, dtype=float)), 0.0, 1.0))
 
 
 def gradient_se3(G, R: FloatArray, p: FloatArray) -> FloatArray:
     """ψ(Z) = 2φ̄((I−Z⁻¹)G), the 6-vector with Φ̇ = ψᵀz for Ż = Zẑ (spec §1, §7.3)."""
     ev = _RotatedPhi(_as_g(G), np.array([0.0, 0.0, 1.0]))
-    return ev.psi(np.asarray(R), np.asarray(p))
+    return ev.psi(ev.load(np.asarray(R, dtype=float), np.asarray(p, dtype=float)))
 
 
 def warped_potential(G, u, k_h: float, R: FloatArray, p: FloatArray) -> float:
     """U_h(X_e) = Φ(T), T = (Rot(θ_h,u)R_e, Rot(θ_h,u)p_e), θ_h = k_h Φ_R(R_e) (spec §7.3). u in world axes."""
     ev = _RotatedPhi(_as_g(G), _unit(u))
-    tr = ev.traces(np.asarray(R), np.asarray(p))
-    th = k_h * ev.phi_r(tr)
-    return float(ev.value(tr, math.sin(th), math.cos(th)))
+    st = ev.load(np.asarray(R, dtype=float), np.asarray(p, dtype=float))
+    th = k_h * ev.phi_r(st)
+    return float(ev.value(st, math.sin(th), math.cos(th)))
 
 
-def _warped_gradient(ev: _RotatedPhi, k_h: float, r: FloatArray, p: FloatArray, th: float) -> FloatArray:
-    # spec §7.3, general G: ∇U_h = ψ(T) + k_h (ψ(T)·Ad_{X_e⁻¹}[u;0]) [ψ_R(R_e); 0]
-    # (for block-diagonal G this is [ψ_R(R_T) + k_h(ψ_R(R_T)·R_Tᵀu)ψ_R(R_e); g₄R_eᵀp_e] as printed)
-    psi_t, _ = ev.psi_rotated(r, p, math.sin(th), math.cos(th))
-    coef = k_h * float(psi_t @ ev.u_body(r, p))
-    psi_t[0:3] += coef * ev.psi_r(r)
+def _warped_gradient(ev: _RotatedPhi, st: _Loaded, k_h: float, th: float) -> FloatArray:
+    # spec §7.3, general G: ∇U_h = ψ(T) + k_h (ψ(T)·Ad_{X_e⁻¹}[u;0]) [ψ_R(R_e); 0], since
+    # T⁻¹Ṫ = z_e + θ̇_h Ad_{X_e⁻¹}[u;0] and θ̇_h = k_h ψ_R(R_e)·ω_e. For block-diagonal G this is the
+    # printed [ψ_R(R_T) + k_h(ψ_R(R_T)·R_Tᵀu)ψ_R(R_e); g₄R_eᵀp_e] (the v-part of Ad_{X_e⁻¹}[u;0] ⊥ R_eᵀp_e).
+    psi_t = ev.psi(st, math.sin(th), math.cos(th))
+    coef = k_h * float(psi_t @ ev.u_body(st))
+    psi_t[0:3] += coef * st.b0  # b0 = ψ_R(R_e)
     return psi_t
 
 
 def warped_gradient(G, u, k_h: float, R: FloatArray, p: FloatArray) -> FloatArray:
     """∇U_h(X_e), with U̇_h = ∇U_hᵀz_e (spec §7.3). u in world axes."""
     ev = _RotatedPhi(_as_g(G), _unit(u))
-    r, p = np.asarray(R), np.asarray(p)
-    return _warped_gradient(ev, k_h, r, p, k_h * ev.phi_r(ev.traces(r, p)))
+    st = ev.load(np.asarray(R, dtype=float), np.asarray(p, dtype=float))
+    return _warped_gradient(ev, st, k_h, k_h * ev.phi_r(st))
 
 
 def auxiliary_potential(G, u, gamma: float, theta: float, R: FloatArray, p: FloatArray) -> float:
     """U(X_e, θ) = Φ(X_θX_e) + ½γθ² (spec §7.4); with γ = 0 it is the paper's 𝕌(X_e, h), eq. (21)."""
     ev = _RotatedPhi(_as_g(G), _unit(u))
-    tr = ev.traces(np.asarray(R), np.asarray(p))
-    return float(ev.value(tr, math.sin(theta), math.cos(theta))) + 0.5 * gamma * theta * theta
+    st = ev.load(np.asarray(R, dtype=float), np.asarray(p, dtype=float))
+    return float(ev.value(st, math.sin(theta), math.cos(theta))) + 0.5 * gamma * theta * theta
 
 
 def auxiliary_gradient(G, u, gamma: float, theta: float, R: FloatArray, p: FloatArray) -> tuple[FloatArray, float]:
     """(∇_{z_e}U, ∂_θU) = (ψ(Z), ψ(Z)·Ad_{Z⁻¹}[u;0] + γθ), Z = X_θX_e (spec §7.4, no Ad factor: C6)."""
     ev = _RotatedPhi(_as_g(G), _unit(u))
-    r, p = np.asarray(R), np.asarray(p)
-    psi_z, _ = ev.psi_rotated(r, p, math.sin(theta), math.cos(theta))
-    return psi_z, float(psi_z @ ev.u_body(r, p)) + gamma * theta
+    st = ev.load(np.asarray(R, dtype=float), np.asarray(p, dtype=float))
+    psi_z = ev.psi(st, math.sin(theta), math.cos(theta))
+    return psi_z, float(psi_z @ ev.u_body(st)) + gamma * theta
 
 
 def paper_potential(G, u, theta_h: float, R: FloatArray, p: FloatArray) -> float:
@@ -446,10 +485,10 @@ def _warped_report(cfg: LawConfig, g: FloatArray, u: FloatArray) -> dict:
             for s in _fixed_points(resid, s_max):
                 rth_inv = rot(-k * s, u)
                 r_e, p_e = rth_inv @ r_t, rth_inv @ p_t
-                tr = ev.traces(r_e, p_e)
-                th_all = np.array(ks) * ev.phi_r(tr)
-                u_all = ev.value(tr, np.sin(th_all), np.cos(th_all))
-                grad = _warped_gradient(ev, k, r_e, p_e, k * ev.phi_r(tr))
+                st = ev.load(r_e, p_e)
+                th_all = np.array(ks) * ev.phi_r(st)
+                u_all = ev.value(st, np.sin(th_all), np.cos(th_all))
+                grad = _warped_gradient(ev, st, k, k * ev.phi_r(st))
                 gap = float(u_all[h] - u_all.min())
                 gaps[h] = min(gaps[h], gap)
                 crit.append(
@@ -493,11 +532,14 @@ def _auxiliary_report(cfg: LawConfig, g: FloatArray, u: FloatArray) -> dict:
         # spec §7.4: critical points of U(·, θ) with the θ-flow are (Rot(π, v_m), θ = 0)
         r_e = rot(math.pi, v)
         p_e = (np.eye(3) - r_e) @ ev.g / ev.g4
-        tr = ev.traces(r_e, p_e)
-        u0 = float(ev.value(tr, 0.0, 1.0))
-        cand = ev.value(tr, np.sin(angles), np.cos(angles)) + pen
+        st = ev.load(r_e, p_e)
+        u0 = float(ev.value(st, 0.0, 1.0))
+        cand = ev.value(st, np.sin(angles), np.cos(angles)) + pen
         i, j = [x for x in range(3) if x != m_idx][:2]
+        # closed form of spec §7.4, block-diagonal G only: gap = (1 − cos θ')β_m − ½γθ'²
         beta = c[m_idx] ** 2 * (lam[i] + lam[j]) + c[i] ** 2 * (lam[j] - lam[m_idx]) + c[j] ** 2 * (lam[i] - lam[m_idx])
+        if ev.coupled:
+            beta = math.nan
         crit.append(
             {
                 'eig_index': m_idx,
@@ -602,7 +644,7 @@ class TaskSpaceLaw:
         v = self.cfg.variant
         self._variant = v
         if v == 'warped':
-            self._k = np.asarray(self.cfg.warp_gains, dtype=float)
+            self._k_list = [float(k) for k in self.cfg.warp_gains]
         elif v == 'auxiliary':
             self._angles = np.asarray(self.cfg.aux_angles, dtype=float)
         elif v == 'paper':
@@ -659,44 +701,48 @@ class TaskSpaceLaw:
     ) -> LawOutput:
         """One control step (spec §7.5): errors, jump test first, then a_cmd; auxiliary θ flows over dt."""
         ev = self._ev
-        r_e = R_d.T @ R  # spec §7.1: X_e = X_d⁻¹X
-        p_e = R_d.T @ (p - p_d)
-        z_r = adjoint_inverse_apply(r_e, p_e, z_d)  # spec §7.1: z_r = Ad_{X_e⁻¹}z_d
+        rdt = R_d.T
+        r_e = rdt @ R  # spec §7.1: X_e = X_d⁻¹X
+        p_e = rdt @ (p - p_d)
+        z_r = adjoint_inverse_apply_fast(r_e, p_e, z_d)  # spec §7.1: z_r = Ad_{X_e⁻¹}z_d
         z_e = z - z_r
-        tr = ev.traces(r_e, p_e)
+        st = ev.load(r_e, p_e)
         jumped = False
         v = self._variant
-        dtheta = 0.0
         if v == 'warped':
-            th_all = self._k * ev.phi_r(tr)  # spec §7.3: θ_h = k_h Φ_R(R_e)
-            u_all = ev.value(tr, np.sin(th_all), np.cos(th_all))  # U_h = Φ(T)
+            phi_r = ev.phi_r(st)
             h = self._mode
-            best = int(np.argmin(u_all))
-            if u_all[h] - u_all[best] >= self._delta:  # spec §7.3 jump set
-                h, jumped = best, True
+            th = self._k_list[h] * phi_r  # spec §7.3: θ_h = k_h Φ_R(R_e)
+            pot = ev.value(st, math.sin(th), math.cos(th))  # U_h = Φ(T)
+            best_u, best = pot, h
+            for i, k in enumerate(self._k_list):
+                if i != h:
+                    th_i = k * phi_r
+                    u_i = ev.value(st, math.sin(th_i), math.cos(th_i))
+                    if u_i < best_u:
+                        best_u, best = u_i, i
+            if pot - best_u >= self._delta:  # spec §7.3 jump set: U_h − min U_h' ≥ δ → h⁺ = argmin
+                h, jumped, pot = best, True, best_u
                 self._mode = h
-            th = float(th_all[h])
-            pot = float(u_all[h])
-            grad = _warped_gradient(ev, float(self._k[h]), r_e, p_e, th)
+                th = self._k_list[h] * phi_r
+            grad = _warped_gradient(ev, st, self._k_list[h], th)
         elif v == 'smooth':
             th = 0.0
-            pot = float(ev.value(tr, 0.0, 1.0))  # Φ(X_e)
-            grad = ev.psi(r_e, p_e)  # ψ(X_e), spec §7.3
+            pot = ev.value(st, 0.0, 1.0)  # Φ(X_e)
+            grad = ev.psi(st)  # ψ(X_e), spec §7.3
         elif v == 'auxiliary':
             th = self._theta
-            u_cur = float(ev.value(tr, math.sin(th), math.cos(th))) + 0.5 * self._gamma * th * th  # spec §7.4
-            u_all = ev.value(tr, self._sin, self._cos) + self._pen
+            pot = ev.value(st, math.sin(th), math.cos(th)) + 0.5 * self._gamma * th * th  # spec §7.4
+            u_all = ev.value(st, self._sin, self._cos) + self._pen
             best = int(np.argmin(u_all))
-            if u_cur - u_all[best] >= self._delta:  # jump θ⁺ = argmin_{Θ} U
-                th, jumped = float(self._angles[best]), True
+            if pot - u_all[best] >= self._delta:  # jump θ⁺ = argmin_{θ'∈Θ} U(X_e, θ')
+                th, jumped, pot = float(self._angles[best]), True, float(u_all[best])
                 self._mode = best
-                u_cur = float(u_all[best])
-            pot = u_cur
-            grad, _ = ev.psi_rotated(r_e, p_e, math.sin(th), math.cos(th))  # ∇_z U = ψ(Z), no Ad factor (C6)
-            dtheta = float(grad @ ev.u_body(r_e, p_e)) + self._gamma * th  # ∂_θU = ψ(Z)·Ad_{Z⁻¹}[u;0] + γθ
+            grad = ev.psi(st, math.sin(th), math.cos(th))  # ∇_{z_e}U = ψ(Z), no Ad factor (C6)
+            dtheta = float(grad @ ev.u_body(st)) + self._gamma * th  # ∂_θU = ψ(Z)·Ad_{Z⁻¹}[u;0] + γθ
             self._theta = th - dt * self._k_theta * dtheta  # θ̇ = −k_θ∂_θU, explicit Euler
-        else:  # paper, eqs. (21)-(24) on a finite grid, ḣ = 0
-            u_all = ev.value(tr, self._sin, self._cos)
+        else:  # paper, eqs. (21)-(24) on a finite grid, ḣ = 0, γ = 0
+            u_all = ev.value(st, self._sin, self._cos)
             h = self._mode
             best = int(np.argmin(u_all))
             if u_all[h] - u_all[best] >= self._delta:
@@ -705,16 +751,16 @@ class TaskSpaceLaw:
             th = float(self._angles[h])
             self._theta = th
             pot = float(u_all[h])
-            s, c = self._sin[h], self._cos[h]
-            grad, _ = ev.psi_rotated(r_e, p_e, s, c)  # exact ψ(X_hX_e) (C6)
+            s, c = float(self._sin[h]), float(self._cos[h])
+            grad = ev.psi(st, s, c)  # exact ψ(X_hX_e) (C6)
             if self.cfg.paper_printed_gradient:
                 r_h = ev.rotation(s, c)  # printed AD_{X_h}^{-T} = blockdiag(R_h, R_h), eq. (22)
                 grad = np.concatenate((r_h @ grad[0:3], r_h @ grad[3:6]))
         # spec §7.2: a_cmd = Ad_{X_e⁻¹}ż_d + ad_{z_r}z_e − ∇U_h(X_e) − K_d z_e
         a_cmd = -grad - self._kd * z_e
         if self._ff:
-            a_cmd += adjoint_inverse_apply(r_e, p_e, zd_dot) + ad_apply(z_r, z_e)
-        return LawOutput(a_cmd, pot, self._mode, jumped, r_e, p_e, z_e, th)
+            a_cmd += adjoint_inverse_apply_fast(r_e, p_e, zd_dot) + ad_apply_fast(z_r, z_e)
+        return LawOutput(a_cmd, float(pot), self._mode, jumped, r_e, p_e, z_e, th)
 
 
 __all__ = [
@@ -722,6 +768,8 @@ __all__ = [
     'LawConfig',
     'LawOutput',
     'TaskSpaceLaw',
+    'ad_apply_fast',
+    'adjoint_inverse_apply_fast',
     'VARIANTS',
     'auxiliary_gradient',
     'auxiliary_potential',

@@ -125,6 +125,11 @@ def anchor_geometry(a: np.ndarray, k_a: np.ndarray, d: np.ndarray, k_d: np.ndarr
     return _AnchorGeometry(c, lam, cand_r, cand_t, delta_o, gap, enabled, rho)
 
 
+def _vex_skew(c: np.ndarray) -> np.ndarray:
+    """vex(skew(C)) = ½[C₃₂−C₂₃, C₁₃−C₃₁, C₂₁−C₁₂]."""
+    return 0.5 * np.array([c[2, 1] - c[1, 2], c[0, 2] - c[2, 0], c[1, 0] - c[0, 1]])
+
+
 def _error_potential(r_e: np.ndarray, p_e: np.ndarray, a: np.ndarray, k_a: np.ndarray, d: np.ndarray,
                      k_d: np.ndarray) -> float:
     """U(X̃) = ½ tr((I−X̃)A(I−X̃)ᵀ) restricted to anchors and directions (spec §3)."""
@@ -346,16 +351,21 @@ class VslamObserver:
     def _flow_step(self, h, k_o, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> None:
         """One exact step X̂ ← exp(−hΔ) X̂, Δ = −k_o Υ(M), so that X̃⁺ = X̃ exp(hΔ) (spec §4)."""
         s = self.state
-        # Inertial residuals ε (spec §3) and the components of Δ (spec §4).
-        eps_map = s.eta[:, cols] - s.p[:, None] - s.R @ y                 # (3, k)
-        eps_anchor = a - s.p - b_anchor @ s.R.T                            # (m, 3)
-        eps_dir = d - b_dir @ s.R.T                                        # (l, 3)
-        w_delta = -0.5 * k_o * (k_a @ np.cross(a, eps_anchor) + k_d @ np.cross(d, eps_dir))
-        v_delta = -k_o * (k_i * np.sum(eps_map, axis=1) + k_a @ eps_anchor)
+        r, p = s.R, s.p
+        # Anchor and direction sums of §4 in closed form (no per-anchor work): with ε_j = a_j − p̂ − R̂b_j,
+        # Σ k_j a_j × ε_j = −s_a × p̂ − vex(C − Cᵀ), C = R̂ Σ k_j b_j a_jᵀ; directions likewise.
+        s_a = k_a @ a
+        c = r @ ((b_anchor.T * k_a) @ a + (b_dir.T * k_d) @ d)
+        cross_sum = -np.cross(s_a, p) - 2.0 * _vex_skew(c)
+        w_delta = -0.5 * k_o * cross_sum                                   # ω_Δ (spec §4)
+        v_delta = -k_o * (s_a - float(np.sum(k_a)) * p - r @ (k_a @ b_anchor))
+        if len(cols):
+            eps_map = s.eta[:, cols] - p[:, None] - r @ y                  # ε_i (spec §3), (3, k)
+            v_delta = v_delta - (k_o * k_i) * np.sum(eps_map, axis=1)
         jl = left_jacobian_so3(-h * w_delta)
         r_c = exp_so3(-h * w_delta)
-        s.R = r_c @ s.R
-        s.p = r_c @ s.p - h * (jl @ v_delta)
+        s.R = r_c @ r
+        s.p = r_c @ p - h * (jl @ v_delta)
         s.eta = r_c @ s.eta
         if len(cols):
             s.eta[:, cols] -= (h * k_o * k_i) * (jl @ eps_map)           # ξ_Δ,i = k_o k_i ε_i

@@ -1,0 +1,59 @@
+"""``vslam_sim``: the whole closed loop in one process, no ROS; prints the metrics table."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ..config import load_scenario
+from ..metrics import compute_metrics, format_table, save_log
+from .common import prepare_out_dir, run_tool, write_json_atomic
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog='vslam_sim', description=__doc__)
+    ap.add_argument('--config', default='paper.yaml',
+                    help='scenario parameter file (default: the package config/paper.yaml)')
+    ap.add_argument('--out', default='out/sim', help='output folder for metrics.json, log.npz and figures')
+    ap.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                    help='override a parameter, e.g. observer.k_o=3 or controller_node.variant=paper (repeatable)')
+    ap.add_argument('--no-figures', action='store_true', help='skip the figures')
+    ap.add_argument('--quiet', action='store_true', help='no progress output')
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+
+    def body() -> int:
+        from ..simulation import run_closed_loop
+
+        scn = load_scenario(args.config, args.overrides)
+        out = prepare_out_dir('vslam_sim', args.out)
+        duration = scn.value('simulator_node', 'duration_s')
+
+        def progress(t: float) -> None:
+            if not args.quiet and sys.stderr.isatty():
+                print(f'\rsimulated {t:6.1f} / {duration:.1f} s', end='', file=sys.stderr, flush=True)
+
+        result = run_closed_loop(scn, progress)
+        if not args.quiet and sys.stderr.isatty():
+            print(file=sys.stderr)
+        metrics = compute_metrics(result.log, result.wall_time_s)
+        metrics['run'] = result.extra
+        save_log(result.log, out / 'log.npz')
+        write_json_atomic(out / 'metrics.json', metrics)
+        if not args.no_figures:
+            from ..plots import make_figures
+            make_figures(result.log, out)
+        print(format_table(metrics))
+        if 'warning' in result.extra:
+            print(f"warning: {result.extra['warning']}", file=sys.stderr)
+        print(f'wrote {out}/metrics.json')
+        return 0
+
+    return run_tool('vslam_sim', body)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

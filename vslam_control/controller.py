@@ -1,0 +1,112 @@
+"""Computed-torque task-space controller: the hybrid law of spec §7 mapped to joint torques (spec §8).
+
+τ = M(q) q̈* + C(q, q̇)q̇ + g(q) + F̂(q̇) with q̈* = J⁺(a_cmd − J̇q̇), evaluated as one RNEA call. J⁺ is a damped
+least-squares inverse that is exact away from singularities. The pose used by the law is the observer's
+estimate; the twist is z = J(q)q̇ from the encoders (spec §12). Before the observer has converged the
+controller can hold the start pose in joint space (start-up hold), so that an unconverged estimate cannot
+swing the camera away from the landmarks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .control_laws import LawConfig, TaskSpaceLaw
+from .robot import Friction, RobotModel
+from .trajectory import SquareTrajectory
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    law: LawConfig
+    dls_threshold: float = 0.05
+    dls_lambda_max: float = 0.05
+    startup_hold: bool = True
+    hold_release_potential: float = 1e-6
+    hold_max_s: float = 15.0
+    hold_bandwidth: float = 5.0
+
+
+@dataclass
+class ControlOutput:
+    tau: np.ndarray
+    saturated: bool
+    potential: float
+    mode: int
+    jumped: bool
+    holding: bool
+    reference_R: np.ndarray
+    reference_p: np.ndarray
+    nonfinite: bool          # the law produced NaN/Inf and the fallback torque was used
+
+
+def damped_pinv_solve(J: np.ndarray, b: np.ndarray, threshold: float, lambda_max: float) -> tuple[np.ndarray, float]:
+    """x = Jᵀ(JJᵀ + λ²I)⁻¹b with λ rising smoothly as σ_min falls below ``threshold`` (Nakamura-Hanafusa).
+
+    Returns x and σ_min. Away from singularities λ = 0 and x = J⁻¹b exactly (the law stays exact).
+    """
+    u, s, vt = np.linalg.svd(J, full_matrices=False)
+    s_min = float(s[-1])
+    lam2 = 0.0
+    if s_min < threshold:
+        lam2 = lambda_max**2 * (1.0 - (s_min / threshold) ** 2)
+    return vt.T @ ((s / (s * s + lam2)) * (u.T @ b)), s_min
+
+
+class TaskSpaceController:
+    """One controller step per control period: reference, hybrid law, computed torque, limits."""
+
+    def __init__(self, robot: RobotModel, law: TaskSpaceLaw, trajectory: SquareTrajectory,
+                 cfg: ControllerConfig, friction: Friction):
+        self.robot = robot
+        self.law = law
+        self.trajectory = trajectory
+        self.cfg = cfg
+        self.friction = friction
+        self.tau_max = robot.tau_max
+        self.q_hold: np.ndarray | None = None
+        self.holding = cfg.startup_hold
+        self.hold_release_time: float | None = None if cfg.startup_hold else 0.0
+        self.jumps = 0
+        self.nonfinite_count = 0
+
+    def _fallback(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """Gravity compensation plus joint damping: what is sent when the law cannot give a finite torque."""
+        return self.robot.rnea(q, dq, -self.cfg.hold_bandwidth * dq) if np.all(np.isfinite(q)) else np.zeros_like(q)
+
+    def step(self, t: float, q: np.ndarray, dq: np.ndarray, R_hat: np.ndarray, p_hat: np.ndarray,
+             dt: float, observer_potential: float | None) -> ControlOutput:
+        cfg = self.cfg
+        if self.q_hold is None:
+            self.q_hold = np.array(q, dtype=float)
+        ref = self.trajectory.sample(t)
+        if self.holding:
+            converged = observer_potential is not None and observer_potential <= cfg.hold_release_potential
+            if converged or t >= cfg.hold_max_s:
+                self.holding = False
+                self.hold_release_time = t
+        if self.holding:
+            # Joint-space hold with gravity compensation: q̈* = ω²(q_hold − q) − 2ωq̇ (critically damped).
+            w = cfg.hold_bandwidth
+            ddq = w * w * (self.q_hold - q) - 2.0 * w * dq
+            tau = self.robot.rnea(q, dq, ddq) + self.friction.torque(dq)
+            potential, mode, jumped = math.nan, self.law.mode, False
+        else:
+            kin = self.robot.kinematics(q, dq)
+            out = self.law.step(R_hat, p_hat, kin.z, ref.R, ref.p, ref.z, ref.z_dot, dt)
+            ddq, _ = damped_pinv_solve(kin.J, out.a_cmd - kin.jdot_dq, cfg.dls_threshold, cfg.dls_lambda_max)
+            tau = self.robot.rnea(q, dq, ddq) + self.friction.torque(dq)   # spec §8
+            potential, mode, jumped = out.potential, out.mode, out.jumped
+            self.jumps += int(jumped)
+        nonfinite = not bool(np.all(np.isfinite(tau)))
+        if nonfinite:
+            self.nonfinite_count += 1
+            tau = self._fallback(q, dq)
+            if not np.all(np.isfinite(tau)):
+                tau = np.zeros_like(tau)
+        clipped = np.clip(tau, -self.tau_max, self.tau_max)
+        saturated = bool(np.any(clipped != tau))
+        return ControlOutput(clipped, saturated, potential, mode, jumped, self.holding, ref.R, ref.p, nonfinite)

@@ -1,0 +1,111 @@
+"""Sensor models: the end-effector camera's landmark measurements and the body-velocity sensor (spec §2).
+
+Both are deterministic given their seed, so the offline simulation and the ROS
+nodes (which build the same objects) draw the same noise in the same order.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .lie import exp_so3
+
+
+@dataclass(frozen=True)
+class LandmarkSensorConfig:
+    fov_deg: float = 90.0
+    min_range_m: float = 0.1
+    max_range_m: float = 10.0
+    range_noise_m: float = 0.0
+    range_noise_rel: float = 0.0
+    bearing_noise_rad: float = 0.0
+    dropout_probability: float = 0.0
+    frame_dropout_probability: float = 0.0
+    occluder_direction: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    occluder_half_angle_deg: float = 0.0
+    occlusion_windows: tuple[float, ...] = ()
+    seed: int = 2
+
+
+class LandmarkSensor:
+    """Range × bearing measurements y = Rᵀ(η − p) of the landmarks inside the camera's field of view.
+
+    The camera looks along its +z axis (optical frame). Landmarks outside the
+    view cone, out of range, inside the occluder cone or dropped are not
+    reported; inside an occlusion window nothing is.
+    """
+
+    def __init__(self, cfg: LandmarkSensorConfig, ids: np.ndarray, positions: np.ndarray):
+        self.cfg = cfg
+        self.ids = np.asarray(ids, dtype=np.int64)
+        self.positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+        self.rng = np.random.default_rng(cfg.seed)
+        self._cos_fov = math.cos(math.radians(min(cfg.fov_deg, 360.0)) / 2.0)
+        occ = np.asarray(cfg.occluder_direction, dtype=float)
+        self._occ_axis = occ / np.linalg.norm(occ)
+        self._cos_occ = math.cos(math.radians(cfg.occluder_half_angle_deg))
+        w = np.asarray(cfg.occlusion_windows, dtype=float).reshape(-1, 2)
+        self._windows = w
+
+    def occluded(self, t: float) -> bool:
+        return bool(np.any((self._windows[:, 0] <= t) & (t < self._windows[:, 1])))
+
+    def measure(self, R: np.ndarray, p: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """ids (k,) and body-frame points (k,3) of one camera frame taken at pose (R, p)."""
+        cfg = self.cfg
+        y = (self.positions - p) @ R                       # rows Rᵀ(η − p)
+        rng_ = np.linalg.norm(y, axis=1)
+        safe = np.maximum(rng_, 1e-12)
+        visible = (rng_ >= cfg.min_range_m) & (rng_ <= cfg.max_range_m) & (y[:, 2] >= self._cos_fov * safe)
+        if cfg.occluder_half_angle_deg > 0:
+            visible &= (y @ self._occ_axis) < self._cos_occ * safe
+        # Noise and dropouts are drawn for every landmark on every frame, visible or not, so the random
+        # stream does not depend on the geometry (runs with the same seed stay comparable).
+        n = len(self.ids)
+        frame_lost = self.rng.random() < cfg.frame_dropout_probability
+        kept = self.rng.random(n) >= cfg.dropout_probability
+        dr = self.rng.normal(size=n)
+        db = self.rng.normal(size=(n, 3))
+        if frame_lost or self.occluded(t):
+            return self.ids[:0], np.zeros((0, 3))
+        visible &= kept
+        y = y[visible]
+        if cfg.range_noise_m > 0 or cfg.range_noise_rel > 0 or cfg.bearing_noise_rad > 0:
+            r = rng_[visible]
+            u = y / r[:, None]
+            if cfg.bearing_noise_rad > 0:
+                # rotate each bearing by a small angle about an axis perpendicular to it
+                perp = np.cross(u, db[visible])
+                u = np.array([exp_so3(cfg.bearing_noise_rad * w) @ ui for w, ui in zip(perp, u)])
+            r = r + (cfg.range_noise_m + cfg.range_noise_rel * r) * dr[visible]
+            y = u * r[:, None]
+        return self.ids[visible], y
+
+
+@dataclass(frozen=True)
+class TwistSensorConfig:
+    noise_angular: float = 0.0
+    noise_linear: float = 0.0
+    bias_angular: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    bias_linear: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    seed: int = 1
+
+
+class TwistSensor:
+    """Measured camera body twist [ω; v] = true twist + constant bias + white noise."""
+
+    def __init__(self, cfg: TwistSensorConfig):
+        self.cfg = cfg
+        self.rng = np.random.default_rng(cfg.seed)
+        self.bias = np.concatenate((cfg.bias_angular, cfg.bias_linear)).astype(float)
+        self.sigma = np.array([cfg.noise_angular] * 3 + [cfg.noise_linear] * 3)
+        self._noisy = bool(np.any(self.sigma > 0))
+
+    def measure(self, z: np.ndarray) -> np.ndarray:
+        out = z + self.bias
+        if self._noisy:
+            out = out + self.sigma * self.rng.normal(size=6)
+        return out

@@ -1,0 +1,260 @@
+"""The closed loop without ROS: arm dynamics, sensors, observer and controller stepped in one process.
+
+The ROS nodes build the very same objects through the ``build_*`` functions
+below, and call the same ``step`` methods in the same order, which is why a
+lockstep ROS run reproduces this loop sample for sample.
+
+Order of one control step k (time t_k = k·dt):
+1. the simulator exposes q_k, q̇_k, the measured twist z_k and, on camera steps, the landmarks seen at X_k;
+2. the observer corrects with that frame (camera steps), giving the estimate X̂_k;
+3. the controller computes τ_k from X̂_k, q_k, q̇_k and the reference at t_k;
+4. the observer propagates X̂ with z_k and the simulator integrates the dynamics with τ_k over dt.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import SHARED, Scenario, xyz_rows
+from .control_laws import TaskSpaceLaw, law_config_for
+from .controller import ControllerConfig, TaskSpaceController
+from .errors import ConfigError
+from .lie import rpy_matrix
+from .metrics import RunLog
+from .observer import ObserverConfig, VslamObserver
+from .robot import Friction, RobotModel
+from .sensors import LandmarkSensor, LandmarkSensorConfig, TwistSensor, TwistSensorConfig
+from .trajectory import SquareTrajectory
+
+
+# --------------------------------------------------------------------------- the plant
+class ArmSimulator:
+    """Rigid-body dynamics of the arm with true friction, integrated with RK4 under a zero-order-hold torque."""
+
+    def __init__(self, robot: RobotModel, friction: Friction, q0: np.ndarray, dq0: np.ndarray, dt: float):
+        self.robot = robot
+        self.friction = friction
+        self.q = np.array(q0, dtype=float)
+        self.dq = np.array(dq0, dtype=float)
+        self.dt = float(dt)
+        self.step_index = 0
+
+    @property
+    def t(self) -> float:
+        return self.step_index * self.dt
+
+    def _acc(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        # M q̈ + C q̇ + g + F(q̇) = τ  (paper eq. 13)
+        return self.robot.aba(q, dq, tau - self.friction.torque(dq))
+
+    def step(self, tau: np.ndarray) -> None:
+        tau = np.clip(tau, -self.robot.tau_max, self.robot.tau_max)
+        h = self.dt
+        q, dq = self.q, self.dq
+        a1 = self._acc(q, dq, tau)
+        q2, dq2 = q + 0.5 * h * dq, dq + 0.5 * h * a1
+        a2 = self._acc(q2, dq2, tau)
+        q3, dq3 = q + 0.5 * h * dq2, dq + 0.5 * h * a2
+        a3 = self._acc(q3, dq3, tau)
+        q4, dq4 = q + h * dq3, dq + h * a3
+        a4 = self._acc(q4, dq4, tau)
+        self.q = q + (h / 6.0) * (dq + 2 * dq2 + 2 * dq3 + dq4)
+        self.dq = dq + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
+        self.step_index += 1
+
+
+# --------------------------------------------------------------------------- builders (shared with the nodes)
+def build_robot(scn: Scenario) -> RobotModel:
+    s = scn.sections[SHARED]
+    path = scn.resolve(s['robot_file'])
+    try:
+        return RobotModel(path, s['ee_frame'], s['camera_xyz'], s['camera_rpy'], s['camera_frame'],
+                          velocity_scale=scn.value('simulator_node', 'friction_velocity_scale'))
+    except ConfigError as exc:
+        raise ConfigError(f'{SHARED}.{exc.param}', exc.message) from None
+
+
+def _friction(robot: RobotModel, section: str, values: dict) -> Friction:
+    nv = robot.nv
+    out = []
+    for key, urdf in (('friction_viscous', robot.friction.viscous), ('friction_coulomb', robot.friction.coulomb)):
+        v = values[key]
+        if v and len(v) != nv:
+            raise ConfigError(f'{section}.{key}', f'needs {nv} values, one per joint (got {len(v)})')
+        if v and min(v) < 0:
+            raise ConfigError(f'{section}.{key}', 'friction coefficients must be >= 0')
+        out.append(np.asarray(v, dtype=float) if v else urdf.copy())
+    return Friction(out[0], out[1], values['friction_velocity_scale'])
+
+
+def _joint_vector(robot: RobotModel, section: str, key: str, values: list, default: float | None = None):
+    if not values and default is not None:
+        return np.full(robot.nv, default)
+    if len(values) != robot.nv:
+        raise ConfigError(f'{section}.{key}', f'needs {robot.nv} values for joints {robot.joint_names} '
+                          f'(got {len(values)})')
+    return np.asarray(values, dtype=float)
+
+
+def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator, TwistSensor]:
+    v = scn.sections['simulator_node']
+    q0 = _joint_vector(robot, 'simulator_node', 'q0', v['q0'])
+    if np.any(q0 < robot.q_lower) or np.any(q0 > robot.q_upper):
+        raise ConfigError('simulator_node.q0', f'outside the joint limits [{robot.q_lower}, {robot.q_upper}]')
+    dq0 = _joint_vector(robot, 'simulator_node', 'dq0', v['dq0'], default=0.0)
+    sim = ArmSimulator(robot, _friction(robot, 'simulator_node', v), q0, dq0, scn.control_dt)
+    sensor = TwistSensor(TwistSensorConfig(v['twist_noise_angular'], v['twist_noise_linear'],
+                                           tuple(v['twist_bias_angular']), tuple(v['twist_bias_linear']), v['seed']))
+    return sim, sensor
+
+
+def build_landmark_sensor(scn: Scenario) -> LandmarkSensor:
+    v = scn.sections['landmark_node']
+    s = scn.sections[SHARED]
+    ids = np.r_[np.asarray(v['landmark_ids'], dtype=np.int64), np.asarray(s['anchor_ids'], dtype=np.int64)]
+    pos = np.vstack((xyz_rows(v['landmark_positions']), xyz_rows(s['anchor_positions'])))
+    if np.linalg.norm(v['occluder_direction']) == 0:
+        raise ConfigError('landmark_node.occluder_direction', 'must be a non-zero vector')
+    cfg = LandmarkSensorConfig(
+        fov_deg=v['fov_deg'], min_range_m=v['min_range_m'], max_range_m=v['max_range_m'],
+        range_noise_m=v['range_noise_m'], range_noise_rel=v['range_noise_rel'],
+        bearing_noise_rad=v['bearing_noise_rad'], dropout_probability=v['dropout_probability'],
+        frame_dropout_probability=v['frame_dropout_probability'],
+        occluder_direction=tuple(v['occluder_direction']), occluder_half_angle_deg=v['occluder_half_angle_deg'],
+        occlusion_windows=tuple(v['occlusion_windows']), seed=v['seed'])
+    return LandmarkSensor(cfg, ids, pos)
+
+
+def observer_config(scn: Scenario) -> ObserverConfig:
+    v = scn.sections['observer_node']
+    s = scn.sections[SHARED]
+    return ObserverConfig(
+        variant=v['variant'], k_o=v['k_o'], k_map=v['k_map'], normalise_map_weights=v['normalise_map_weights'],
+        k_anchor=v['k_anchor'], k_direction=v['k_direction'], anchor_ids=tuple(s['anchor_ids']),
+        anchor_positions=xyz_rows(s['anchor_positions']), directions=xyz_rows(s['directions']),
+        theta_o=v['theta_o'], delta_fraction=v['delta_fraction'], stability_margin=v['stability_margin'],
+        flow_step_target=v['flow_step_target'], max_substeps=v['max_substeps'], frame_origin=v['frame_origin'],
+        camera_period=1.0 / s['camera_rate_hz'], paper_jump_angle=v['paper_jump_angle'],
+        paper_jump_axis=tuple(v['paper_jump_axis']), paper_jump_count=v['paper_jump_count'],
+        paper_delta=v['paper_delta'])
+
+
+def build_observer(scn: Scenario, true_start: tuple[np.ndarray, np.ndarray] | None = None) -> VslamObserver:
+    """The observer started at the configured initial estimate (optionally relative to the true start pose)."""
+    v = scn.sections['observer_node']
+    r0 = rpy_matrix(v['initial_rpy'])
+    p0 = np.asarray(v['initial_position'], dtype=float)
+    if v['initial_relative_to_truth']:
+        if true_start is None:
+            raise ConfigError('observer_node.initial_relative_to_truth', 'needs the true start pose')
+        r0, p0 = r0 @ true_start[0], true_start[1] + p0
+    return VslamObserver(observer_config(scn), r0, p0)
+
+
+def law_config(scn: Scenario):
+    v = scn.sections['controller_node']
+    kw = dict(G=tuple(v['G']), kd=tuple(v['kd']), feedforward=v['feedforward'],
+              axis=tuple(np.asarray(v['axis']) / np.linalg.norm(v['axis'])), warp_gains=tuple(v['warp_gains']),
+              aux_angles=tuple(v['aux_angles']), aux_gamma=v['aux_gamma'], aux_k_theta=v['aux_k_theta'],
+              paper_angles=tuple(v['paper_angles']), paper_printed_gradient=v['paper_printed_gradient'])
+    if v['delta'] > 0:
+        kw['delta'] = v['delta']
+    return law_config_for(v['variant'], **kw)
+
+
+def build_controller(scn: Scenario, robot: RobotModel, q_start: np.ndarray) -> TaskSpaceController:
+    """The controller; the reference starts at the camera pose of ``q_start`` unless reference_xyz/rpy are set."""
+    v = scn.sections['controller_node']
+    law = TaskSpaceLaw(law_config(scn))
+    r0, p0 = robot.camera_pose(q_start)
+    if v['reference_xyz']:
+        p0 = np.asarray(v['reference_xyz'], dtype=float)
+    if v['reference_rpy']:
+        r0 = rpy_matrix(v['reference_rpy'])
+    traj = SquareTrajectory(r0, p0, v['square_side_m'], v['square_axes'], v['square_start_s'],
+                            v['side_duration_s'])
+    cfg = ControllerConfig(law=law.cfg, dls_threshold=v['dls_threshold'], dls_lambda_max=v['dls_lambda_max'],
+                           startup_hold=v['startup_hold'], hold_release_potential=v['hold_release_potential'],
+                           hold_max_s=v['hold_max_s'], hold_bandwidth=v['hold_bandwidth'])
+    return TaskSpaceController(robot, law, traj, cfg, _friction(robot, 'controller_node', v))
+
+
+# --------------------------------------------------------------------------- the offline loop
+@dataclass
+class RunResult:
+    log: RunLog
+    wall_time_s: float
+    extra: dict = field(default_factory=dict)
+
+
+def run_closed_loop(scn: Scenario, progress=None) -> RunResult:
+    """Run the scenario for ``simulator_node.duration_s`` and return the sampled log."""
+    robot = build_robot(scn)
+    sim, twist_sensor = build_simulator(scn, robot)
+    cam = build_landmark_sensor(scn)
+    true_start = robot.camera_pose(sim.q)
+    observer = build_observer(scn, true_start)
+    controller = build_controller(scn, robot, sim.q)
+    dt = scn.control_dt
+    every = scn.camera_every
+    n = int(round(scn.value('simulator_node', 'duration_s') / dt))
+    nj = robot.nv
+
+    t_log = np.empty(n)
+    p_true, r_true = np.empty((n, 3)), np.empty((n, 3, 3))
+    p_des, r_des = np.empty((n, 3)), np.empty((n, 3, 3))
+    p_hat, r_hat = np.empty((n, 3)), np.empty((n, 3, 3))
+    tau_log, q_log = np.empty((n, nj)), np.empty((n, nj))
+    u_obs, u_ctl = np.full(n, np.nan), np.empty(n)
+    obs_jumps, ctl_jumps = [], []
+    saturated_steps = 0
+    potential = None
+    wall0 = time.perf_counter()
+    for k in range(n):
+        t = k * dt
+        kin = robot.kinematics(sim.q, sim.dq)
+        z_meas = twist_sensor.measure(kin.z)
+        if k % every == 0:
+            ids, pts = cam.measure(kin.R, kin.p, t)
+            rep = observer.correct(t, ids, pts)
+            potential = rep.potential if len(ids) else potential
+            u_obs[k] = rep.potential
+            if rep.jumped:
+                obs_jumps.append(t)
+        rh, ph = observer.pose
+        out = controller.step(t, sim.q, sim.dq, rh, ph, dt, potential)
+        if out.jumped:
+            ctl_jumps.append(t)
+        saturated_steps += out.saturated
+        t_log[k] = t
+        p_true[k], r_true[k] = kin.p, kin.R
+        p_des[k], r_des[k] = out.reference_p, out.reference_R
+        p_hat[k], r_hat[k] = ph, rh
+        tau_log[k], q_log[k] = out.tau, sim.q
+        u_ctl[k] = out.potential
+        observer.propagate(z_meas, dt)
+        sim.step(out.tau)
+        if progress is not None and k % 1000 == 0:
+            progress(t)
+    wall = time.perf_counter() - wall0
+    traj = controller.trajectory
+    log = RunLog(
+        t=t_log, p_true=p_true, R_true=r_true, p_des=p_des, R_des=r_des, p_hat=p_hat, R_hat=r_hat,
+        tau=tau_log, tau_max=robot.tau_max.copy(), joint_names=list(robot.joint_names),
+        observer_potential=u_obs, controller_potential=u_ctl,
+        observer_jump_times=np.asarray(obs_jumps), controller_jump_times=np.asarray(ctl_jumps),
+        window=traj.window, scenario=scn.name, landmarks=cam.positions.copy(),
+        map_estimate=observer.map_positions() if observer.landmark_ids else None,
+        hold_release_time=controller.hold_release_time)
+    extra = {'nonfinite_torques': controller.nonfinite_count, 'observer_gain_clamps': observer.gain_clamps,
+             'q_final': q_log[-1].tolist() if n else [], 'hold_released': controller.hold_release_time is not None}
+    if controller.hold_release_time is not None and controller.hold_release_time > traj.window[0]:
+        extra['warning'] = (f'start-up hold released at {controller.hold_release_time:.2f} s, after the square '
+                            f'started at {traj.window[0]:.2f} s')
+    if not math.isfinite(float(np.sum(tau_log))):
+        raise RuntimeError('non-finite torque in the log')   # cannot happen: the controller filters them
+    return RunResult(log, wall, extra)
