@@ -58,9 +58,28 @@ def adjoint_inverse_apply_fast(r: FloatArray, p: FloatArray, z: FloatArray) -> F
 
 def ad_apply_fast(z: FloatArray, y: FloatArray) -> FloatArray:
     """ad_z y = [ω×ω_y; v×ω_y + ω×v_y] (spec §1), as :func:`vslam_control.lie.ad_apply`."""
-    w, v = z[0:3], z[3:6]
-    wy = y[0:3]
-    return np.concatenate((_cross(w, wy), _cross(v, wy) + _cross(w, y[3:6])))
+    w0, w1, w2, v0, v1, v2 = z.tolist()
+    a0, a1, a2, b0, b1, b2 = y.tolist()
+    return np.array(
+        (
+            w1 * a2 - w2 * a1,
+            w2 * a0 - w0 * a2,
+            w0 * a1 - w1 * a0,
+            v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1,
+            v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2,
+            v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0,
+        )
+    )
+
+
+def _adjoint_inverse_apply_pair(r: FloatArray, p: FloatArray, z1: FloatArray, z2: FloatArray) -> FloatArray:
+    """[Ad_{X⁻¹}z1, Ad_{X⁻¹}z2] as a 6×2 array with one matrix product (spec §1)."""
+    a = np.empty((3, 4))
+    a[:, 0] = z1[0:3]
+    a[:, 1] = z2[0:3]
+    a[:, 2] = z1[3:6] - _cross(p, z1[0:3])
+    a[:, 3] = z2[3:6] - _cross(p, z2[0:3])
+    return (r.T @ a).T.reshape(2, 6)
 
 
 # --------------------------------------------------------------------------- configuration
@@ -704,7 +723,10 @@ class TaskSpaceLaw:
         rdt = R_d.T
         r_e = rdt @ R  # spec §7.1: X_e = X_d⁻¹X
         p_e = rdt @ (p - p_d)
-        z_r = adjoint_inverse_apply_fast(r_e, p_e, z_d)  # spec §7.1: z_r = Ad_{X_e⁻¹}z_d
+        if self._ff:  # spec §7.1: z_r = Ad_{X_e⁻¹}z_d; §7.2 also needs Ad_{X_e⁻¹}ż_d
+            z_r, zd_dot_r = _adjoint_inverse_apply_pair(r_e, p_e, z_d, zd_dot)
+        else:
+            z_r = adjoint_inverse_apply_fast(r_e, p_e, z_d)
         z_e = z - z_r
         st = ev.load(r_e, p_e)
         jumped = False
@@ -759,7 +781,7 @@ class TaskSpaceLaw:
         # spec §7.2: a_cmd = Ad_{X_e⁻¹}ż_d + ad_{z_r}z_e − ∇U_h(X_e) − K_d z_e
         a_cmd = -grad - self._kd * z_e
         if self._ff:
-            a_cmd += adjoint_inverse_apply_fast(r_e, p_e, zd_dot) + ad_apply_fast(z_r, z_e)
+            a_cmd += zd_dot_r + ad_apply_fast(z_r, z_e)
         return LawOutput(a_cmd, float(pot), self._mode, jumped, r_e, p_e, z_e, th)
 
 

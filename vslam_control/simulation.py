@@ -191,14 +191,29 @@ class RunResult:
     extra: dict = field(default_factory=dict)
 
 
+class ClosedLoop:
+    """All parts of one run, built (and so validated) before anything is written or simulated."""
+
+    def __init__(self, scn: Scenario):
+        self.scn = scn
+        self.robot = build_robot(scn)
+        self.sim, self.twist_sensor = build_simulator(scn, self.robot)
+        self.camera = build_landmark_sensor(scn)
+        self.observer = build_observer(scn, self.robot.camera_pose(self.sim.q))
+        self.controller = build_controller(scn, self.robot, self.sim.q)
+
+    def run(self, progress=None) -> RunResult:
+        return _run(self, progress)
+
+
 def run_closed_loop(scn: Scenario, progress=None) -> RunResult:
     """Run the scenario for ``simulator_node.duration_s`` and return the sampled log."""
-    robot = build_robot(scn)
-    sim, twist_sensor = build_simulator(scn, robot)
-    cam = build_landmark_sensor(scn)
-    true_start = robot.camera_pose(sim.q)
-    observer = build_observer(scn, true_start)
-    controller = build_controller(scn, robot, sim.q)
+    return ClosedLoop(scn).run(progress)
+
+
+def _run(loop: ClosedLoop, progress) -> RunResult:
+    scn, robot, sim, twist_sensor = loop.scn, loop.robot, loop.sim, loop.twist_sensor
+    cam, observer, controller = loop.camera, loop.observer, loop.controller
     dt = scn.control_dt
     every = scn.camera_every
     n = int(round(scn.value('simulator_node', 'duration_s') / dt))

@@ -26,9 +26,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        from ..simulation import run_closed_loop
+        from ..simulation import ClosedLoop
 
         scn = load_scenario(args.config, args.overrides)
+        loop = ClosedLoop(scn)            # validates everything before any output is written
         out = prepare_out_dir('vslam_sim', args.out)
         duration = scn.value('simulator_node', 'duration_s')
 
@@ -36,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
             if not args.quiet and sys.stderr.isatty():
                 print(f'\rsimulated {t:6.1f} / {duration:.1f} s', end='', file=sys.stderr, flush=True)
 
-        result = run_closed_loop(scn, progress)
+        result = loop.run(progress)
         if not args.quiet and sys.stderr.isatty():
             print(file=sys.stderr)
         metrics = compute_metrics(result.log, result.wall_time_s)
