@@ -309,3 +309,61 @@ def test_general_g_warped_converges():
     r, p, _, _ = simulate(law, lie.rot(2.5, np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])),
                           np.array([0.2, -0.3, 0.4]), np.zeros(6), 6.0)
     assert math.degrees(lie.rotation_angle(r)) < 1e-3 and np.linalg.norm(p) < 1e-5
+
+
+# --------------------------------------------------------------------------- the step against the spec formula
+def test_fast_helpers_match_lie(rng):
+    from vslam_control.control_laws import ad_apply_fast, adjoint_inverse_apply_fast
+
+    for _ in range(5):
+        r, p, a, b = lie.random_rotation(rng), rng.normal(size=3), rng.normal(size=6), rng.normal(size=6)
+        assert np.allclose(adjoint_inverse_apply_fast(r, p, a), lie.adjoint_inverse_apply(r, p, a), atol=1e-14)
+        assert np.allclose(ad_apply_fast(a, b), lie.ad_apply(a, b), atol=1e-14)
+
+
+@pytest.mark.parametrize('variant', ['warped', 'smooth', 'auxiliary', 'paper'])
+@pytest.mark.parametrize('feedforward', [True, False])
+def test_step_is_the_spec_7_2_formula(rng, variant, feedforward):
+    """a_cmd = Ad_{X_e⁻¹}ż_d + ad_{z_r}z_e − ∇U_h(X_e) − K_d z_e, rebuilt from lie and the pure functions."""
+    g = np.diag([40.0, 50.0, 60.0, 100.0])
+    g[0, 3] = g[3, 0] = 4.0
+    kd = (20.0, 21.0, 22.0, 23.0, 24.0, 25.0)
+    law = TaskSpaceLaw(law_config_for(variant, G=tuple(g.ravel()), kd=kd, feedforward=feedforward), validate=False)
+    for _ in range(4):
+        r, r_d = lie.random_rotation(rng), lie.random_rotation(rng)
+        p, p_d, z, z_d, zdd = rng.normal(size=3), rng.normal(size=3), rng.normal(size=6), rng.normal(size=6), rng.normal(size=6)
+        mode, theta = law.mode, law.theta
+        out = law.step(r, p, z, r_d, p_d, z_d, zdd, DT)
+        r_e, p_e = lie.se3_compose(*lie.se3_inverse(r_d, p_d), r, p)
+        assert np.allclose(out.error_R, r_e) and np.allclose(out.error_p, p_e)
+        z_r = lie.adjoint_inverse_apply(r_e, p_e, z_d)
+        z_e = z - z_r
+        u = law.axis
+        if variant == 'warped':
+            assert not out.jumped or out.mode != mode
+            grad = warped_gradient(g, u, law.cfg.warp_gains[out.mode], r_e, p_e)
+            assert out.potential == pytest.approx(warped_potential(g, u, law.cfg.warp_gains[out.mode], r_e, p_e))
+        elif variant == 'smooth':
+            grad = gradient_se3(g, r_e, p_e)
+            assert out.potential == pytest.approx(potential_se3(g, r_e, p_e))
+        elif variant == 'auxiliary':
+            th = law.cfg.aux_angles[out.mode] if out.jumped else theta
+            grad, dth = auxiliary_gradient(g, u, law.cfg.aux_gamma, th, r_e, p_e)
+            assert law.theta == pytest.approx(th - DT * law.cfg.aux_k_theta * dth)
+        else:
+            grad = paper_gradient(g, u, law.cfg.paper_angles[out.mode], r_e, p_e)
+        expected = -grad - np.asarray(kd) * z_e
+        if feedforward:
+            expected += lie.adjoint_inverse_apply(r_e, p_e, zdd) + lie.ad_apply(z_r, z_e)
+        assert np.allclose(out.a_cmd, expected, rtol=1e-12, atol=1e-10)
+        assert np.allclose(out.error_z, z_e)
+
+
+def test_reset_restores_the_initial_hybrid_state():
+    law = TaskSpaceLaw(law_config_for('auxiliary'))
+    law.step(lie.rot(math.pi, E[0]), np.zeros(3), np.zeros(6), E, np.zeros(3), np.zeros(6), np.zeros(6), DT)
+    assert law.mode != 0 and law.theta != 0.0
+    law.reset()
+    assert law.mode == 0 and law.theta == 0.0
+    paper = TaskSpaceLaw(law_config_for('paper'))
+    assert paper.cfg.paper_angles[paper.mode] == pytest.approx(0.0)

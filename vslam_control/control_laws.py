@@ -73,13 +73,13 @@ def ad_apply_fast(z: FloatArray, y: FloatArray) -> FloatArray:
 
 
 def _adjoint_inverse_apply_pair(r: FloatArray, p: FloatArray, z1: FloatArray, z2: FloatArray) -> FloatArray:
-    """[Ad_{X⁻¹}z1, Ad_{X⁻¹}z2] as a 6×2 array with one matrix product (spec §1)."""
+    """Rows Ad_{X⁻¹}z1 and Ad_{X⁻¹}z2 (a 2×6 array) from one matrix product (spec §1)."""
     a = np.empty((3, 4))
     a[:, 0] = z1[0:3]
-    a[:, 1] = z2[0:3]
-    a[:, 2] = z1[3:6] - _cross(p, z1[0:3])
+    a[:, 1] = z1[3:6] - _cross(p, z1[0:3])
+    a[:, 2] = z2[0:3]
     a[:, 3] = z2[3:6] - _cross(p, z2[0:3])
-    return (r.T @ a).T.reshape(2, 6)
+    return (r.T @ a).T.reshape(2, 6)  # rows [Rᵀω₁, Rᵀ(v₁−p×ω₁)], [Rᵀω₂, Rᵀ(v₂−p×ω₂)]
 
 
 # --------------------------------------------------------------------------- configuration
@@ -105,7 +105,9 @@ class LawConfig:
     aux_gamma: float = 5.0
     aux_k_theta: float = 1.0
     #: finite θ_h grid replacing the paper's continuum Ξ = [−π/2, π/2] (C5).
-    paper_angles: tuple[float, ...] = field(default_factory=lambda: tuple(np.linspace(-np.pi / 2, np.pi / 2, 7)))
+    paper_angles: tuple[float, ...] = field(
+        default_factory=lambda: tuple(float(x) for x in np.linspace(-np.pi / 2, np.pi / 2, 7))
+    )
     #: apply the printed AD_{X_h}^{−T} factor of the paper's eq. (22) (wrong, C6); default: exact ψ(X_hX_e).
     paper_printed_gradient: bool = False
 
@@ -595,7 +597,12 @@ def design_report(cfg: LawConfig) -> dict:
         return _warped_report(cfg, g, u)
     if cfg.variant == 'auxiliary':
         return _auxiliary_report(cfg, g, u)
-    return {'variant': cfg.variant, 'delta': cfg.delta, 'axis_world': u, 'G1_eigenvalues': np.linalg.eigvalsh(g[0:3, 0:3])}
+    return {
+        'variant': cfg.variant,
+        'delta': cfg.delta,
+        'axis_world': u,
+        'G1_eigenvalues': np.linalg.eigvalsh(g[0:3, 0:3]),
+    }
 
 
 def validate_law_config(cfg: LawConfig) -> dict:
@@ -605,12 +612,13 @@ def validate_law_config(cfg: LawConfig) -> dict:
         if rep['condition_i_bound_min'] <= 0.0 and rep['condition_i_min'] <= 0.0:
             raise ConfigError(
                 _PARAM + 'warp_gains',
-                f'warping is not a local diffeomorphism: min of 1 + k_h psi_R(R).(R^T u) = {rep["condition_i_min"]:.4g} '
-                '<= 0 (spec 7.3 (i)); reduce |k_h|',
+                'warping is not a local diffeomorphism: min of 1 + k_h psi_R(R).(R^T u) = '
+                f'{rep["condition_i_min"]:.4g} <= 0 (spec 7.3 (i)); reduce |k_h|',
             )
         bad = [cp for cp in rep['critical_points'] if cp['grad_norm'] > 1e-6 * max(1.0, cp['U'])]
         if bad:
-            raise ConfigError(_PARAM + 'warp_gains', f'critical-point computation failed (|grad| = {bad[0]["grad_norm"]:.3g})')
+            msg = f'critical-point computation failed (|grad| = {bad[0]["grad_norm"]:.3g})'
+            raise ConfigError(_PARAM + 'warp_gains', msg)
         if not cfg.delta < rep['min_gap']:
             raise ConfigError(
                 _PARAM + 'delta',
