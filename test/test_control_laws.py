@@ -312,15 +312,6 @@ def test_general_g_warped_converges():
 
 
 # --------------------------------------------------------------------------- the step against the spec formula
-def test_fast_helpers_match_lie(rng):
-    from vslam_control.control_laws import ad_apply_fast, adjoint_inverse_apply_fast
-
-    for _ in range(5):
-        r, p, a, b = lie.random_rotation(rng), rng.normal(size=3), rng.normal(size=6), rng.normal(size=6)
-        assert np.allclose(adjoint_inverse_apply_fast(r, p, a), lie.adjoint_inverse_apply(r, p, a), atol=1e-14)
-        assert np.allclose(ad_apply_fast(a, b), lie.ad_apply(a, b), atol=1e-14)
-
-
 @pytest.mark.parametrize('variant', ['warped', 'smooth', 'auxiliary', 'paper'])
 @pytest.mark.parametrize('feedforward', [True, False])
 def test_step_is_the_spec_7_2_formula(rng, variant, feedforward):

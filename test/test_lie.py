@@ -53,6 +53,7 @@ def test_se3_exp_log_adjoint_and_bracket(rng):
     br = lie.twist_matrix(z) @ lie.twist_matrix(y) - lie.twist_matrix(y) @ lie.twist_matrix(z)
     assert np.allclose(lie.twist_matrix(lie.ad(z) @ y), br, atol=1e-12)
     assert np.allclose(lie.ad_apply(z, y), lie.ad(z) @ y, atol=1e-14)
+    assert np.allclose(lie.cross3(z[:3], y[:3]), np.cross(z[:3], y[:3]), atol=1e-15)
 
 
 def test_frobenius_metric_is_twice_phi_bar(rng):

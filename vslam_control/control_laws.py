@@ -29,7 +29,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from vslam_control.errors import ConfigError
-from vslam_control.lie import hat, rot, rotation_angle, vex
+from vslam_control.lie import ad_apply, adjoint_inverse_apply, cross3, hat, rot, rotation_angle, vex
 
 FloatArray = np.ndarray
 
@@ -41,44 +41,13 @@ _INV_SQRT3 = 1.0 / math.sqrt(3.0)
 
 
 # --------------------------------------------------------------------------- hot-path helpers
-# np.cross costs ~20 µs per 3-vector call in numpy 2.x (it is generic over broadcasting/axes), which made
-# lie.adjoint_inverse_apply ≈ 32 µs and lie.ad_apply ≈ 85 µs: alone 6× the per-step budget at 1 kHz.
-# These are the same formulas (spec §1) with a scalar cross product; the tests check them against lie.
-def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
-
-
-def adjoint_inverse_apply_fast(r: FloatArray, p: FloatArray, z: FloatArray) -> FloatArray:
-    """Ad_{X⁻¹}z = [Rᵀω; Rᵀ(v − p×ω)] (spec §1), as :func:`vslam_control.lie.adjoint_inverse_apply`."""
-    w = z[0:3]
-    return np.concatenate((r.T @ w, r.T @ (z[3:6] - _cross(p, w))))
-
-
-def ad_apply_fast(z: FloatArray, y: FloatArray) -> FloatArray:
-    """ad_z y = [ω×ω_y; v×ω_y + ω×v_y] (spec §1), as :func:`vslam_control.lie.ad_apply`."""
-    w0, w1, w2, v0, v1, v2 = z.tolist()
-    a0, a1, a2, b0, b1, b2 = y.tolist()
-    return np.array(
-        (
-            w1 * a2 - w2 * a1,
-            w2 * a0 - w0 * a2,
-            w0 * a1 - w1 * a0,
-            v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1,
-            v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2,
-            v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0,
-        )
-    )
-
-
 def _adjoint_inverse_apply_pair(r: FloatArray, p: FloatArray, z1: FloatArray, z2: FloatArray) -> FloatArray:
     """Rows Ad_{X⁻¹}z1 and Ad_{X⁻¹}z2 (a 2×6 array) from one matrix product (spec §1)."""
     a = np.empty((3, 4))
     a[:, 0] = z1[0:3]
-    a[:, 1] = z1[3:6] - _cross(p, z1[0:3])
+    a[:, 1] = z1[3:6] - cross3(p, z1[0:3])
     a[:, 2] = z2[0:3]
-    a[:, 3] = z2[3:6] - _cross(p, z2[0:3])
+    a[:, 3] = z2[3:6] - cross3(p, z2[0:3])
     return (r.T @ a).T.reshape(2, 6)  # rows [Rᵀω₁, Rᵀ(v₁−p×ω₁)], [Rᵀω₂, Rᵀ(v₂−p×ω₂)]
 
 
@@ -255,7 +224,7 @@ class _RotatedPhi:
         out[0:3] = st.b0 + s * st.b1 + omc * st.b2  # ψ_R(R_T)
         out[3:6] = self.g4 * st.q
         if self.coupled:
-            out[0:3] += _cross(self.g, st.q)
+            out[0:3] += cross3(self.g, st.q)
             out[3:6] += self.g - st.rtg @ np.array((1.0, -s, omc))
         return out
 
@@ -263,7 +232,7 @@ class _RotatedPhi:
         """w = Ad_{X_e⁻¹}[u; 0] = [R_eᵀu; −R_eᵀ(p_e×u)] = [R_eᵀu; (R_eᵀu)×q] (spec §7.4)."""
         out = np.empty(6)
         out[0:3] = st.rtu
-        out[3:6] = _cross(st.rtu, st.q)
+        out[3:6] = cross3(st.rtu, st.q)
         return out
 
 
@@ -734,7 +703,7 @@ class TaskSpaceLaw:
         if self._ff:  # spec §7.1: z_r = Ad_{X_e⁻¹}z_d; §7.2 also needs Ad_{X_e⁻¹}ż_d
             z_r, zd_dot_r = _adjoint_inverse_apply_pair(r_e, p_e, z_d, zd_dot)
         else:
-            z_r = adjoint_inverse_apply_fast(r_e, p_e, z_d)
+            z_r = adjoint_inverse_apply(r_e, p_e, z_d)
         z_e = z - z_r
         st = ev.load(r_e, p_e)
         jumped = False
@@ -789,7 +758,7 @@ class TaskSpaceLaw:
         # spec §7.2: a_cmd = Ad_{X_e⁻¹}ż_d + ad_{z_r}z_e − ∇U_h(X_e) − K_d z_e
         a_cmd = -grad - self._kd * z_e
         if self._ff:
-            a_cmd += zd_dot_r + ad_apply_fast(z_r, z_e)
+            a_cmd += zd_dot_r + ad_apply(z_r, z_e)
         return LawOutput(a_cmd, float(pot), self._mode, jumped, r_e, p_e, z_e, th)
 
 
@@ -798,8 +767,6 @@ __all__ = [
     'LawConfig',
     'LawOutput',
     'TaskSpaceLaw',
-    'ad_apply_fast',
-    'adjoint_inverse_apply_fast',
     'VARIANTS',
     'auxiliary_gradient',
     'auxiliary_potential',

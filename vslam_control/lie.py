@@ -33,6 +33,17 @@ def swap_twist(x: FloatArray) -> FloatArray:
 
 
 # --------------------------------------------------------------------------- SO(3)
+def cross3(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a × b for two 3-vectors.
+
+    np.cross is generic over broadcasting and axes and costs ~20 µs per call in numpy 2.x; the
+    1 kHz loops call this several times per step.
+    """
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
+
+
 def hat(w: FloatArray) -> FloatArray:
     """Γ(w): the skew matrix with hat(w) @ x = w × x."""
     return pin.skew(np.asarray(w, dtype=float))
@@ -121,7 +132,7 @@ def adjoint(r: FloatArray, p: FloatArray) -> FloatArray:
 def adjoint_inverse_apply(r: FloatArray, p: FloatArray, z: FloatArray) -> FloatArray:
     """Ad_{X⁻¹} z = [Rᵀω; Rᵀ(v − p×ω)] without forming the 6×6 matrix (spec §1)."""
     w = z[0:3]
-    return np.concatenate((r.T @ w, r.T @ (z[3:6] - np.cross(p, w))))
+    return np.concatenate((r.T @ w, r.T @ (z[3:6] - cross3(p, w))))
 
 
 def ad(z: FloatArray) -> FloatArray:
@@ -136,9 +147,16 @@ def ad(z: FloatArray) -> FloatArray:
 
 def ad_apply(z: FloatArray, y: FloatArray) -> FloatArray:
     """ad_z y = [ω×ω_y; v×ω_y + ω×v_y] without forming the matrix."""
-    w, v = z[0:3], z[3:6]
-    wy, vy = y[0:3], y[3:6]
-    return np.concatenate((np.cross(w, wy), np.cross(v, wy) + np.cross(w, vy)))
+    w0, w1, w2, v0, v1, v2 = z.tolist()
+    a0, a1, a2, b0, b1, b2 = y.tolist()
+    return np.array((
+        w1 * a2 - w2 * a1,
+        w2 * a0 - w0 * a2,
+        w0 * a1 - w1 * a0,
+        v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1,
+        v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2,
+        v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0,
+    ))
 
 
 def se3_matrix(r: FloatArray, p: FloatArray) -> FloatArray:

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ConfigError
-from .lie import SlamState, exp_so3, hat, left_jacobian_so3, rot, se3_exp
+from .lie import SlamState, cross3, exp_so3, hat, left_jacobian_so3, rot, se3_exp
 
 VARIANTS = ('hybrid', 'continuous', 'paper')
 FRAME_ORIGINS = ('anchor_centroid', 'base')
@@ -141,7 +141,8 @@ def _error_potential(r_e: np.ndarray, p_e: np.ndarray, a: np.ndarray, k_a: np.nd
 def validate_observer_config(cfg: ObserverConfig) -> _AnchorGeometry | None:
     """Check gains and anchor geometry once, at build time; return the all-visible geometry."""
     if cfg.variant not in VARIANTS:
-        raise ConfigError(f'{_SECTION}.variant', f"unknown variant '{cfg.variant}' (choose one of {', '.join(VARIANTS)})")
+        raise ConfigError(f'{_SECTION}.variant',
+                          f"unknown variant '{cfg.variant}' (choose one of {', '.join(VARIANTS)})")
     for key in ('k_o', 'k_map', 'k_anchor', 'k_direction', 'camera_period', 'stability_margin', 'paper_delta',
                 'flow_step_target'):
         value = getattr(cfg, key)
@@ -356,7 +357,7 @@ class VslamObserver:
         # Σ k_j a_j × ε_j = −s_a × p̂ − vex(C − Cᵀ), C = R̂ Σ k_j b_j a_jᵀ; directions likewise.
         s_a = k_a @ a
         c = r @ ((b_anchor.T * k_a) @ a + (b_dir.T * k_d) @ d)
-        cross_sum = -np.cross(s_a, p) - 2.0 * _vex_skew(c)
+        cross_sum = -cross3(s_a, p) - 2.0 * _vex_skew(c)
         w_delta = -0.5 * k_o * cross_sum                                   # ω_Δ (spec §4)
         v_delta = -k_o * (s_a - float(np.sum(k_a)) * p - r @ (k_a @ b_anchor))
         if len(cols):
