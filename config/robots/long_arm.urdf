@@ -230,4 +230,27 @@
   </joint>
   <!-- massless flange frame -->
   <link name="tool0"/>
+  <!-- Camera payload: plausible assumption: stereo/RGB-D camera in a protective housing plus its mounting plate,
+       6 kg, a 0.12 x 0.30 x 0.25 m box whose centre sits on the roll axis 0.06 m beyond the flange. Besides being
+       physical, its roll inertia keeps the wrist_roll friction-to-inertia ratio (Coulomb / velocity_scale / I)
+       near 240 1/s, which a 1 kHz fixed-step integrator handles; the bare 0.006 kg m^2 roll link gave 3200 1/s. -->
+  <joint name="camera_payload_fixed" type="fixed">
+    <parent link="wrist_roll_link"/>
+    <child link="camera_payload"/>
+    <origin xyz="0.14 0 0" rpy="0 0 0"/>
+  </joint>
+  <link name="camera_payload">
+    <inertial>
+      <!-- plausible assumption: 6 kg camera + housing + plate -->
+      <mass value="6"/>
+      <!-- COM: plausible assumption: geometric centre of the box -->
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <!-- inertia about the COM, solid box lx=0.12, ly=0.30, lz=0.25 m: Ixx = m(ly^2+lz^2)/12, Iyy = m(lx^2+lz^2)/12, Izz = m(lx^2+ly^2)/12 -->
+      <inertia ixx="0.07625" ixy="0" ixz="0" iyy="0.0384500" iyz="0" izz="0.0522"/>
+    </inertial>
+    <visual>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <geometry><box size="0.12 0.30 0.25"/></geometry>
+    </visual>
+  </link>
 </robot>
