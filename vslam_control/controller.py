@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .control_laws import LawConfig, TaskSpaceLaw
-from .robot import Friction, RobotModel
+from .robot import Friction, Kinematics, RobotModel
 from .trajectory import SquareTrajectory
 
 
@@ -47,13 +47,15 @@ def damped_pinv_solve(J: np.ndarray, b: np.ndarray, threshold: float, lambda_max
     """x = Jᵀ(JJᵀ + λ²I)⁻¹b with λ rising smoothly as σ_min falls below ``threshold`` (Nakamura-Hanafusa).
 
     Returns x and σ_min. Away from singularities λ = 0 and x = J⁻¹b exactly (the law stays exact).
+    σ_min² is the smallest eigenvalue of JJᵀ (cheaper than an SVD at 1 kHz).
     """
-    u, s, vt = np.linalg.svd(J, full_matrices=False)
-    s_min = float(s[-1])
-    lam2 = 0.0
-    if s_min < threshold:
-        lam2 = lambda_max**2 * (1.0 - (s_min / threshold) ** 2)
-    return vt.T @ ((s / (s * s + lam2)) * (u.T @ b)), s_min
+    jjt = J @ J.T
+    s2_min = max(float(np.linalg.eigvalsh(jjt)[0]), 0.0)
+    s_min = math.sqrt(s2_min)
+    if s_min >= threshold and J.shape[0] == J.shape[1]:
+        return np.linalg.solve(J, b), s_min
+    lam2 = lambda_max**2 * (1.0 - (s_min / threshold) ** 2) if s_min < threshold else 0.0
+    return J.T @ np.linalg.solve(jjt + lam2 * np.eye(J.shape[0]), b), s_min
 
 
 class TaskSpaceController:
@@ -78,7 +80,8 @@ class TaskSpaceController:
         return self.robot.rnea(q, dq, -self.cfg.hold_bandwidth * dq) if np.all(np.isfinite(q)) else np.zeros_like(q)
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, R_hat: np.ndarray, p_hat: np.ndarray,
-             dt: float, observer_potential: float | None) -> ControlOutput:
+             dt: float, observer_potential: float | None, kin: Kinematics | None = None) -> ControlOutput:
+        """τ for the state (q, q̇) at time t. ``kin`` may pass the camera kinematics at (q, q̇) if already known."""
         cfg = self.cfg
         if self.q_hold is None:
             self.q_hold = np.array(q, dtype=float)
@@ -95,7 +98,8 @@ class TaskSpaceController:
             tau = self.robot.rnea(q, dq, ddq) + self.friction.torque(dq)
             potential, mode, jumped = math.nan, self.law.mode, False
         else:
-            kin = self.robot.kinematics(q, dq)
+            if kin is None:
+                kin = self.robot.kinematics(q, dq)
             out = self.law.step(R_hat, p_hat, kin.z, ref.R, ref.p, ref.z, ref.z_dot, dt)
             ddq, _ = damped_pinv_solve(kin.J, out.a_cmd - kin.jdot_dq, cfg.dls_threshold, cfg.dls_lambda_max)
             tau = self.robot.rnea(q, dq, ddq) + self.friction.torque(dq)   # spec §8

@@ -103,7 +103,7 @@ def rpy_matrix(rpy: FloatArray) -> FloatArray:
 # --------------------------------------------------------------------------- SE(3), [ω; v] ordering
 def se3_exp(z: FloatArray) -> tuple[FloatArray, FloatArray]:
     """exp of a body twist z = [ω; v]: returns (Exp ω, J_l(ω) v)."""
-    m = pin.exp6(pin.Motion(swap_twist(np.asarray(z, dtype=float))))
+    m = pin.exp6(swap_twist(z))
     return m.rotation, m.translation
 
 

@@ -262,7 +262,7 @@ class VslamObserver:
     # ------------------------------------------------------------------ flow
     def propagate(self, z: np.ndarray, dt: float) -> None:
         """X̂ ← X̂ exp(dt V(ω, v, 0)): exact for a body twist held over dt (spec §4)."""
-        dr, dp = se3_exp(dt * np.asarray(z, dtype=float))
+        dr, dp = se3_exp(dt * z)
         s = self.state
         s.p = s.p + s.R @ dp
         s.R = s.R @ dr
@@ -336,8 +336,9 @@ class VslamObserver:
                     k_o *= gain_scale
                     self.gain_clamps += 1
         h = dt / n_sub
+        frame = (k_a @ a, float(np.sum(k_a)), (b_anchor.T * k_a) @ a + (b_dir.T * k_d) @ d, k_a @ b_anchor)
         for _ in range(n_sub if dt > 0 else 0):
-            self._flow_step(h, k_o, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
+            self._flow_step(h, k_o, cols, y, k_i, frame)
 
         s.p = s.p + origin
         s.eta = s.eta + origin[:, None]
@@ -349,17 +350,15 @@ class VslamObserver:
         return report
 
     # ------------------------------------------------------------------ internals
-    def _flow_step(self, h, k_o, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> None:
+    def _flow_step(self, h, k_o, cols, y, k_i, frame: tuple) -> None:
         """One exact step X̂ ← exp(−hΔ) X̂, Δ = −k_o Υ(M), so that X̃⁺ = X̃ exp(hΔ) (spec §4)."""
         s = self.state
         r, p = s.R, s.p
+        s_a, k_sum, b_mat, kb = frame
         # Anchor and direction sums of §4 in closed form (no per-anchor work): with ε_j = a_j − p̂ − R̂b_j,
-        # Σ k_j a_j × ε_j = −s_a × p̂ − vex(C − Cᵀ), C = R̂ Σ k_j b_j a_jᵀ; directions likewise.
-        s_a = k_a @ a
-        c = r @ ((b_anchor.T * k_a) @ a + (b_dir.T * k_d) @ d)
-        cross_sum = -cross3(s_a, p) - 2.0 * _vex_skew(c)
-        w_delta = -0.5 * k_o * cross_sum                                   # ω_Δ (spec §4)
-        v_delta = -k_o * (s_a - float(np.sum(k_a)) * p - r @ (k_a @ b_anchor))
+        # Σ k_j a_j × ε_j = −s_a × p̂ − 2 vex(skew(R̂B)), B = Σ k_j b_j a_jᵀ; directions likewise.
+        w_delta = 0.5 * k_o * (cross3(s_a, p) + 2.0 * _vex_skew(r @ b_mat))      # ω_Δ (spec §4)
+        v_delta = -k_o * (s_a - k_sum * p - r @ kb)
         if len(cols):
             eps_map = s.eta[:, cols] - p[:, None] - r @ y                  # ε_i (spec §3), (3, k)
             v_delta = v_delta - (k_o * k_i) * np.sum(eps_map, axis=1)

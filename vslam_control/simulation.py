@@ -47,23 +47,22 @@ class ArmSimulator:
     def t(self) -> float:
         return self.step_index * self.dt
 
-    def _acc(self, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        # M q̈ + C q̇ + g + F(q̇) = τ  (paper eq. 13)
-        return self.robot.aba(q, dq, tau - self.friction.torque(dq))
-
     def step(self, tau: np.ndarray) -> None:
+        """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side."""
         tau = np.clip(tau, -self.robot.tau_max, self.robot.tau_max)
         h = self.dt
+        aba, fric = self.robot.aba, self.friction.torque
         q, dq = self.q, self.dq
-        a1 = self._acc(q, dq, tau)
-        q2, dq2 = q + 0.5 * h * dq, dq + 0.5 * h * a1
-        a2 = self._acc(q2, dq2, tau)
-        q3, dq3 = q + 0.5 * h * dq2, dq + 0.5 * h * a2
-        a3 = self._acc(q3, dq3, tau)
-        q4, dq4 = q + h * dq3, dq + h * a3
-        a4 = self._acc(q4, dq4, tau)
-        self.q = q + (h / 6.0) * (dq + 2 * dq2 + 2 * dq3 + dq4)
-        self.dq = dq + (h / 6.0) * (a1 + 2 * a2 + 2 * a3 + a4)
+        # M q̈ + C q̇ + g + F(q̇) = τ  (paper eq. 13), evaluated four times
+        a1 = aba(q, dq, tau - fric(dq))
+        dq2 = dq + (0.5 * h) * a1
+        a2 = aba(q + (0.5 * h) * dq, dq2, tau - fric(dq2))
+        dq3 = dq + (0.5 * h) * a2
+        a3 = aba(q + (0.5 * h) * dq2, dq3, tau - fric(dq3))
+        dq4 = dq + h * a3
+        a4 = aba(q + h * dq3, dq4, tau - fric(dq4))
+        self.q = q + (h / 6.0) * (dq + 2.0 * (dq2 + dq3) + dq4)
+        self.dq = dq + (h / 6.0) * (a1 + 2.0 * (a2 + a3) + a4)
         self.step_index += 1
 
 
@@ -241,7 +240,7 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
             if rep.jumped:
                 obs_jumps.append(t)
         rh, ph = observer.pose
-        out = controller.step(t, sim.q, sim.dq, rh, ph, dt, potential)
+        out = controller.step(t, sim.q, sim.dq, rh, ph, dt, potential, kin)
         if out.jumped:
             ctl_jumps.append(t)
         saturated_steps += out.saturated

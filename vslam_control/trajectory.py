@@ -45,6 +45,8 @@ class SquareTrajectory:
         self.corners = self.p0 + np.cumsum(np.vstack((np.zeros(3), self.directions * self.side)), axis=0)
         self.t_start = float(t_start)
         self.side_duration = float(side_duration)
+        self._body_directions = self.directions @ self.R      # rows R_dᵀ d
+        self._zero = np.zeros(6)
 
     @property
     def window(self) -> tuple[float, float]:
@@ -53,17 +55,23 @@ class SquareTrajectory:
 
     def sample(self, t: float) -> Reference:
         tau = (t - self.t_start) / self.side_duration
-        zero = np.zeros(6)
         if tau <= 0.0:
-            return Reference(self.R, self.p0.copy(), zero, zero)
+            return Reference(self.R, self.p0, self._zero, self._zero)
         if tau >= 4.0:
-            return Reference(self.R, self.corners[4].copy(), zero, zero)
+            return Reference(self.R, self.corners[4], self._zero, self._zero)
         k = min(int(tau), 3)
-        s, ds, dds = quintic(tau - k)
+        # quintic() on a Python float: this runs at the control rate, scalar arithmetic beats numpy here
+        x = tau - k
+        x2 = x * x
+        s = x2 * x * (10.0 - 15.0 * x + 6.0 * x2)
+        ds = 30.0 * x2 * (1.0 - 2.0 * x + x2)
+        dds = 60.0 * x * (1.0 - 3.0 * x + 2.0 * x2)
         d = self.directions[k]
-        p = self.corners[k] + d * (self.side * s)
-        v = d * (self.side * ds / self.side_duration)
-        acc = d * (self.side * dds / self.side_duration**2)
-        # constant orientation: ω_d = 0, body linear velocity R_dᵀṗ_d, derivative R_dᵀp̈_d
-        rt = self.R.T
-        return Reference(self.R, p, np.concatenate((np.zeros(3), rt @ v)), np.concatenate((np.zeros(3), rt @ acc)))
+        body_d = self._body_directions[k]
+        p = self.corners[k] + (self.side * s) * d
+        # constant orientation: ω_d = 0, body linear velocity R_dᵀṗ_d, its derivative R_dᵀp̈_d
+        z = np.zeros(6)
+        z[3:6] = (self.side * ds / self.side_duration) * body_d
+        z_dot = np.zeros(6)
+        z_dot[3:6] = (self.side * dds / self.side_duration**2) * body_d
+        return Reference(self.R, p, z, z_dot)
