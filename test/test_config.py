@@ -97,3 +97,10 @@ def test_missing_scenario_file_is_a_one_line_error(tmp_path):
 def test_data_files_resolve_from_the_package():
     assert resolve_data_file('robots/long_arm.urdf').is_file()
     assert resolve_data_file('paper.yaml').is_file()
+
+
+def test_exponent_numbers_are_numbers_even_where_yaml_1_1_reads_strings():
+    scn = load_scenario('paper.yaml', ['controller.hold_release_potential=1e-4'])
+    assert scn.value('controller_node', 'hold_release_potential') == 1e-4
+    with pytest.raises(ConfigError, match='must be a number'):
+        load_scenario('paper.yaml', ['controller.hold_release_potential=abc'])

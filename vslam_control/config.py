@@ -13,6 +13,7 @@ are :class:`~vslam_control.errors.ConfigError` naming ``section.key``.
 from __future__ import annotations
 
 import math
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -206,6 +207,9 @@ def _check_value(section: str, p: Param, value: Any) -> Any:
     return _check_scalar(where, p.kind, value, p)
 
 
+_FLOAT_RE = re.compile(r'[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?')
+
+
 def _check_scalar(where: str, kind: str, value: Any, p: Param) -> Any:
     if kind == 'bool':
         if not isinstance(value, bool):
@@ -217,6 +221,8 @@ def _check_scalar(where: str, kind: str, value: Any, p: Param) -> Any:
         if p.choices and value not in p.choices:
             raise ConfigError(where, f"unknown value '{value}' (choose one of {', '.join(p.choices)})")
         return value
+    if isinstance(value, str) and _FLOAT_RE.fullmatch(value.strip()):
+        value = float(value)        # PyYAML (YAML 1.1) reads 1e-4 as a string; ROS reads it as a double
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(where, f'must be a number (got {value!r})')
     if kind == 'int':

@@ -179,6 +179,7 @@ def compute_metrics(log: RunLog, wall_time_s: float | None = None) -> dict:
     wall = None if wall_time_s is None else float(wall_time_s)
     sat = saturation_mask(log)
     tau_abs = np.abs(np.asarray(log.tau, dtype=float))
+    pre = t < log.window[0]
     return {
         'scenario': str(log.scenario),
         'samples': int(t.shape[0]),
@@ -213,10 +214,19 @@ def compute_metrics(log: RunLog, wall_time_s: float | None = None) -> dict:
             },
             'saturated_fraction': float(np.count_nonzero(sat)) / float(sat.shape[0]),
         },
+        # Before the square starts the reference is the start pose: these show what the start-up hold prevents
+        # (a controller acting on an unconverged estimate swings the arm around).
         'startup_hold': {
             'release_time_s': None if log.hold_release_time is None else float(log.hold_release_time),
+            'max_position_error_before_window_m': _max_or_zero(err['position_tracking_m'][pre]),
+            'max_orientation_error_before_window_deg': _max_or_zero(err['orientation_tracking_deg'][pre]),
+            'saturated_fraction_before_window': float(np.count_nonzero(sat[pre])) / max(int(np.sum(pre)), 1),
         },
     }
+
+
+def _max_or_zero(x: FloatArray) -> float:
+    return float(np.max(x)) if x.size else 0.0
 
 
 # --------------------------------------------------------------------------- table

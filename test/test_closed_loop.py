@@ -1,0 +1,66 @@
+"""Closed-loop thresholds of issue 2, measured on the two shipped scenarios with the offline loop."""
+
+import math
+
+import numpy as np
+import pytest
+
+from vslam_control.config import load_scenario
+from vslam_control.lie import rotation_angle
+from vslam_control.metrics import compute_metrics, error_series
+from vslam_control.simulation import run_closed_loop
+
+
+@pytest.fixture(scope='module')
+def paper():
+    res = run_closed_loop(load_scenario('paper.yaml'))
+    return res, compute_metrics(res.log, res.wall_time_s)
+
+
+def test_paper_tracking_and_estimation_thresholds(paper):
+    res, m = paper
+    side = 0.5
+    assert m['tracking']['rms_position_error_m'] <= min(1e-3, 0.002 * side)
+    assert m['tracking']['final_orientation_error_deg'] <= 0.05
+    assert m['estimation']['position_error_at_window_start_m'] <= 1e-3
+    assert m['estimation']['rotation_error_at_window_start_fro'] <= 1e-3
+    assert m['jumps']['observer'] >= 1          # the 120° start is beyond the reach of the flow alone
+    assert res.extra['nonfinite_torques'] == 0 and np.all(np.isfinite(res.log.tau))
+
+
+def test_paper_run_draws_the_square(paper):
+    res, _ = paper
+    log = res.log
+    lo, hi = log.window
+    mask = (log.t >= lo) & (log.t <= hi)
+    span = log.p_true[mask].max(0) - log.p_true[mask].min(0)
+    assert span[1] == pytest.approx(0.5, abs=2e-3) and span[2] == pytest.approx(0.5, abs=2e-3)
+    assert span[0] < 2e-3
+
+
+def test_startup_hold_keeps_the_arm_still_until_the_observer_converged(paper):
+    res, m = paper
+    hold = m['startup_hold']
+    assert hold['release_time_s'] is not None and hold['release_time_s'] < res.log.window[0]
+    assert hold['max_position_error_before_window_m'] < 1e-3
+    # without the hold the controller acts on the unconverged estimate: the arm swings and saturates
+    res2 = run_closed_loop(load_scenario('paper.yaml', ['controller.startup_hold=false', 'simulator.duration_s=6']))
+    e = error_series(res2.log)
+    assert e['position_tracking_m'].max() > 0.1
+
+
+def test_realistic_tracking_threshold():
+    res = run_closed_loop(load_scenario('realistic.yaml'))
+    m = compute_metrics(res.log, res.wall_time_s)
+    assert m['tracking']['rms_position_error_m'] <= 5e-3
+    assert res.extra['nonfinite_torques'] == 0
+
+
+def test_landmark_only_observer_makes_the_arm_track_the_gauge_transformed_reference():
+    """C10: with the paper's observer the estimate converges only up to the gauge, so the true pose does not."""
+    res = run_closed_loop(load_scenario('paper.yaml', ['observer.variant=paper', 'simulator.duration_s=6',
+                                                       'controller.hold_release_potential=1e-4']))
+    log = res.log
+    r_err = log.R_true[-1] @ log.R_hat[-1].T
+    assert math.degrees(rotation_angle(r_err)) > 90.0       # R̃ stays at its initial 120°
+    assert np.linalg.norm(log.p_true[-1] - log.p_des[-1]) > 0.5
