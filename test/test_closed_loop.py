@@ -64,3 +64,23 @@ def test_landmark_only_observer_makes_the_arm_track_the_gauge_transformed_refere
     r_err = log.R_true[-1] @ log.R_hat[-1].T
     assert math.degrees(rotation_angle(r_err)) > 90.0       # R̃ stays at its initial 120°
     assert np.linalg.norm(log.p_true[-1] - log.p_des[-1]) > 0.5
+
+
+def test_ur5_by_parameters_only():
+    """Another URDF works by changing parameters only: robot file, end-effector frame, camera mount, start pose."""
+    import sysconfig
+    from pathlib import Path
+
+    urdf = (Path(sysconfig.get_paths()['purelib']) / 'cmeel.prefix' / 'share' / 'example-robot-data' / 'robots'
+            / 'ur_description' / 'urdf' / 'ur5_robot.urdf')
+    if not urdf.is_file():
+        pytest.skip('example-robot-data is not installed')
+    scn = load_scenario('paper.yaml', [f'robot_file={urdf}', 'ee_frame=tool0', 'camera_rpy=[0, 0, -1.5707963]',
+                                       'simulator.q0=[0, -1.2, 1.6, -0.4, 1.5708, 0]', 'simulator.duration_s=12',
+                                       'controller.square_side_m=0.2', 'controller.square_start_s=5',
+                                       'controller.side_duration_s=1.5'])
+    res = run_closed_loop(scn)
+    m = compute_metrics(res.log, res.wall_time_s)
+    assert res.log.joint_names[0] == 'shoulder_pan_joint'
+    assert m['tracking']['rms_position_error_m'] < 1e-4
+    assert m['tracking']['final_orientation_error_deg'] < 1e-3

@@ -142,23 +142,27 @@ def _fig5(log: RunLog, err: dict[str, np.ndarray], path: Path) -> Path:
 
 
 def _fig6(log: RunLog, path: Path) -> Path:
-    fig, ax = plt.subplots(figsize=(7.0, 4.5))
+    """One panel per order of magnitude of the effort limits, so wrist torques are not flattened by the booms."""
+    tau = np.asarray(log.tau, dtype=float)
+    tau_max = np.asarray(log.tau_max, dtype=float)
+    big = tau_max >= 0.1 * float(np.max(tau_max)) if tau_max.size else np.zeros(0, dtype=bool)
+    groups = [g for g in (np.flatnonzero(big), np.flatnonzero(~big)) if g.size]
+    fig, axes = plt.subplots(len(groups), 1, sharex=True, figsize=(7.0, 2.6 + 2.2 * len(groups)), squeeze=False)
     try:
         t = np.asarray(log.t)
-        tau = np.asarray(log.tau, dtype=float)
-        tau_max = np.asarray(log.tau_max, dtype=float)
         colors = plt.rcParams['axes.prop_cycle'].by_key()['color']
-        for j, name in enumerate(log.joint_names):
-            c = colors[j % len(colors)]
-            ax.plot(t, tau[:, j], color=c, linewidth=1.0, label=str(name))
-            ax.axhline(tau_max[j], color=c, linestyle='--', linewidth=0.8, alpha=0.6)
-            ax.axhline(-tau_max[j], color=c, linestyle='--', linewidth=0.8, alpha=0.6)
-        _mark_context(ax, log, shade_window=False)
-        ax.set_xlabel('t [s]')
-        ax.set_ylabel(r'$\tau$ [N·m]')
-        ax.set_title(_title(log, 'Joint torques (dashed: effort limits)'))
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc='upper right', fontsize='small', ncol=2)
+        for ax, group in zip(axes[:, 0], groups):
+            for j in group:
+                c = colors[j % len(colors)]
+                ax.plot(t, tau[:, j], color=c, linewidth=1.0, label=str(log.joint_names[j]))
+                ax.axhline(tau_max[j], color=c, linestyle='--', linewidth=0.8, alpha=0.6)
+                ax.axhline(-tau_max[j], color=c, linestyle='--', linewidth=0.8, alpha=0.6)
+            _mark_context(ax, log, shade_window=False)
+            ax.set_ylabel(r'$\tau$ [N·m]')
+            ax.grid(True, alpha=0.3)
+            ax.legend(loc='upper right', fontsize='small', ncol=2)
+        axes[0, 0].set_title(_title(log, 'Joint torques (dashed: effort limits)'))
+        axes[-1, 0].set_xlabel('t [s]')
         return _save(fig, path)
     finally:
         plt.close(fig)
