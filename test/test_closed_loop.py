@@ -84,3 +84,14 @@ def test_ur5_by_parameters_only():
     assert res.log.joint_names[0] == 'shoulder_pan_joint'
     assert m['tracking']['rms_position_error_m'] < 1e-4
     assert m['tracking']['final_orientation_error_deg'] < 1e-3
+
+
+def test_two_anchors_and_gravity_fix_the_frame():
+    """Spec §5.3 F1: 2 anchors + 1 known direction not parallel to a₁ − a₂ suffice."""
+    scn = load_scenario('paper.yaml', ['anchor_ids=[100, 101]', 'anchor_positions=[5.0, -1.0, 0.5, 5.5, 1.0, 0.7]',
+                                       'directions=[0, 0, -1]', 'simulator.duration_s=8',
+                                       'controller.square_start_s=6', 'controller.side_duration_s=0.5'])
+    res = run_closed_loop(scn)
+    m = compute_metrics(res.log, res.wall_time_s)
+    assert m['estimation']['position_error_at_window_start_m'] < 1e-3
+    assert m['estimation']['rotation_error_at_window_start_fro'] < 1e-3

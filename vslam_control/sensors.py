@@ -109,3 +109,20 @@ class TwistSensor:
         if self._noisy:
             out = out + self.sigma * self.rng.normal(size=6)
         return out
+
+
+class DirectionSensor:
+    """Known base-frame directions d_l (e.g. gravity from an IMU on the end effector) seen as b_l = Rᵀd_l (spec §2)."""
+
+    def __init__(self, directions: np.ndarray, noise_rad: float = 0.0, seed: int = 3):
+        d = np.asarray(directions, dtype=float).reshape(-1, 3)
+        self.directions = d / np.linalg.norm(d, axis=1, keepdims=True) if len(d) else d
+        self.noise_rad = float(noise_rad)
+        self.rng = np.random.default_rng(seed)
+
+    def measure(self, R: np.ndarray) -> np.ndarray:
+        b = self.directions @ R                              # rows Rᵀd_l
+        if self.noise_rad > 0 and len(b):
+            axes = np.cross(b, self.rng.normal(size=b.shape))
+            b = np.array([exp_so3(self.noise_rad * w) @ bi for w, bi in zip(axes, b)])
+        return b

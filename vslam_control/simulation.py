@@ -27,7 +27,7 @@ from .lie import rpy_matrix
 from .metrics import RunLog
 from .observer import ObserverConfig, VslamObserver
 from .robot import Friction, RobotModel
-from .sensors import LandmarkSensor, LandmarkSensorConfig, TwistSensor, TwistSensorConfig
+from .sensors import DirectionSensor, LandmarkSensor, LandmarkSensorConfig, TwistSensor, TwistSensorConfig
 from .trajectory import SquareTrajectory
 
 
@@ -128,18 +128,34 @@ def build_landmark_sensor(scn: Scenario) -> LandmarkSensor:
     return LandmarkSensor(cfg, ids, pos)
 
 
+def build_direction_sensor(scn: Scenario) -> DirectionSensor | None:
+    """Known directions measured in the camera frame, if the scenario has any (e.g. gravity from an IMU)."""
+    d = xyz_rows(scn.sections[SHARED]['directions'])
+    if not len(d):
+        return None
+    if np.any(np.linalg.norm(d, axis=1) == 0):
+        raise ConfigError(f'{SHARED}.directions', 'directions must be non-zero vectors')
+    v = scn.sections['landmark_node']
+    return DirectionSensor(d, v['bearing_noise_rad'], v['seed'] + 1)
+
+
 def observer_config(scn: Scenario) -> ObserverConfig:
     v = scn.sections['observer_node']
     s = scn.sections[SHARED]
     return ObserverConfig(
         variant=v['variant'], k_o=v['k_o'], k_map=v['k_map'], normalise_map_weights=v['normalise_map_weights'],
         k_anchor=v['k_anchor'], k_direction=v['k_direction'], anchor_ids=tuple(s['anchor_ids']),
-        anchor_positions=xyz_rows(s['anchor_positions']), directions=xyz_rows(s['directions']),
+        anchor_positions=xyz_rows(s['anchor_positions']), directions=_unit_rows(xyz_rows(s['directions'])),
         theta_o=v['theta_o'], delta_fraction=v['delta_fraction'], stability_margin=v['stability_margin'],
         flow_step_target=v['flow_step_target'], max_substeps=v['max_substeps'], frame_origin=v['frame_origin'],
         camera_period=1.0 / s['camera_rate_hz'], paper_jump_angle=v['paper_jump_angle'],
         paper_jump_axis=tuple(v['paper_jump_axis']), paper_jump_count=v['paper_jump_count'],
         paper_delta=v['paper_delta'])
+
+
+def _unit_rows(d: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(d, axis=1, keepdims=True)
+    return d / np.where(n > 0, n, 1.0)
 
 
 def build_observer(scn: Scenario, true_start: tuple[np.ndarray, np.ndarray] | None = None) -> VslamObserver:
@@ -198,6 +214,7 @@ class ClosedLoop:
         self.robot = build_robot(scn)
         self.sim, self.twist_sensor = build_simulator(scn, self.robot)
         self.camera = build_landmark_sensor(scn)
+        self.directions = build_direction_sensor(scn)
         self.observer = build_observer(scn, self.robot.camera_pose(self.sim.q))
         self.controller = build_controller(scn, self.robot, self.sim.q)
 
@@ -234,7 +251,8 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         z_meas = twist_sensor.measure(kin.z)
         if k % every == 0:
             ids, pts = cam.measure(kin.R, kin.p, t)
-            rep = observer.correct(t, ids, pts)
+            dirs = loop.directions.measure(kin.R) if loop.directions is not None else None
+            rep = observer.correct(t, ids, pts, dirs)
             potential = rep.potential if len(ids) else potential
             u_obs[k] = rep.potential
             if rep.jumped:
