@@ -17,6 +17,7 @@ from vslam_control.lie import random_rotation, rot, rotation_angle
 from vslam_control.metrics import (
     RunLog,
     compute_metrics,
+    error_series,
     format_table,
     load_log,
     relative_rotation_angles,
@@ -187,11 +188,14 @@ def test_batched_angles_agree_with_lie() -> None:
                                atol=1e-9)
 
 
-def test_empty_window_raises(log: RunLog) -> None:
-    with pytest.raises(ValueError, match='contains no samples'):
-        compute_metrics(replace(log, window=(20.0, 30.0)))
-    with pytest.raises(ValueError, match='contains no samples'):
-        compute_metrics(replace(log, window=(1.001, 1.009)))  # between two samples
+def test_empty_window_falls_back_to_the_whole_run_and_says_so(log: RunLog) -> None:
+    for window in ((20.0, 30.0), (1.001, 1.009)):            # after the run; between two samples
+        m = compute_metrics(replace(log, window=window))
+        assert m['tracking']['samples_in_window'] == 0
+        assert 'contains no samples' in m['notes'][0]
+        err = error_series(log)['position_tracking_m']
+        assert m['tracking']['max_position_error_m'] == pytest.approx(float(err.max()))
+    assert compute_metrics(log)['notes'] == []
 
 
 @pytest.mark.parametrize('field, bad', [

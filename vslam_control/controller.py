@@ -74,20 +74,28 @@ class TaskSpaceController:
         self.hold_release_time: float | None = None if cfg.startup_hold else 0.0
         self.jumps = 0
         self.nonfinite_count = 0
+        self.saturated_steps = 0
+        self.observer_potential: float | None = None
+
+    def note_observer_report(self, potential: float, n_measurements: int) -> None:
+        """Record the observer's potential U; a frame without measurements says nothing about convergence."""
+        if n_measurements > 0:
+            self.observer_potential = potential
 
     def _fallback(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Gravity compensation plus joint damping: what is sent when the law cannot give a finite torque."""
         return self.robot.rnea(q, dq, -self.cfg.hold_bandwidth * dq) if np.all(np.isfinite(q)) else np.zeros_like(q)
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, R_hat: np.ndarray, p_hat: np.ndarray,
-             dt: float, observer_potential: float | None, kin: Kinematics | None = None) -> ControlOutput:
+             dt: float, kin: Kinematics | None = None) -> ControlOutput:
         """τ for the state (q, q̇) at time t. ``kin`` may pass the camera kinematics at (q, q̇) if already known."""
         cfg = self.cfg
         if self.q_hold is None:
             self.q_hold = np.array(q, dtype=float)
         ref = self.trajectory.sample(t)
         if self.holding:
-            converged = observer_potential is not None and observer_potential <= cfg.hold_release_potential
+            u = self.observer_potential
+            converged = u is not None and u <= cfg.hold_release_potential
             if converged or t >= cfg.hold_max_s:
                 self.holding = False
                 self.hold_release_time = t
@@ -113,4 +121,5 @@ class TaskSpaceController:
                 tau = np.zeros_like(tau)
         clipped = np.clip(tau, -self.tau_max, self.tau_max)
         saturated = bool(np.any(clipped != tau))
+        self.saturated_steps += saturated
         return ControlOutput(clipped, saturated, potential, mode, jumped, self.holding, ref.R, ref.p, nonfinite)

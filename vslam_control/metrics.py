@@ -168,10 +168,12 @@ def compute_metrics(log: RunLog, wall_time_s: float | None = None) -> dict:
     log.validate()
     mask = log.window_mask()
     if not np.any(mask):
-        raise ValueError(
-            f'window [{log.window[0]:g}, {log.window[1]:g}] s contains no samples '
-            f'(log spans [{float(log.t[0]):g}, {float(log.t[-1]):g}] s)'
-        )
+        # A run shorter than the square (e.g. a quick pipeline check): judge it over the whole run and say so.
+        mask = np.ones(log.n_samples, dtype=bool)
+        window_note = (f'window [{log.window[0]:g}, {log.window[1]:g}] s contains no samples; tracking and '
+                       'estimation are over the whole run')
+    else:
+        window_note = None
     t = np.asarray(log.t, dtype=float)
     err = error_series(log)
     i0 = int(np.argmax(mask))  # first sample with t >= window[0] (mask is contiguous in t)
@@ -188,7 +190,7 @@ def compute_metrics(log: RunLog, wall_time_s: float | None = None) -> dict:
         'real_time_factor': duration / wall if wall is not None and wall > 0.0 else None,
         'tracking': {
             'window_s': [float(log.window[0]), float(log.window[1])],
-            'samples_in_window': int(np.count_nonzero(mask)),
+            'samples_in_window': int(np.count_nonzero(mask)) if window_note is None else 0,
             'rms_position_error_m': _rms(err['position_tracking_m'][mask]),
             'max_position_error_m': float(np.max(err['position_tracking_m'][mask])),
             'rms_orientation_error_deg': _rms(err['orientation_tracking_deg'][mask]),
@@ -216,6 +218,7 @@ def compute_metrics(log: RunLog, wall_time_s: float | None = None) -> dict:
         },
         # Before the square starts the reference is the start pose: these show what the start-up hold prevents
         # (a controller acting on an unconverged estimate swings the arm around).
+        'notes': [window_note] if window_note else [],
         'startup_hold': {
             'release_time_s': None if log.hold_release_time is None else float(log.hold_release_time),
             'max_position_error_before_window_m': _max_or_zero(err['position_tracking_m'][pre]),

@@ -242,8 +242,6 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
     tau_log, q_log = np.empty((n, nj)), np.empty((n, nj))
     u_obs, u_ctl = np.full(n, np.nan), np.empty(n)
     obs_jumps, ctl_jumps = [], []
-    saturated_steps = 0
-    potential = None
     wall0 = time.perf_counter()
     for k in range(n):
         t = k * dt
@@ -253,15 +251,14 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
             ids, pts = cam.measure(kin.R, kin.p, t)
             dirs = loop.directions.measure(kin.R) if loop.directions is not None else None
             rep = observer.correct(t, ids, pts, dirs)
-            potential = rep.potential if len(ids) else potential
+            controller.note_observer_report(rep.potential, len(ids))
             u_obs[k] = rep.potential
             if rep.jumped:
                 obs_jumps.append(t)
         rh, ph = observer.pose
-        out = controller.step(t, sim.q, sim.dq, rh, ph, dt, potential, kin)
+        out = controller.step(t, sim.q, sim.dq, rh, ph, dt, kin)
         if out.jumped:
             ctl_jumps.append(t)
-        saturated_steps += out.saturated
         t_log[k] = t
         p_true[k], r_true[k] = kin.p, kin.R
         p_des[k], r_des[k] = out.reference_p, out.reference_R

@@ -1,0 +1,86 @@
+"""``vslam_replay``: metrics and figures of a recorded rosbag2 run, the same outputs as ``vslam_sim``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..metrics import RunLog, compute_metrics, error_series, format_table, save_log
+from .common import prepare_out_dir, run_tool, write_json_atomic
+
+#: Keys of the metrics.json ``run`` block taken from the read_run_log info (JSON-safe, short).
+_RUN_KEYS = ('bag', 'storage', 'version', 'scenario_from', 'samples', 'dropped_leading_samples', 'held_samples',
+             'observer_jumps_reported', 'controller_jumps_reported', 'message_counts', 'warnings')
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog='vslam_replay', description=__doc__)
+    ap.add_argument('bag', help='rosbag2 directory recorded from the pipeline (mcap or sqlite3)')
+    ap.add_argument('--out', required=True, help='output folder for metrics.json, log.npz and figures')
+    ap.add_argument('--csv', action='store_true', help='also write timeseries.csv (one row per control step)')
+    ap.add_argument('--no-figures', action='store_true', help='skip the figures')
+    return ap
+
+
+def timeseries_columns(log: RunLog) -> tuple[list[str], np.ndarray]:
+    """Column names and (N, k) values of timeseries.csv; the errors come from metrics.error_series."""
+    err = error_series(log)
+    names = ['t']
+    cols = [np.asarray(log.t, dtype=float)[:, None]]
+    for label in ('p_true', 'p_des', 'p_hat'):
+        names += [f'{label}_{axis}' for axis in 'xyz']
+        cols.append(np.asarray(getattr(log, label), dtype=float))
+    for key, values in err.items():
+        names.append(key)
+        cols.append(np.asarray(values, dtype=float)[:, None])
+    names += [f'tau_{joint}' for joint in log.joint_names]
+    cols.append(np.asarray(log.tau, dtype=float).reshape(log.n_samples, -1))
+    return names, np.hstack(cols)
+
+
+def write_timeseries_csv(log: RunLog, path: Path) -> Path:
+    """timeseries.csv with full float precision, through a temporary file like metrics.json."""
+    names, data = timeseries_columns(log)
+    tmp = path.with_suffix(path.suffix + '.tmp')
+    with tmp.open('w') as fh:
+        np.savetxt(fh, data, delimiter=',', header=','.join(names), comments='', fmt='%.17g')
+    tmp.replace(path)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+
+    def body() -> int:
+        from ..bag import read_run_log
+
+        log, info = read_run_log(args.bag)
+        try:
+            metrics = compute_metrics(log)          # wall time of a recording is unknown
+        except ValueError as exc:
+            raise ConfigError('bag', f'{args.bag}: {exc}') from None
+        metrics['run'] = {key: info[key] for key in _RUN_KEYS if key in info}
+        metrics['run']['message_counts'] = {k: v for k, v in info['message_counts'].items() if v}
+        out = prepare_out_dir('vslam_replay', args.out)     # only after the bag was read
+        save_log(log, out / 'log.npz')
+        write_json_atomic(out / 'metrics.json', metrics)
+        if args.csv:
+            write_timeseries_csv(log, out / 'timeseries.csv')
+        if not args.no_figures:
+            from ..plots import make_figures
+            make_figures(log, out)
+        print(format_table(metrics))
+        for warning in info.get('warnings', []):
+            print(f'warning: {warning}', file=sys.stderr)
+        print(f'wrote {out}/metrics.json')
+        return 0
+
+    return run_tool('vslam_replay', body)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

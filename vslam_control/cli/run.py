@@ -1,0 +1,297 @@
+"""``vslam_run``: start the whole ROS 2 pipeline, record it to a rosbag2 (MCAP), print the replay's metrics.
+
+The four nodes run as separate processes (or composed in one with ``--composed``), isolated on a free random
+ROS_DOMAIN_ID with localhost-only discovery and a fast-discovery Fast DDS profile. The recorder runs in this
+process. The simulator starts stepping only once the whole graph (and the recorder) is connected.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import fcntl
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+from ..config import SHARED, load_scenario
+from ..errors import ConfigError
+from .common import run_tool
+
+NODE_MODULES = {
+    'simulator_node': 'vslam_control.ros.simulator_node',
+    'landmark_node': 'vslam_control.ros.landmark_node',
+    'observer_node': 'vslam_control.ros.observer_node',
+    'controller_node': 'vslam_control.ros.controller_node',
+}
+COMPOSED_MODULE = 'vslam_control.ros.composed'
+DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'vslam_control_domains'
+
+FAST_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <participant profile_name="vslam_fast_discovery" is_default_profile="true">
+    <rtps>
+      <builtin>
+        <discovery_config>
+          <initialAnnouncements>
+            <count>20</count>
+            <period><sec>0</sec><nanosec>100000000</nanosec></period>
+          </initialAnnouncements>
+          <leaseAnnouncement><sec>0</sec><nanosec>500000000</nanosec></leaseAnnouncement>
+        </discovery_config>
+      </builtin>
+    </rtps>
+  </participant>
+</profiles>
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog='vslam_run', description=__doc__)
+    ap.add_argument('--config', default='paper.yaml', help='scenario parameter file (default: config/paper.yaml)')
+    ap.add_argument('--bag', default=None, help='bag directory to record into (default: bags/<scenario>_<time>)')
+    ap.add_argument('--duration', type=float, default=None, help='simulated seconds (default: the scenario)')
+    ap.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
+    ap.add_argument('--composed', action='store_true', help='run the four nodes in one process on one executor')
+    ap.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
+                    help='override a parameter (repeatable), as for vslam_sim')
+    ap.add_argument('--stall-timeout', type=float, default=60.0,
+                    help='give up when simulated time does not advance for this many wall seconds')
+    ap.add_argument('--no-metrics', action='store_true', help='skip the replay metrics at the end')
+    return ap
+
+
+class DomainLock:
+    """A free ROS_DOMAIN_ID, held with an advisory lock so that concurrent runs never share one."""
+
+    def __init__(self, rng: random.Random | None = None):
+        DOMAIN_LOCK_DIR.mkdir(parents=True, exist_ok=True)
+        rng = rng or random.SystemRandom()
+        candidates = list(range(1, 233))          # 233+ fail in Fast DDS ("port number is too high")
+        rng.shuffle(candidates)
+        for d in candidates:
+            fh = open(DOMAIN_LOCK_DIR / f'{d}.lock', 'w')
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                fh.close()
+                continue
+            self.domain, self._fh = d, fh
+            return
+        raise ConfigError('ROS_DOMAIN_ID', 'no free domain id in 1..232')
+
+    def release(self) -> None:
+        self._fh.close()
+
+
+def write_params(scn, mode: str, path: Path) -> None:
+    """The validated scenario as a ROS 2 parameter file: absolute robot path, mode, no empty lists."""
+    params = scn.to_ros_params()
+    shared = params[SHARED]['ros__parameters']
+    shared['robot_file'] = str(scn.resolve(shared['robot_file']).resolve())
+    for section, body in params.items():
+        values = body['ros__parameters']
+        for key in [k for k, v in values.items() if isinstance(v, list) and not v]:
+            del values[key]                          # rcl cannot type an empty list; the schema default applies
+        if section != SHARED:
+            values['mode'] = mode
+    params['simulator_node']['ros__parameters']['expected_recorders'] = 1
+    path.write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+class Supervisor:
+    """Starts, watches and stops the node processes (no shell)."""
+
+    def __init__(self, names_and_cmds: list[tuple[str, list[str]]], env: dict, log_dir: Path):
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.logs: dict[str, Path] = {}
+        for name, cmd in names_and_cmds:
+            log = log_dir / f'{name}.log'
+            self.logs[name] = log
+            self.procs[name] = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=log.open('w'),
+                                                stderr=subprocess.STDOUT, start_new_session=True)
+
+    def exited(self) -> dict[str, int]:
+        return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
+
+    def stop(self, timeout: float = 8.0) -> None:
+        """SIGINT, then SIGTERM, then SIGKILL: clean shutdown first."""
+        for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 2.0)):
+            alive = [p for p in self.procs.values() if p.poll() is None]
+            if not alive:
+                return
+            for p in alive:
+                try:
+                    p.send_signal(sig)
+                except ProcessLookupError:
+                    pass
+            deadline = time.monotonic() + wait
+            for p in alive:
+                try:
+                    p.wait(max(deadline - time.monotonic(), 0.01))
+                except subprocess.TimeoutExpired:
+                    pass
+
+    def tail(self, name: str, lines: int = 5) -> str:
+        try:
+            text = self.logs[name].read_text().strip().splitlines()
+        except OSError:
+            return ''
+        return ' | '.join(text[-lines:])
+
+
+class Progress:
+    def __init__(self, total_s: float):
+        self.total = max(total_s, 1e-9)
+        self.tty = sys.stderr.isatty()
+        self.next_mark = 0.25
+
+    def show(self, t: float) -> None:
+        frac = min(t / self.total, 1.0)
+        if self.tty:
+            n = int(frac * 30)
+            print(f'\r[{"#" * n}{"." * (30 - n)}] {t:6.2f} / {self.total:.2f} s sim', end='', file=sys.stderr,
+                  flush=True)
+        elif frac >= self.next_mark:
+            print(f'simulated {t:.2f} / {self.total:.2f} s', file=sys.stderr, flush=True)
+            self.next_mark += 0.25
+
+    def done(self) -> None:
+        if self.tty:
+            print(file=sys.stderr)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return run_tool('vslam_run', lambda: _run(args))
+
+
+def _run(args) -> int:
+    from ..simulation import ClosedLoop
+
+    overrides = list(args.overrides)
+    if args.duration is not None:
+        overrides.append(f'simulator_node.duration_s={args.duration}')
+    scn = load_scenario(args.config, overrides)
+    ClosedLoop(scn)                                      # validate every section before anything starts
+    bag = Path(args.bag) if args.bag else Path('bags') / f"{scn.name}_{_dt.datetime.now():%Y%m%d_%H%M%S}"
+    if bag.exists():
+        raise ConfigError('--bag', f'{bag} exists already; not overwriting a recording')
+    bag.parent.mkdir(parents=True, exist_ok=True)
+    duration = float(scn.value('simulator_node', 'duration_s'))
+
+    stop_signal: list[int] = []
+
+    def on_signal(signum, _frame):
+        stop_signal.append(signum)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    lock = DomainLock()
+    with tempfile.TemporaryDirectory(prefix='vslam_run_') as tmp:
+        tmpdir = Path(tmp)
+        params = tmpdir / 'params.yaml'
+        write_params(scn, args.mode, params)
+        profile = tmpdir / 'fastdds_profile.xml'
+        profile.write_text(FAST_DISCOVERY_PROFILE)
+        os.environ.update({'ROS_DOMAIN_ID': str(lock.domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
+                           'FASTRTPS_DEFAULT_PROFILES_FILE': str(profile)})
+        os.environ.pop('ROS_LOCALHOST_ONLY', None)
+        env = dict(os.environ)
+        try:
+            return _supervise(args, scn, bag, params, env, tmpdir, duration, stop_signal, lock.domain)
+        finally:
+            lock.release()
+            for s, h in old.items():
+                signal.signal(s, h)
+
+
+def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, duration: float,
+               stop_signal: list[int], domain: int) -> int:
+    import rclpy
+    from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    from ..ros.recorder import BagRecorder
+    from ..ros.topics import TOPICS
+
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
+    recorder = BagRecorder(bag, TOPICS, {'scenario': scn.name, 'mode': args.mode,
+                                         'composed': str(bool(args.composed)).lower(), 'domain_id': str(domain)})
+    executor = EventsExecutor()
+    executor.add_node(recorder)
+    ros_args = ['--ros-args', '--params-file', str(params)]
+    if args.composed:
+        cmds = [('composed', [sys.executable, '-m', COMPOSED_MODULE, *ros_args])]
+    else:
+        cmds = [(name, [sys.executable, '-m', mod, *ros_args]) for name, mod in NODE_MODULES.items()]
+    log_dir = tmpdir / 'logs'
+    log_dir.mkdir()
+    sup = Supervisor(cmds, env, log_dir)
+    sim_name = 'composed' if args.composed else 'simulator_node'
+    progress = Progress(duration)
+    failure: str | None = None
+    last_sim, last_advance = -1, time.monotonic()
+    print(f'vslam_run: {scn.name}, {args.mode}{", composed" if args.composed else ""}, ROS_DOMAIN_ID={domain}, '
+          f'recording to {bag}', file=sys.stderr)
+    try:
+        while True:
+            executor.spin_once(timeout_sec=0.02)
+            if stop_signal:
+                failure = f'stopped by {signal.Signals(stop_signal[0]).name}'
+                break
+            t_ns = recorder.sim_time_ns
+            if t_ns != last_sim:
+                last_sim, last_advance = t_ns, time.monotonic()
+                progress.show(t_ns * 1e-9)
+            elif time.monotonic() - last_advance > args.stall_timeout:
+                failure = f'no progress for {args.stall_timeout:g} s at simulated t = {t_ns * 1e-9:.3f} s'
+                break
+            exited = sup.exited()
+            if sim_name in exited and exited[sim_name] == 0 and len(exited) == 1:
+                break
+            bad = {n: c for n, c in exited.items() if not (n == sim_name and c == 0)}
+            if bad:
+                name, code = next(iter(bad.items()))
+                failure = f'{name} exited with code {code} at simulated t = {t_ns * 1e-9:.3f} s: {sup.tail(name)}'
+                break
+        # Drain: let the recorder receive what was published before the stop.
+        quiet_since = time.monotonic()
+        n_before = sum(recorder.counts.values())
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.5:
+            executor.spin_once(timeout_sec=0.05)
+            n = sum(recorder.counts.values())
+            if n != n_before:
+                n_before, quiet_since = n, time.monotonic()
+    finally:
+        progress.done()
+        sup.stop()
+        recorder.close()
+        executor.shutdown()
+        recorder.destroy_node()
+        rclpy.try_shutdown()
+    counts = dict(recorder.counts)
+    print(f'vslam_run: recorded {sum(counts.values())} messages on {sum(1 for v in counts.values() if v)} topics '
+          f'to {bag}', file=sys.stderr)
+    if failure is not None:
+        print(f'vslam_run: error: {failure}', file=sys.stderr)
+        return 130 if stop_signal and stop_signal[0] == signal.SIGINT else 1
+    if not args.no_metrics:
+        from ..bag import read_run_log
+        from ..metrics import compute_metrics, format_table
+
+        log, _ = read_run_log(bag)
+        print(format_table(compute_metrics(log)))
+        print(f'replay with: vslam_replay {bag} --out out/{bag.name}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""controller_node: the hybrid task-space controller with computed torque as a node.
+
+Input: /joint_states (q, q̇), /vslam/pose (the estimate X̂_k), /vslam/status (U, for the start-up hold).
+Output: /effort_command stamped with the state it answers, /controller/desired_pose, /controller/status.
+
+lockstep: step k is computed once q_k, X̂_k and, on camera steps, that frame's observer status are in.
+realtime: every joint state is answered at once with the latest estimate.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+from rclpy.node import Node
+
+from ..simulation import build_controller, build_robot
+from . import messages as m
+from .node_common import StepClock, declare_scenario, run_node, topic_qos
+from .topics import CONTROLLER_STATUS, OBSERVER_STATUS
+
+
+class ControllerNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('controller_node', **kwargs)
+        self.scn, self.mode = declare_scenario(self, 'controller_node')
+        self.robot = build_robot(self.scn)
+        self.names = list(self.robot.joint_names)
+        self.steps = StepClock(self.scn)
+        self.base_frame = self.scn.sections['/**']['base_frame']
+        self.controller = None            # built at the first joint state: the reference starts at that pose
+        self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.reports: dict[int, tuple[float, int]] = {}
+        self.latest_pose: tuple[np.ndarray, np.ndarray] | None = None
+        self.k_next = 0
+        self.dropped = 0
+        self._last_holding: bool | None = None
+        self.pub_cmd = self.create_publisher(m.msg_class('JointState'), '/effort_command', topic_qos('/effort_command'))
+        self.pub_des = self.create_publisher(m.msg_class('PoseStamped'), '/controller/desired_pose',
+                                             topic_qos('/controller/desired_pose'))
+        self.pub_status = self.create_publisher(m.msg_class('DiagnosticArray'), '/controller/status',
+                                                topic_qos('/controller/status'))
+        self.create_subscription(m.msg_class('JointState'), '/joint_states', self._on_joints,
+                                 topic_qos('/joint_states'))
+        self.create_subscription(m.msg_class('PoseStamped'), '/vslam/pose', self._on_pose, topic_qos('/vslam/pose'))
+        self.create_subscription(m.msg_class('DiagnosticArray'), '/vslam/status', self._on_status,
+                                 topic_qos('/vslam/status'))
+
+    # ------------------------------------------------------------------ inputs
+    def _drop(self, topic: str, exc: Exception) -> None:
+        self.dropped += 1
+        self.get_logger().warning(f'dropped {topic}: {exc}', throttle_duration_sec=1.0)
+
+    def _on_joints(self, msg) -> None:
+        try:
+            q = m.joint_vector(msg, 'position', self.names)
+            dq = m.joint_vector(msg, 'velocity', self.names)
+        except m.MessageError as exc:
+            return self._drop('/joint_states', exc)
+        k = self.steps.step(m.ns_from_stamp(msg.header.stamp))
+        if k < self.k_next:
+            return
+        self.states[k] = (q, dq)
+        self._advance()
+
+    def _on_pose(self, msg) -> None:
+        try:
+            pose = m.pose_to_arrays(msg.pose)
+        except m.MessageError as exc:
+            return self._drop('/vslam/pose', exc)
+        k = self.steps.step(m.ns_from_stamp(msg.header.stamp))
+        self.latest_pose = pose
+        if self.mode == 'lockstep' and k >= self.k_next:
+            self.poses[k] = pose
+            self._advance()
+
+    def _on_status(self, msg) -> None:
+        vals = m.status_values(msg, OBSERVER_STATUS)
+        if vals is None:
+            return
+        k = self.steps.step(m.ns_from_stamp(msg.header.stamp))
+        report = (m.parse_float(vals.get('potential', 'nan')), int(m.parse_float(vals.get('measurements', '0'))))
+        if self.mode == 'realtime':
+            if self.controller is not None:
+                self.controller.note_observer_report(*report)
+            return
+        if k >= self.k_next:
+            self.reports[k] = report
+            self._advance()
+
+    # ------------------------------------------------------------------ stepping
+    def _advance(self) -> None:
+        while self.k_next in self.states:
+            k = self.k_next
+            if self.mode == 'lockstep':
+                if k not in self.poses or (self.steps.is_camera_step(k) and k not in self.reports):
+                    return
+                pose = self.poses.pop(k)
+            elif self.latest_pose is None:
+                self.states.pop(k)
+                self.k_next = k + 1
+                continue
+            else:
+                pose = self.latest_pose
+            q, dq = self.states.pop(k)
+            if self.controller is None:
+                self.controller = build_controller(self.scn, self.robot, q)
+            if k in self.reports:
+                self.controller.note_observer_report(*self.reports.pop(k))
+            self._compute(k, q, dq, pose)
+            self.k_next = k + 1
+
+    def _compute(self, k: int, q, dq, pose) -> None:
+        ctl = self.controller
+        out = ctl.step(k * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt)
+        ns = self.steps.ns(k)
+        self.pub_cmd.publish(m.make_joint_state(ns, self.names, effort=out.tau))
+        self.pub_des.publish(m.make_pose_stamped(ns, self.base_frame, out.reference_R, out.reference_p))
+        if self.steps.is_camera_step(k) or out.jumped or out.holding != self._last_holding:
+            self._last_holding = out.holding
+            w0, w1 = ctl.trajectory.window
+            release = ctl.hold_release_time
+            vals = {'potential': float(out.potential), 'mode': out.mode, 'jumped': out.jumped, 'jumps': ctl.jumps,
+                    'holding': out.holding, 'hold_release_time_s': math.nan if release is None else float(release),
+                    'saturated': out.saturated, 'saturated_steps': ctl.saturated_steps,
+                    'nonfinite_torques': ctl.nonfinite_count, 'window_start_s': float(w0), 'window_end_s': float(w1),
+                    'effort_limits': ctl.tau_max, 'joint_names': ','.join(self.names),
+                    'dropped_messages': self.dropped}
+            self.pub_status.publish(m.make_status(ns, CONTROLLER_STATUS, vals, level=1 if out.holding else 0,
+                                                  message='start-up hold' if out.holding else ''))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node('controller_node', ControllerNode, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""landmark_node: the end-effector camera. Turns the true pose into body-frame landmark measurements.
+
+On camera steps (every control_rate/camera_rate steps) it measures the landmarks at the pose stamped t_k and
+publishes them stamped t_k, with float64 x, y, z and int32 ids. A frame in which nothing is seen is published
+empty, so that a lockstep observer knows the frame happened.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from rclpy.node import Node
+
+from ..simulation import build_landmark_sensor
+from . import messages as m
+from .node_common import StepClock, declare_scenario, run_node, topic_qos
+
+
+class LandmarkNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('landmark_node', **kwargs)
+        self.scn, self.mode = declare_scenario(self, 'landmark_node')
+        self.camera = build_landmark_sensor(self.scn)
+        self.steps = StepClock(self.scn)
+        self.camera_frame = self.scn.sections['/**']['camera_frame']
+        self.last_k = -1
+        self.dropped = 0
+        self.pub = self.create_publisher(m.msg_class('PointCloud2'), '/landmarks', topic_qos('/landmarks'))
+        self.create_subscription(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose,
+                                 topic_qos('/ground_truth/ee_pose'))
+
+    def _on_pose(self, msg) -> None:
+        ns = m.ns_from_stamp(msg.header.stamp)
+        k = self.steps.step(ns)
+        if not self.steps.is_camera_step(k) or k <= self.last_k:
+            return
+        try:
+            R, p = m.pose_to_arrays(msg.pose)
+        except m.MessageError as exc:
+            self.dropped += 1
+            self.get_logger().warning(f'dropped /ground_truth/ee_pose: {exc}', throttle_duration_sec=1.0)
+            return
+        self.last_k = k
+        ids, pts = self.camera.measure(R, p, k * self.steps.dt)
+        self.pub.publish(m.make_point_cloud(ns, self.camera_frame, ids, pts))
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node('landmark_node', LandmarkNode, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""What the four nodes share: parameters from the one schema, QoS, step bookkeeping, main()."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..config import SCHEMA, SHARED, Param, Scenario, build_scenario
+from ..errors import ConfigError
+from .topics import BY_NAME, Qos
+
+_TYPES = {'float': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
+          'bool': ParameterType.PARAMETER_BOOL, 'str': ParameterType.PARAMETER_STRING,
+          'float[]': ParameterType.PARAMETER_DOUBLE_ARRAY, 'int[]': ParameterType.PARAMETER_INTEGER_ARRAY,
+          'str[]': ParameterType.PARAMETER_STRING_ARRAY}
+
+MODES = ('lockstep', 'realtime')
+
+
+def qos_profile(q: Qos) -> QoSProfile:
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=q.depth,
+        reliability=ReliabilityPolicy.RELIABLE if q.reliability == 'reliable' else ReliabilityPolicy.BEST_EFFORT,
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if q.durability == 'transient_local'
+                    else DurabilityPolicy.VOLATILE))
+
+
+def topic_qos(name: str) -> QoSProfile:
+    return qos_profile(BY_NAME[name].qos)
+
+
+def _descriptor(p: Param) -> ParameterDescriptor:
+    text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices else '')
+    d = ParameterDescriptor(description=text)
+    if p.kind in ('float[]', 'int[]'):
+        # Lists are checked by the schema; dynamic typing lets [0, 1] stand for [0.0, 1.0] as it does in YAML.
+        d.dynamic_typing = True
+        return d
+    d.type = _TYPES[p.kind]
+    if p.kind == 'float' and p.min is not None and p.max is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(p.min), to_value=float(p.max), step=0.0)]
+    if p.kind == 'int' and p.min is not None and p.max is not None:
+        d.integer_range = [IntegerRange(from_value=int(p.min), to_value=int(p.max), step=1)]
+    return d
+
+
+# Parameters every node declares besides the schema: how it is scheduled.
+EXTRA = (Param('mode', 'str', 'lockstep', 'lockstep (deterministic, waits for inputs) or realtime (wall clock)',
+               choices=MODES),)
+
+
+def declare_scenario(node: Node, section: str) -> tuple[Scenario, str]:
+    """Declare the shared and ``section`` parameters of the schema and return the validated scenario and mode.
+
+    Sections of other nodes keep their defaults; the scenario is validated exactly as the offline tools do.
+    """
+    values: dict[str, dict] = {s: {} for s in SCHEMA}
+    mode = 'lockstep'
+    for sec in (SHARED, section):
+        for p in SCHEMA[sec]:
+            if p.name == 'use_sim_time':
+                continue                      # rclpy declares it itself
+            default = None if isinstance(p.default, list) and not p.default else p.default
+            try:
+                node.declare_parameter(p.name, default, _descriptor(p))
+            except Exception as exc:          # rclpy raises several types for a bad override
+                raise ConfigError(f'{section}.{p.name}', f'{type(exc).__name__}: {exc}') from None
+            v = node.get_parameter(p.name).value
+            if v is not None:
+                values[sec][p.name] = list(v) if isinstance(v, (list, tuple)) or hasattr(v, 'tolist') else v
+    for p in EXTRA:
+        try:
+            node.declare_parameter(p.name, p.default, _descriptor(p))
+        except Exception as exc:
+            raise ConfigError(f'{section}.{p.name}', f'{type(exc).__name__}: {exc}') from None
+        mode = node.get_parameter('mode').value
+    if mode not in MODES:
+        raise ConfigError(f'{section}.mode', f"unknown mode '{mode}' (choose one of {', '.join(MODES)})")
+    raw = {s: {'ros__parameters': v} for s, v in values.items() if v}
+    return build_scenario(raw, node.get_name()), mode
+
+
+def run_node(name: str, make: Callable[[], Node], args: list[str] | None = None) -> int:
+    """main() of every node: init, build (ConfigError → one line, exit 2), spin on an EventsExecutor, clean exit."""
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.experimental import EventsExecutor
+
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    try:
+        try:
+            node = make()
+        except ConfigError as exc:
+            print(f'{name}: error: {exc}', file=sys.stderr)
+            return 2
+        executor = EventsExecutor()
+        executor.add_node(node)
+        try:
+            spin(executor)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        finally:
+            executor.shutdown()
+        return int(getattr(node, 'exit_code', 0))
+    finally:
+        if node is not None:
+            on_shutdown = getattr(node, 'on_shutdown', None)
+            if on_shutdown is not None:
+                on_shutdown()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+def spin(executor, context=None) -> None:
+    """Spin until the context shuts down.
+
+    EventsExecutor.spin() of rclpy 7.1 (Jazzy wheels) neither fires timers nor returns on SIGINT/SIGTERM, and
+    it keeps a core busy; spin_once with a timeout in a loop does all three right (measured here).
+    """
+    ctx = context or rclpy.get_default_context()
+    while ctx.ok():
+        executor.spin_once(timeout_sec=0.1)
+
+
+class StepClock:
+    """Step index k ↔ stamp in integer nanoseconds (t_k = k·dt, exact for the rates the schema allows)."""
+
+    def __init__(self, scn: Scenario):
+        self.dt = scn.control_dt
+        self.dt_ns = int(round(self.dt * 1e9))
+        self.every = scn.camera_every
+
+    def ns(self, k: int) -> int:
+        return k * self.dt_ns
+
+    def step(self, ns: int) -> int:
+        return int(round(ns / self.dt_ns))
+
+    def is_camera_step(self, k: int) -> bool:
+        return k % self.every == 0

@@ -1,0 +1,177 @@
+"""simulator_node: the arm's dynamics and its encoders and velocity sensor; owns /clock.
+
+lockstep: publishes step k, waits for the torque stamped t_k, integrates, publishes step k+1.
+realtime: a wall-clock timer advances the arm every period with the latest torque; deadline misses and the age
+of the command in use are counted and published on /simulator/status.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from ..simulation import build_robot, build_simulator
+from . import messages as m
+from .node_common import StepClock, declare_scenario, run_node, topic_qos
+from .topics import SIMULATOR_STATUS, TOPICS
+
+
+class SimulatorNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('simulator_node', **kwargs)
+        self.scn, self.mode = declare_scenario(self, 'simulator_node')
+        self.declare_parameter('expected_recorders', 0)
+        self.declare_parameter('start_timeout_s', 60.0)
+        self.declare_parameter('exit_when_done', True)
+        self.robot = build_robot(self.scn)
+        self.sim, self.twist_sensor = build_simulator(self.scn, self.robot)
+        shared = self.scn.sections['/**']
+        self.base_frame, self.camera_frame = shared['base_frame'], shared['camera_frame']
+        self.clock_steps = StepClock(self.scn)
+        self.n_steps = int(round(self.scn.value('simulator_node', 'duration_s') / self.clock_steps.dt))
+        self.names = list(self.robot.joint_names)
+        self.tau_applied = np.zeros(self.robot.nv)
+        self.done = False
+        self.exit_code = 0
+
+        self.pub_clock = self.create_publisher(ClockMsg, '/clock', topic_qos('/clock'))
+        self.pub_js = self.create_publisher(m.msg_class('JointState'), '/joint_states', topic_qos('/joint_states'))
+        self.pub_twist = self.create_publisher(m.msg_class('TwistStamped'), '/ee_twist', topic_qos('/ee_twist'))
+        self.pub_gt = self.create_publisher(m.msg_class('PoseStamped'), '/ground_truth/ee_pose',
+                                            topic_qos('/ground_truth/ee_pose'))
+        self.pub_status = self.create_publisher(m.msg_class('DiagnosticArray'), '/simulator/status',
+                                                topic_qos('/simulator/status'))
+        self.create_subscription(m.msg_class('JointState'), '/effort_command', self._on_command,
+                                 topic_qos('/effort_command'))
+        # realtime bookkeeping
+        self.latest_command: tuple[int, np.ndarray] | None = None
+        self.deadline_misses = 0
+        self.command_age_max = 0
+        self.stale_steps = 0
+        self.dropped = 0
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._steady = steady
+        self._t_start_wait = time.monotonic()
+        self._t0 = self._t_start_wait
+        self._graph_timer = self.create_timer(0.05, self._check_graph, clock=steady)
+        self._rt_timer = None
+        self.get_logger().info(f'{self.mode} mode, {self.n_steps} steps of {self.clock_steps.dt * 1e3:g} ms; '
+                               'waiting for the graph')
+
+    # ------------------------------------------------------------------ start-up
+    def _check_graph(self) -> None:
+        """Start only when every pipeline topic has its publisher and its subscribers (and the recorders)."""
+        extra = int(self.get_parameter('expected_recorders').value)
+        missing = []
+        for t in TOPICS:
+            subs = len(t.subscribers) + extra
+            if self.count_subscribers(t.name) < subs:
+                missing.append(f'{t.name} (subscribers {self.count_subscribers(t.name)}/{subs})')
+            if t.publisher != 'simulator_node' and self.count_publishers(t.name) < 1:
+                missing.append(f'{t.name} (no publisher)')
+        if missing:
+            if time.monotonic() - self._t_start_wait > float(self.get_parameter('start_timeout_s').value):
+                self.get_logger().error(f"graph not connected: {', '.join(missing)}")
+                self.exit_code = 3
+                self._finish()
+            return
+        self._graph_timer.cancel()
+        self.get_logger().info('graph connected, starting')
+        if self.mode == 'lockstep':
+            self._publish_state()
+        else:
+            self._t0 = time.monotonic()
+            self._publish_state()
+            self._rt_timer = self.create_timer(self.clock_steps.dt, self._on_tick, clock=self._steady)
+
+    # ------------------------------------------------------------------ stepping
+    def _publish_state(self) -> None:
+        k = self.sim.step_index
+        ns = self.clock_steps.ns(k)
+        kin = self.robot.kinematics(self.sim.q, self.sim.dq)
+        z_meas = self.twist_sensor.measure(kin.z)
+        clk = ClockMsg()
+        m.fill_stamp(clk.clock, ns)
+        self.pub_clock.publish(clk)
+        self.pub_gt.publish(m.make_pose_stamped(ns, self.base_frame, kin.R, kin.p))
+        self.pub_twist.publish(m.make_twist_stamped(ns, self.camera_frame, z_meas))
+        self.pub_js.publish(m.make_joint_state(ns, self.names, self.sim.q, self.sim.dq, self.tau_applied))
+
+    def _on_command(self, msg) -> None:
+        if self.done:
+            return
+        try:
+            tau = m.joint_vector(msg, 'effort', self.names)
+        except m.MessageError as exc:
+            self.dropped += 1
+            self.get_logger().warning(f'dropped /effort_command: {exc}', throttle_duration_sec=1.0)
+            return
+        k_cmd = self.clock_steps.step(m.ns_from_stamp(msg.header.stamp))
+        if self.mode == 'realtime':
+            self.latest_command = (k_cmd, tau)
+            return
+        if k_cmd != self.sim.step_index:
+            return                                  # an old or future command: not the one this step waits for
+        self._advance(tau)
+        if not self.done:
+            self._publish_state()
+
+    def _advance(self, tau: np.ndarray) -> None:
+        self.tau_applied = np.clip(tau, -self.robot.tau_max, self.robot.tau_max)
+        self.sim.step(self.tau_applied)
+        if self.sim.step_index % self.clock_steps.every == 0:
+            self._publish_status()
+        if self.sim.step_index >= self.n_steps:
+            self._finish()
+
+    def _on_tick(self) -> None:
+        if self.done:
+            return
+        k = self.sim.step_index
+        late = (time.monotonic() - self._t0) - (k + 1) * self.clock_steps.dt
+        if late > self.clock_steps.dt:
+            self.deadline_misses += 1
+        if self.latest_command is None:
+            tau = np.zeros(self.robot.nv)
+            self.stale_steps += 1
+        else:
+            k_cmd, tau = self.latest_command
+            age = k - k_cmd
+            self.command_age_max = max(self.command_age_max, age)
+            self.stale_steps += age > 1            # one step of delay is inherent: τ_k answers the state of step k
+        self._advance(tau)
+        if not self.done:
+            self._publish_state()
+
+    def _publish_status(self, final: bool = False) -> None:
+        k = self.sim.step_index
+        lag = (time.monotonic() - self._t0) - k * self.clock_steps.dt if self.mode == 'realtime' else 0.0
+        vals = {'mode': self.mode, 'step': k, 'done': final, 'deadline_misses': self.deadline_misses,
+                'wall_lag_s': lag,
+                'command_age_max_steps': self.command_age_max, 'stale_command_steps': self.stale_steps,
+                'dropped_messages': self.dropped}
+        self.pub_status.publish(m.make_status(self.clock_steps.ns(k), SIMULATOR_STATUS, vals))
+
+    def _finish(self) -> None:
+        if self.done:
+            return
+        self.done = True
+        if self._rt_timer is not None:
+            self._rt_timer.cancel()
+        self._publish_status(final=True)
+        self.get_logger().info(f'finished at step {self.sim.step_index}')
+        if bool(self.get_parameter('exit_when_done').value):
+            self.context.try_shutdown()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node('simulator_node', SimulatorNode, args)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""The topic contract of the pipeline: names, types, publishers, subscribers and QoS, in one table.
+
+Plain data (no rclpy), so the recorder, the replay and the tests read the same table the nodes use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Qos:
+    """A QoS profile as plain data (rosbag2 stores it as YAML in metadata.yaml)."""
+
+    reliability: str = 'reliable'        # 'reliable' | 'best_effort'
+    durability: str = 'volatile'         # 'volatile' | 'transient_local'
+    depth: int = 100
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    msgtype: str          # ROS 2 type name, e.g. 'sensor_msgs/msg/JointState'
+    publisher: str
+    subscribers: tuple[str, ...]
+    qos: Qos
+    meaning: str
+
+
+# Lockstep needs every message delivered: RELIABLE everywhere, deep enough queues for the bag recorder to
+# absorb bursts. Transient-local on the step-by-step topics means a subscriber that matches a little late
+# still receives the first steps (discovery is asynchronous).
+DATA = Qos('reliable', 'transient_local', 200)
+CLOCK = Qos('reliable', 'transient_local', 1000)   # late joiners still get the first second
+
+TOPICS: tuple[Topic, ...] = (
+    Topic('/clock', 'rosgraph_msgs/msg/Clock', 'simulator_node', (), CLOCK, 'simulated time'),
+    Topic('/joint_states', 'sensor_msgs/msg/JointState', 'simulator_node', ('controller_node',), DATA,
+          'q, q̇ and the torque applied over the previous step (encoders)'),
+    Topic('/ee_twist', 'geometry_msgs/msg/TwistStamped', 'simulator_node', ('observer_node',), DATA,
+          'measured body twist of the camera frame (velocity sensor)'),
+    Topic('/ground_truth/ee_pose', 'geometry_msgs/msg/PoseStamped', 'simulator_node', ('landmark_node',), DATA,
+          'true camera pose; only the landmark node and evaluation may use it'),
+    Topic('/landmarks', 'sensor_msgs/msg/PointCloud2', 'landmark_node', ('observer_node',), DATA,
+          'camera-frame landmark positions (float64 x, y, z) and int32 id'),
+    Topic('/vslam/pose', 'geometry_msgs/msg/PoseStamped', 'observer_node', ('controller_node',), DATA,
+          'estimated camera pose in the base frame'),
+    Topic('/vslam/map', 'sensor_msgs/msg/PointCloud2', 'observer_node', (), DATA,
+          'estimated landmark positions in the base frame (lower rate)'),
+    Topic('/vslam/status', 'diagnostic_msgs/msg/DiagnosticArray', 'observer_node', ('controller_node',), DATA,
+          'observer potential U, jumps, visible count, staleness (every camera frame)'),
+    Topic('/controller/desired_pose', 'geometry_msgs/msg/PoseStamped', 'controller_node', (), DATA,
+          'the reference pose'),
+    Topic('/controller/status', 'diagnostic_msgs/msg/DiagnosticArray', 'controller_node', (), DATA,
+          'mode h, jumps, potential, saturation, hold (every camera frame and on every change)'),
+    Topic('/effort_command', 'sensor_msgs/msg/JointState', 'controller_node', ('simulator_node',), DATA,
+          'joint names + effort, stamped with the state it answers'),
+    Topic('/simulator/status', 'diagnostic_msgs/msg/DiagnosticArray', 'simulator_node', (), DATA,
+          'mode, step, deadline misses and command age (realtime)'),
+)
+
+BY_NAME = {t.name: t for t in TOPICS}
+
+# DiagnosticStatus names and KeyValue keys written by the nodes and read by the replay.
+OBSERVER_STATUS = 'vslam_observer'
+CONTROLLER_STATUS = 'vslam_controller'
+SIMULATOR_STATUS = 'vslam_simulator'
+
+# Topics the replay needs to rebuild a RunLog.
+REPLAY_REQUIRED = ('/ground_truth/ee_pose', '/controller/desired_pose', '/vslam/pose', '/effort_command',
+                   '/vslam/status', '/controller/status')
