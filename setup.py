@@ -32,7 +32,8 @@ setup(
         'ros-jazzy-common-interfaces',
     ],
     extras_require={
-        'test': ['pytest>=7', 'ruff>=0.4', 'example-robot-data'],
+        'test': ['pytest>=7', 'ruff>=0.4', 'example-robot-data', 'colcon-core', 'colcon-ros',
+                 'colcon-python-setup-py'],
     },
     zip_safe=True,
     maintainer='vslam_control maintainers',

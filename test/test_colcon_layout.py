@@ -1,0 +1,71 @@
+"""`colcon build` gives the `ros2 run` layout, and an installed node finds its config through the ament index."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+EXECUTABLES = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node', 'vslam_run', 'vslam_replay',
+               'vslam_sim')
+
+
+@pytest.fixture(scope='module')
+def install(tmp_path_factory):
+    if shutil.which('colcon') is None and not (Path(sys.executable).parent / 'colcon').exists():
+        pytest.skip('colcon is not installed')
+    colcon = shutil.which('colcon') or str(Path(sys.executable).parent / 'colcon')
+    ws = tmp_path_factory.mktemp('ws')
+    src = ws / 'src' / 'vslam_control'
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns('.git', '.venv*', 'build', 'install', 'log', 'out',
+                                                             '*.egg-info', '__pycache__', 'bags'))
+    proc = subprocess.run([colcon, 'build'], cwd=ws, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    log = (ws / 'log' / 'latest_build' / 'logger_all.log').read_text()
+    assert "type 'ros.ament_python'" in log          # catkin_pkg accepted package.xml (else: plain python)
+    return ws / 'install' / 'vslam_control'
+
+
+def test_executables_and_share_files_are_where_ros2_run_looks(install):
+    lib = install / 'lib' / 'vslam_control'
+    for exe in EXECUTABLES:
+        assert os.access(lib / exe, os.X_OK), exe
+    share = install / 'share' / 'vslam_control'
+    for rel in ('package.xml', 'config/paper.yaml', 'config/realistic.yaml', 'config/robots/long_arm.urdf'):
+        assert (share / rel).is_file(), rel
+    assert (install / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'vslam_control').is_file()
+
+
+def _installed_env(install: Path) -> dict:
+    site = next((install / 'lib').glob('python3*/site-packages'))
+    return dict(os.environ, AMENT_PREFIX_PATH=str(install), PYTHONPATH=str(site), ROS_DOMAIN_ID='229',
+                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+
+
+def test_installed_package_finds_config_through_the_ament_index(install, tmp_path):
+    code = ('from vslam_control.config import resolve_data_file; import vslam_control; '
+            "print(resolve_data_file('robots/long_arm.urdf')); print(vslam_control.__file__)")
+    proc = subprocess.run([sys.executable, '-c', code], env=_installed_env(install), capture_output=True, text=True,
+                          timeout=60, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    urdf, module = proc.stdout.split()
+    assert Path(urdf).resolve() == (install / 'share' / 'vslam_control' / 'config' / 'robots' /
+                                    'long_arm.urdf').resolve()
+    assert str(install) in module
+
+
+def test_installed_node_runs_like_ros2_run(install, tmp_path):
+    exe = install / 'lib' / 'vslam_control' / 'observer_node'
+    params = install / 'share' / 'vslam_control' / 'config' / 'paper.yaml'
+    proc = subprocess.Popen([str(exe), '--ros-args', '--params-file', str(params)], env=_installed_env(install),
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    assert proc.poll() is None, proc.communicate()[1]
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err

@@ -1,0 +1,202 @@
+"""The ROS 2 pipeline: lockstep equals the offline loop, realtime runs, recording, supervision, node CLI."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from vslam_control.bag import read_run_log
+from vslam_control.config import load_scenario
+from vslam_control.ros.topics import OBSERVER_STATUS
+from vslam_control.simulation import run_closed_loop
+
+RUN = [sys.executable, '-m', 'vslam_control.cli.run']
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def vslam_run(*args, timeout=240):
+    return subprocess.run([*RUN, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+def assert_matches_offline(bag: Path, duration: float, tol: float = 1e-9):
+    log, info = read_run_log(bag)
+    off = run_closed_loop(load_scenario('paper.yaml', [f'simulator.duration_s={duration}'])).log
+    n = len(off.t)
+    assert len(log.t) == n, info['message_counts']
+    for f in ('t', 'p_true', 'R_true', 'p_hat', 'R_hat', 'p_des', 'R_des', 'tau'):
+        diff = float(np.max(np.abs(getattr(log, f) - getattr(off, f))))
+        assert diff <= tol, f'{f} differs by {diff}'
+    assert np.array_equal(log.observer_jump_times, off.observer_jump_times)
+    np.testing.assert_allclose(log.observer_potential, off.observer_potential, rtol=1e-6, atol=1e-12)
+    return log, info
+
+
+@pytest.fixture(scope='module')
+def composed_bag(tmp_path_factory):
+    bag = tmp_path_factory.mktemp('bags') / 'composed'
+    proc = vslam_run('--composed', '--duration', '1.5', '--bag', str(bag))
+    assert proc.returncode == 0, proc.stderr
+    return bag, proc
+
+
+def test_lockstep_composed_run_reproduces_the_offline_loop(composed_bag):
+    bag, proc = composed_bag
+    log, info = assert_matches_offline(bag, 1.5)
+    counts = info['message_counts']
+    for topic in ('/ground_truth/ee_pose', '/vslam/pose', '/effort_command', '/joint_states', '/ee_twist',
+                  '/controller/desired_pose', '/clock'):
+        assert counts[topic] == 1500, topic              # every message of every step is in the bag
+    assert counts['/landmarks'] == counts['/vslam/status'] == 150
+    assert 'tracking.rms_position_error_m' in proc.stdout   # the replay's metrics table is printed
+
+
+def test_bag_is_rosbag2_v9_mcap_with_qos(composed_bag):
+    bag, _ = composed_bag
+    meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert meta['version'] == 9 and meta['storage_identifier'] == 'mcap'
+    topics = {t['topic_metadata']['name']: t['topic_metadata'] for t in meta['topics_with_message_count']}
+    assert topics['/landmarks']['type'] == 'sensor_msgs/msg/PointCloud2'
+    assert 'reliable' in str(topics['/effort_command']['offered_qos_profiles'])
+    assert list(bag.glob('*.mcap'))
+
+
+def test_replay_writes_metrics_and_figures(composed_bag, tmp_path):
+    bag, _ = composed_bag
+    out = tmp_path / 'replay'
+    proc = subprocess.run([sys.executable, '-m', 'vslam_control.cli.replay', str(bag), '--out', str(out), '--csv'],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert (out / 'metrics.json').is_file() and (out / 'timeseries.csv').is_file()
+    assert len(list(out.glob('fig*.png'))) == 5
+
+
+def test_lockstep_separate_processes_reproduce_the_offline_loop(tmp_path):
+    bag = tmp_path / 'separate'
+    proc = vslam_run('--duration', '0.8', '--bag', str(bag), '--no-metrics')
+    assert proc.returncode == 0, proc.stderr
+    assert_matches_offline(bag, 0.8)
+
+
+def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
+    bag = tmp_path / 'rt'
+    proc = vslam_run('--composed', '--mode', 'realtime', '--duration', '1.0', '--bag', str(bag), '--no-metrics')
+    assert proc.returncode == 0, proc.stderr
+    from rosbags.highlevel import AnyReader
+
+    from vslam_control.ros.messages import status_values
+    last = None
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == '/simulator/status']
+        for c, _, raw in reader.messages(connections=conns):
+            last = status_values(reader.deserialize(raw, c.msgtype), 'vslam_simulator')
+    assert last['mode'] == 'realtime' and last['done'] == 'true'
+    assert int(last['deadline_misses']) >= 0 and int(last['command_age_max_steps']) >= 1
+    log, _ = read_run_log(bag)
+    assert np.all(np.isfinite(log.tau)) and len(log.t) > 500
+
+
+def test_bad_configuration_exits_2_before_anything_starts(tmp_path):
+    bag = tmp_path / 'never'
+    proc = vslam_run('--set', 'observer.k_o=-1', '--bag', str(bag))
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [proc.stderr.strip()] and 'observer_node.k_o' in proc.stderr
+    assert not bag.exists()
+
+
+def _children(pid: int) -> dict[int, str]:
+    out = {}
+    for d in Path('/proc').iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            status = (d / 'status').read_text()
+            cmd = (d / 'cmdline').read_bytes().replace(b'\0', b' ').decode()
+        except OSError:
+            continue
+        ppid = int(next(line.split()[1] for line in status.splitlines() if line.startswith('PPid:')))
+        if ppid == pid:
+            out[int(d.name)] = cmd
+    return out
+
+
+def _wait_for_progress(proc, timeout=60.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        line = proc.stderr.readline()
+        if 'simulated' in line:
+            return
+    raise AssertionError('no progress from vslam_run')
+
+
+def test_a_dying_node_is_named_and_the_bag_is_closed(tmp_path):
+    bag = tmp_path / 'crash'
+    proc = subprocess.Popen([*RUN, '--duration', '30', '--bag', str(bag), '--no-metrics'], stderr=subprocess.PIPE,
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        _wait_for_progress(proc)
+        victims = [p for p, cmd in _children(proc.pid).items() if 'observer_node' in cmd]
+        assert victims
+        os.kill(victims[0], signal.SIGKILL)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1
+    assert 'observer_node exited with code -9' in err
+    assert (bag / 'metadata.yaml').is_file()
+
+
+def test_sigint_stops_cleanly_and_leaves_a_readable_bag(tmp_path):
+    bag = tmp_path / 'interrupted'
+    proc = subprocess.Popen([*RUN, '--composed', '--duration', '30', '--bag', str(bag), '--no-metrics'],
+                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        _wait_for_progress(proc)
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130
+    log, info = read_run_log(bag)
+    assert len(log.t) > 100 and info['message_counts']['/ground_truth/ee_pose'] == len(log.t)
+
+
+@pytest.mark.parametrize('module', ['simulator_node', 'landmark_node', 'observer_node', 'controller_node'])
+def test_each_node_runs_alone_and_stops_on_ctrl_c(module):
+    env = dict(os.environ, ROS_DOMAIN_ID='231', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    proc = subprocess.Popen([sys.executable, '-m', f'vslam_control.ros.{module}', '--ros-args', '--params-file',
+                             str(ROOT / 'config' / 'paper.yaml')], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(4.0)
+    assert proc.poll() is None, proc.communicate()[1]
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    assert 'Traceback' not in err
+
+
+def test_a_node_with_a_bad_parameter_exits_2_with_one_line():
+    proc = subprocess.run([sys.executable, '-m', 'vslam_control.ros.observer_node', '--ros-args', '--params-file',
+                           str(ROOT / 'config' / 'paper.yaml'), '-p', 'observer_node:variant:=fancy'],
+                          capture_output=True, text=True, timeout=60, env=dict(os.environ, ROS_DOMAIN_ID='230'))
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and 'observer_node.variant' in lines[0]
+
+
+def test_observer_status_is_published_on_camera_frames(composed_bag):
+    from rosbags.highlevel import AnyReader
+
+    from vslam_control.ros.messages import status_values
+    bag, _ = composed_bag
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == '/vslam/status']
+        vals = [status_values(reader.deserialize(raw, c.msgtype), OBSERVER_STATUS)
+                for c, _, raw in reader.messages(connections=conns)]
+    assert {'potential', 'jumps', 'visible_map', 'staleness_s', 'mode'} <= set(vals[0])
+    assert int(vals[-1]['visible_map']) > 0 and vals[-1]['mode'] == 'corrected'
