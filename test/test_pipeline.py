@@ -54,6 +54,7 @@ def test_lockstep_composed_run_reproduces_the_offline_loop(composed_bag):
         assert counts[topic] == 1500, topic              # every message of every step is in the bag
     assert counts['/landmarks'] == counts['/vslam/status'] == 150
     assert 'tracking.rms_position_error_m' in proc.stdout   # the replay's metrics table is printed
+    assert 'bag complete' in proc.stderr
 
 
 def test_bag_is_rosbag2_v9_mcap_with_qos(composed_bag):
@@ -78,9 +79,69 @@ def test_replay_writes_metrics_and_figures(composed_bag, tmp_path):
 
 def test_lockstep_separate_processes_reproduce_the_offline_loop(tmp_path):
     bag = tmp_path / 'separate'
-    proc = vslam_run('--duration', '0.8', '--bag', str(bag), '--no-metrics')
+    proc = vslam_run('--duration', '2.0', '--bag', str(bag), '--no-metrics')
     assert proc.returncode == 0, proc.stderr
-    assert_matches_offline(bag, 0.8)
+    assert_matches_offline(bag, 2.0)
+    assert_bag_complete(bag)
+
+
+def assert_bag_complete(bag: Path):
+    """Per topic, the bag holds exactly what its node reports it published."""
+    import json
+
+    report = json.loads((bag / 'vslam_run_report.json').read_text())
+    assert len(report['reporting_nodes']) == 4
+    _, info = read_run_log(bag)
+    for topic, n in report['published'].items():
+        assert info['message_counts'].get(topic, 0) == n, topic
+    assert report['lost'] == {}
+
+
+def test_composed_bag_is_complete_and_decodes_with_rosbags_and_mcap(composed_bag):
+    from mcap_ros2.reader import read_ros2_messages
+    from rosbags.highlevel import AnyReader
+
+    bag, _ = composed_bag
+    assert_bag_complete(bag)
+    with AnyReader([bag]) as reader:
+        n_rosbags = sum(1 for c, _, raw in reader.messages() if reader.deserialize(raw, c.msgtype) is not None)
+    mcap_file = next(bag.glob('*.mcap'))
+    n_mcap = sum(1 for msg in read_ros2_messages(str(mcap_file)) if msg.ros_msg is not None)
+    total = sum(yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+                ['message_count'] for _ in [0])
+    assert n_rosbags == n_mcap == total > 10000
+
+
+def test_replay_metrics_and_figures_equal_the_offline_tool(composed_bag, tmp_path):
+    from matplotlib.image import imread
+
+    from vslam_control.metrics import compute_metrics
+    from vslam_control.plots import make_figures
+
+    bag, _ = composed_bag
+    log, _ = read_run_log(bag)
+    off = run_closed_loop(load_scenario('paper.yaml', ['simulator.duration_s=1.5'])).log
+    m_bag, m_off = compute_metrics(log), compute_metrics(off)
+
+    def flat(d, prefix=''):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, prefix + k + '.')
+            else:
+                yield prefix + k, v
+    a, b = dict(flat(m_bag)), dict(flat(m_off))
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], float) and isinstance(b[k], float):
+            assert abs(a[k] - b[k]) <= 1e-9, k
+        else:
+            assert a[k] == b[k], k
+    fa = make_figures(log, tmp_path / 'bag')
+    fb = make_figures(off, tmp_path / 'off')
+    for x, y in zip(fa, fb):
+        ia, ib = imread(x), imread(y)
+        assert ia.shape == ib.shape
+        assert np.mean(np.any(ia != ib, axis=-1)) < 1e-4, x.name
 
 
 def test_realtime_mode_runs_and_reports_deadlines(tmp_path):

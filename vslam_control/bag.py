@@ -53,6 +53,7 @@ REPLAY_TYPES: dict[str, str] = {
     '/vslam/status': DIAGNOSTICS,
     '/controller/status': DIAGNOSTICS,
     '/vslam/map': POINT_CLOUD,
+    '/ground_truth/landmarks': POINT_CLOUD,
 }
 
 
@@ -190,6 +191,7 @@ class _Streams:
         self.obs: list[tuple[int, dict[str, str]]] = []
         self.ctl: list[tuple[int, dict[str, str]]] = []
         self.map_msg = None
+        self.landmarks_msg = None
         self.unnamed_status = 0
 
     def handler(self, topic: str) -> Callable[[object], None]:
@@ -210,6 +212,8 @@ class _Streams:
             return functools.partial(self._status, self.ctl, tp.CONTROLLER_STATUS)
         if topic == '/vslam/map':
             return self._map
+        if topic == '/ground_truth/landmarks':
+            return self._landmarks
         raise KeyError(topic)
 
     def _effort(self, msg) -> None:
@@ -227,6 +231,9 @@ class _Streams:
 
     def _map(self, msg) -> None:
         self.map_msg = msg
+
+    def _landmarks(self, msg) -> None:
+        self.landmarks_msg = msg
 
 
 def _open_reader(bag: Path):
@@ -385,6 +392,13 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
             raise ConfigError('bag', f'{bag}: bad /vslam/map message: {exc}') from None
         map_estimate = pts[np.argsort(ids, kind='stable')]
 
+    landmarks = None
+    if streams.landmarks_msg is not None:
+        try:
+            landmarks = point_cloud_to_arrays(streams.landmarks_msg)[1]   # in the order the landmark node has them
+        except MessageError as exc:
+            raise ConfigError('bag', f'{bag}: bad /ground_truth/landmarks message: {exc}') from None
+
     scenario = custom.get(SCENARIO_KEY) or bag.resolve().name
     log = RunLog(
         t=t, p_true=p_true[first:], R_true=r_true[first:], p_des=p_des[idx['/controller/desired_pose']],
@@ -392,7 +406,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
         R_hat=r_hat[idx['/vslam/pose']], tau=tau[idx['/effort_command']], tau_max=tau_max, joint_names=names,
         observer_potential=observer_potential, controller_potential=controller_potential,
         observer_jump_times=_jump_times(obs), controller_jump_times=_jump_times(ctl),
-        window=(float(window[0]), float(window[1])), scenario=scenario, landmarks=None, map_estimate=map_estimate,
+        window=(float(window[0]), float(window[1])), scenario=scenario, landmarks=landmarks, map_estimate=map_estimate,
         hold_release_time=hold[-1] if hold else None)
     try:
         log.validate()

@@ -56,10 +56,16 @@ def _log_y_if_positive(ax, *series: np.ndarray) -> None:
         ax.set_yscale('log')
 
 
-def _positive(x: np.ndarray) -> np.ndarray:
-    """Zeros would be dropped silently on a log axis; make that explicit with NaN gaps."""
+# Below these a log plot shows only round-off (e.g. the 1e-16 of a quaternion round trip through a bag), so
+# values are drawn at the floor: a bag replay and the offline run then give the same picture.
+ERROR_FLOOR = 1e-12       # m, and ‖R − R̂‖_F
+POTENTIAL_FLOOR = 1e-20   # U ~ error²
+
+
+def _positive(x: np.ndarray, floor: float) -> np.ndarray:
+    """Values for a log axis: below ``floor`` (zeros included) drawn at the floor; NaN stays a gap."""
     x = np.asarray(x, dtype=float).copy()
-    x[~(x > 0.0)] = np.nan
+    x[np.isfinite(x) & (x < floor)] = floor
     return x
 
 
@@ -106,7 +112,7 @@ def _fig4(log: RunLog, err: dict[str, np.ndarray], path: Path) -> Path:
             (axes[0], 'position_estimation_m', r'$\|p - \hat p\|$ [m]'),
             (axes[1], 'rotation_estimation_fro', r'$\|R - \hat R\|_F$'),
         ):
-            ax.plot(t, _positive(err[key]), color='tab:blue', linewidth=1.0)
+            ax.plot(t, _positive(err[key], ERROR_FLOOR), color='tab:blue', linewidth=1.0)
             _log_y_if_positive(ax, err[key])
             _mark_times(ax, log.observer_jump_times, 'tab:red', 'observer jump')
             _mark_context(ax, log, shade_window=False)
@@ -178,7 +184,7 @@ def _fig7(log: RunLog, path: Path) -> Path:
         ):
             pot = np.asarray(pot, dtype=float)
             ok = np.isfinite(pot)  # the observer potential is NaN between camera updates: connect the updates
-            ax.plot(t[ok], _positive(pot[ok]), color='tab:blue', linewidth=1.0, label=f'U ({name})')
+            ax.plot(t[ok], _positive(pot[ok], POTENTIAL_FLOOR), color='tab:blue', linewidth=1.0, label=f'U ({name})')
             _log_y_if_positive(ax, pot)
             _mark_times(ax, jumps, 'tab:red', f'{name} jump')
             ax.set_ylabel(f'{name} potential')

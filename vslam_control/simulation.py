@@ -277,7 +277,8 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         observer_potential=u_obs, controller_potential=u_ctl,
         observer_jump_times=np.asarray(obs_jumps), controller_jump_times=np.asarray(ctl_jumps),
         window=traj.window, scenario=scn.name, landmarks=cam.positions.copy(),
-        map_estimate=observer.map_positions() if observer.landmark_ids else None,
+        map_estimate=(observer.map_positions()[np.argsort(observer.landmark_ids, kind='stable')]
+                      if observer.landmark_ids else None),
         hold_release_time=controller.hold_release_time)
     extra = {'nonfinite_torques': controller.nonfinite_count, 'observer_gain_clamps': observer.gain_clamps,
              'q_final': q_log[-1].tolist() if n else [], 'hold_released': controller.hold_release_time is not None}

@@ -91,8 +91,8 @@ class DomainLock:
         self._fh.close()
 
 
-def write_params(scn, mode: str, path: Path) -> None:
-    """The validated scenario as a ROS 2 parameter file: absolute robot path, mode, no empty lists."""
+def write_params(scn, mode: str, path: Path, report_dir: Path) -> None:
+    """The validated scenario as a ROS 2 parameter file: absolute robot path, mode, reports, no empty lists."""
     params = scn.to_ros_params()
     shared = params[SHARED]['ros__parameters']
     shared['robot_file'] = str(scn.resolve(shared['robot_file']).resolve())
@@ -102,6 +102,7 @@ def write_params(scn, mode: str, path: Path) -> None:
             del values[key]                          # rcl cannot type an empty list; the schema default applies
         if section != SHARED:
             values['mode'] = mode
+            values['report_file'] = str(report_dir / f'{section}.json')
     params['simulator_node']['ros__parameters']['expected_recorders'] = 1
     path.write_text(yaml.safe_dump(params, sort_keys=False))
 
@@ -197,7 +198,8 @@ def _run(args) -> int:
     with tempfile.TemporaryDirectory(prefix='vslam_run_') as tmp:
         tmpdir = Path(tmp)
         params = tmpdir / 'params.yaml'
-        write_params(scn, args.mode, params)
+        (tmpdir / 'reports').mkdir()
+        write_params(scn, args.mode, params, tmpdir / 'reports')
         profile = tmpdir / 'fastdds_profile.xml'
         profile.write_text(FAST_DISCOVERY_PROFILE)
         os.environ.update({'ROS_DOMAIN_ID': str(lock.domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
@@ -280,6 +282,9 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     counts = dict(recorder.counts)
     print(f'vslam_run: recorded {sum(counts.values())} messages on {sum(1 for v in counts.values() if v)} topics '
           f'to {bag}', file=sys.stderr)
+    completeness = _check_completeness(tmpdir / 'reports', counts, bag)
+    if completeness:
+        print(f'vslam_run: {completeness}', file=sys.stderr)
     if failure is not None:
         print(f'vslam_run: error: {failure}', file=sys.stderr)
         return 130 if stop_signal and stop_signal[0] == signal.SIGINT else 1
@@ -291,6 +296,29 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
         print(format_table(compute_metrics(log)))
         print(f'replay with: vslam_replay {bag} --out out/{bag.name}')
     return 0
+
+
+def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path) -> str:
+    """Compare what each node says it published with what the bag holds; write both next to the bag's data."""
+    import json
+
+    published: dict[str, int] = {}
+    nodes = []
+    for f in sorted(report_dir.glob('*.json')):
+        try:
+            rep = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        nodes.append(rep.get('node', f.stem))
+        published.update(rep.get('published', {}))
+    if not published:
+        return 'no node reported its published counts (killed?)'
+    lost = {t: n - recorded.get(t, 0) for t, n in published.items() if recorded.get(t, 0) < n}
+    report = {'published': published, 'recorded': recorded, 'lost': lost, 'reporting_nodes': nodes}
+    (bag / 'vslam_run_report.json').write_text(json.dumps(report, indent=2) + '\n')
+    if lost:
+        return 'messages missing from the bag: ' + ', '.join(f'{t} {n}' for t, n in lost.items())
+    return f'bag complete: all {sum(published.values())} published messages recorded ({len(nodes)} nodes reported)'
 
 
 if __name__ == '__main__':

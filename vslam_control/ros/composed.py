@@ -42,6 +42,7 @@ def main(args: list[str] | None = None) -> int:
         return max(int(getattr(n, 'exit_code', 0)) for n in nodes)
     finally:
         for n in nodes:
+            n.on_shutdown()
             n.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()

@@ -13,15 +13,14 @@ import math
 import sys
 
 import numpy as np
-from rclpy.node import Node
 
 from ..simulation import build_controller, build_robot
 from . import messages as m
-from .node_common import StepClock, declare_scenario, run_node, topic_qos
+from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
 from .topics import CONTROLLER_STATUS, OBSERVER_STATUS
 
 
-class ControllerNode(Node):
+class ControllerNode(PipelineNode):
     def __init__(self, **kwargs):
         super().__init__('controller_node', **kwargs)
         self.scn, self.mode = declare_scenario(self, 'controller_node')
@@ -37,11 +36,9 @@ class ControllerNode(Node):
         self.k_next = 0
         self.dropped = 0
         self._last_holding: bool | None = None
-        self.pub_cmd = self.create_publisher(m.msg_class('JointState'), '/effort_command', topic_qos('/effort_command'))
-        self.pub_des = self.create_publisher(m.msg_class('PoseStamped'), '/controller/desired_pose',
-                                             topic_qos('/controller/desired_pose'))
-        self.pub_status = self.create_publisher(m.msg_class('DiagnosticArray'), '/controller/status',
-                                                topic_qos('/controller/status'))
+        self.pub_cmd = self.counted_publisher(m.msg_class('JointState'), '/effort_command')
+        self.pub_des = self.counted_publisher(m.msg_class('PoseStamped'), '/controller/desired_pose')
+        self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/controller/status')
         self.create_subscription(m.msg_class('JointState'), '/joint_states', self._on_joints,
                                  topic_qos('/joint_states'))
         self.create_subscription(m.msg_class('PoseStamped'), '/vslam/pose', self._on_pose, topic_qos('/vslam/pose'))

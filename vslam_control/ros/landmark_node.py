@@ -9,14 +9,12 @@ from __future__ import annotations
 
 import sys
 
-from rclpy.node import Node
-
 from ..simulation import build_landmark_sensor
 from . import messages as m
-from .node_common import StepClock, declare_scenario, run_node, topic_qos
+from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
 
 
-class LandmarkNode(Node):
+class LandmarkNode(PipelineNode):
     def __init__(self, **kwargs):
         super().__init__('landmark_node', **kwargs)
         self.scn, self.mode = declare_scenario(self, 'landmark_node')
@@ -25,9 +23,13 @@ class LandmarkNode(Node):
         self.camera_frame = self.scn.sections['/**']['camera_frame']
         self.last_k = -1
         self.dropped = 0
-        self.pub = self.create_publisher(m.msg_class('PointCloud2'), '/landmarks', topic_qos('/landmarks'))
+        self.pub = self.counted_publisher(m.msg_class('PointCloud2'), '/landmarks')
         self.create_subscription(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose,
                                  topic_qos('/ground_truth/ee_pose'))
+        # The true world, once, for evaluation (transient-local: a recorder that joins later still gets it).
+        self.pub_truth = self.counted_publisher(m.msg_class('PointCloud2'), '/ground_truth/landmarks')
+        self.pub_truth.publish(m.make_point_cloud(0, self.scn.sections['/**']['base_frame'], self.camera.ids,
+                                                  self.camera.positions))
 
     def _on_pose(self, msg) -> None:
         ns = m.ns_from_stamp(msg.header.stamp)

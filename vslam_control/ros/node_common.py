@@ -109,9 +109,7 @@ def run_node(name: str, make: Callable[[], Node], args: list[str] | None = None)
         return int(getattr(node, 'exit_code', 0))
     finally:
         if node is not None:
-            on_shutdown = getattr(node, 'on_shutdown', None)
-            if on_shutdown is not None:
-                on_shutdown()
+            node.on_shutdown()
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
@@ -126,6 +124,43 @@ def spin(executor, context=None) -> None:
     ctx = context or rclpy.get_default_context()
     while ctx.ok():
         executor.spin_once(timeout_sec=0.1)
+
+
+class CountedPublisher:
+    """A publisher that counts what it sent, so a run can prove the bag holds every published message."""
+
+    def __init__(self, pub, counts: dict[str, int], topic: str):
+        self._pub, self._counts, self._topic = pub, counts, topic
+        counts[topic] = 0
+
+    def publish(self, msg) -> None:
+        self._pub.publish(msg)
+        self._counts[self._topic] += 1
+
+    def get_subscription_count(self) -> int:
+        return self._pub.get_subscription_count()
+
+
+class PipelineNode(Node):
+    """Base of the four nodes: counted publishers and a shutdown report of what was published."""
+
+    def __init__(self, name: str, **kwargs):
+        super().__init__(name, **kwargs)
+        self.published: dict[str, int] = {}
+        self.declare_parameter('report_file', '', ParameterDescriptor(
+            description='write the published message counts here as JSON on shutdown (empty: do not)'))
+
+    def counted_publisher(self, msg_type, topic: str) -> CountedPublisher:
+        return CountedPublisher(self.create_publisher(msg_type, topic, topic_qos(topic)), self.published, topic)
+
+    def on_shutdown(self) -> None:
+        import json
+
+        self.get_logger().info('published ' + ', '.join(f'{t}={n}' for t, n in self.published.items()))
+        path = self.get_parameter('report_file').value
+        if path:
+            with open(path, 'w') as fh:
+                json.dump({'node': self.get_name(), 'published': self.published}, fh)
 
 
 class StepClock:

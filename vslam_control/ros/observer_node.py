@@ -13,18 +13,17 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from rclpy.node import Node
 
 from ..errors import ConfigError
 from ..simulation import build_observer
 from . import messages as m
-from .node_common import StepClock, declare_scenario, run_node, topic_qos
+from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
 from .topics import OBSERVER_STATUS
 
-MAP_EVERY_FRAMES = 10
+MAP_EVERY_FRAMES = 1      # the map changes only on camera frames: publish it on each (10x below the pose rate)
 
 
-class ObserverNode(Node):
+class ObserverNode(PipelineNode):
     def __init__(self, **kwargs):
         super().__init__('observer_node', **kwargs)
         self.scn, self.mode = declare_scenario(self, 'observer_node')
@@ -41,10 +40,9 @@ class ObserverNode(Node):
         self.frames_done = 0
         self.t_last_measured: float | None = None
         self.dropped = 0
-        self.pub_pose = self.create_publisher(m.msg_class('PoseStamped'), '/vslam/pose', topic_qos('/vslam/pose'))
-        self.pub_map = self.create_publisher(m.msg_class('PointCloud2'), '/vslam/map', topic_qos('/vslam/map'))
-        self.pub_status = self.create_publisher(m.msg_class('DiagnosticArray'), '/vslam/status',
-                                                topic_qos('/vslam/status'))
+        self.pub_pose = self.counted_publisher(m.msg_class('PoseStamped'), '/vslam/pose')
+        self.pub_map = self.counted_publisher(m.msg_class('PointCloud2'), '/vslam/map')
+        self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/vslam/status')
         self.create_subscription(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist, topic_qos('/ee_twist'))
         self.create_subscription(m.msg_class('PointCloud2'), '/landmarks', self._on_landmarks,
                                  topic_qos('/landmarks'))
@@ -110,7 +108,7 @@ class ObserverNode(Node):
         self.pub_status.publish(m.make_status(ns, OBSERVER_STATUS, vals, level=0 if n else 1,
                                               message='' if n else 'no landmarks visible: velocity only'))
         self.frames_done += 1
-        if self.frames_done % MAP_EVERY_FRAMES == 1 and self.observer.landmark_ids:
+        if self.frames_done % MAP_EVERY_FRAMES == 0 and self.observer.landmark_ids:
             self.pub_map.publish(m.make_point_cloud(ns, self.base_frame, np.array(self.observer.landmark_ids),
                                                     self.observer.map_positions()))
 

@@ -12,16 +12,15 @@ import time
 
 import numpy as np
 from rclpy.clock import Clock, ClockType
-from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from ..simulation import build_robot, build_simulator
 from . import messages as m
-from .node_common import StepClock, declare_scenario, run_node, topic_qos
+from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
 from .topics import SIMULATOR_STATUS, TOPICS
 
 
-class SimulatorNode(Node):
+class SimulatorNode(PipelineNode):
     def __init__(self, **kwargs):
         super().__init__('simulator_node', **kwargs)
         self.scn, self.mode = declare_scenario(self, 'simulator_node')
@@ -39,13 +38,11 @@ class SimulatorNode(Node):
         self.done = False
         self.exit_code = 0
 
-        self.pub_clock = self.create_publisher(ClockMsg, '/clock', topic_qos('/clock'))
-        self.pub_js = self.create_publisher(m.msg_class('JointState'), '/joint_states', topic_qos('/joint_states'))
-        self.pub_twist = self.create_publisher(m.msg_class('TwistStamped'), '/ee_twist', topic_qos('/ee_twist'))
-        self.pub_gt = self.create_publisher(m.msg_class('PoseStamped'), '/ground_truth/ee_pose',
-                                            topic_qos('/ground_truth/ee_pose'))
-        self.pub_status = self.create_publisher(m.msg_class('DiagnosticArray'), '/simulator/status',
-                                                topic_qos('/simulator/status'))
+        self.pub_clock = self.counted_publisher(ClockMsg, '/clock')
+        self.pub_js = self.counted_publisher(m.msg_class('JointState'), '/joint_states')
+        self.pub_twist = self.counted_publisher(m.msg_class('TwistStamped'), '/ee_twist')
+        self.pub_gt = self.counted_publisher(m.msg_class('PoseStamped'), '/ground_truth/ee_pose')
+        self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/simulator/status')
         self.create_subscription(m.msg_class('JointState'), '/effort_command', self._on_command,
                                  topic_qos('/effort_command'))
         # realtime bookkeeping

@@ -41,6 +41,8 @@ TOPICS: tuple[Topic, ...] = (
           'measured body twist of the camera frame (velocity sensor)'),
     Topic('/ground_truth/ee_pose', 'geometry_msgs/msg/PoseStamped', 'simulator_node', ('landmark_node',), DATA,
           'true camera pose; only the landmark node and evaluation may use it'),
+    Topic('/ground_truth/landmarks', 'sensor_msgs/msg/PointCloud2', 'landmark_node', (), Qos('reliable',
+          'transient_local', 1), 'true base-frame landmark and anchor positions with ids, once (evaluation only)'),
     Topic('/landmarks', 'sensor_msgs/msg/PointCloud2', 'landmark_node', ('observer_node',), DATA,
           'camera-frame landmark positions (float64 x, y, z) and int32 id'),
     Topic('/vslam/pose', 'geometry_msgs/msg/PoseStamped', 'observer_node', ('controller_node',), DATA,

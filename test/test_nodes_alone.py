@@ -1,0 +1,141 @@
+"""Each node on its own answers on its topics: a probe node in this process plays the rest of the pipeline."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PARAMS = str(ROOT / 'config' / 'paper.yaml')
+Q0 = [0.0, -0.9, 1.2, 0.0, -0.3, 0.0]
+NAMES = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']
+
+
+@pytest.fixture
+def probe(request):
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from vslam_control.ros import messages as m
+    from vslam_control.ros.node_common import topic_qos
+    from vslam_control.ros.topics import TOPICS
+
+    domain = 200 + request.node.callspec.params.get('idx', 0) if hasattr(request.node, 'callspec') else 200
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = Node('probe', context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    received: dict[str, list] = {t.name: [] for t in TOPICS}
+    pubs = {}
+    for t in TOPICS:
+        cls = m.msg_class(t.msgtype.rsplit('/', 1)[-1])
+        node.create_subscription(cls, t.name, received[t.name].append, topic_qos(t.name))
+        pubs[t.name] = node.create_publisher(cls, t.name, topic_qos(t.name))
+
+    class Probe:
+        def __init__(self):
+            self.m, self.received, self.pubs, self.domain = m, received, pubs, domain
+            self.proc = None
+
+        def start(self, module):
+            env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+            self.proc = subprocess.Popen([sys.executable, '-m', f'vslam_control.ros.{module}', '--ros-args',
+                                          '--params-file', PARAMS, '-p', 'use_sim_time:=false'], env=env,
+                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+        def wait_for(self, topic, pred=lambda msg: True, timeout=30.0):
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < timeout:
+                ex.spin_once(timeout_sec=0.05)
+                for msg in received[topic]:
+                    if pred(msg):
+                        return msg
+                assert self.proc.poll() is None, self.proc.communicate()[1]
+            raise AssertionError(f'nothing on {topic} within {timeout} s')
+
+    pr = Probe()
+    yield pr
+    if pr.proc is not None and pr.proc.poll() is None:
+        pr.proc.send_signal(signal.SIGINT)
+        _, err = pr.proc.communicate(timeout=20)
+        assert pr.proc.returncode == 0, err
+    ex.shutdown()
+    node.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def _stamp(msg):
+    return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+
+
+def _camera_pose():
+    from vslam_control.config import load_scenario
+    from vslam_control.simulation import build_robot
+    return build_robot(load_scenario('paper.yaml')).camera_pose(np.array(Q0))
+
+
+@pytest.mark.parametrize('idx', [1])
+def test_landmark_node_answers_a_pose_with_landmarks(probe, idx):
+    probe.start('landmark_node')
+    R, p = _camera_pose()
+    time.sleep(1.0)
+    probe.pubs['/ground_truth/ee_pose'].publish(probe.m.make_pose_stamped(0, 'base_link', R, p))
+    msg = probe.wait_for('/landmarks', lambda x: _stamp(x) == 0)
+    ids, pts = probe.m.point_cloud_to_arrays(msg)
+    assert len(ids) >= 10 and msg.header.frame_id == 'camera'
+    truth = probe.wait_for('/ground_truth/landmarks')
+    assert len(probe.m.point_cloud_to_arrays(truth)[0]) == 24
+
+
+@pytest.mark.parametrize('idx', [2])
+def test_observer_node_answers_twist_and_landmarks_with_a_pose(probe, idx):
+    probe.start('observer_node')
+    time.sleep(1.0)
+    R, p = _camera_pose()
+    anchors = np.array([[5.0, -1.0, 0.5], [5.5, 1.0, 0.7], [4.8, 0.3, 2.3], [6.0, -0.4, 1.8]])
+    pts = (anchors - p) @ R
+    probe.pubs['/ee_twist'].publish(probe.m.make_twist_stamped(0, 'camera', np.zeros(6)))
+    probe.pubs['/landmarks'].publish(probe.m.make_point_cloud(0, 'camera', np.array([100, 101, 102, 103]), pts))
+    pose = probe.wait_for('/vslam/pose', lambda x: _stamp(x) == 0)
+    status = probe.wait_for('/vslam/status', lambda x: _stamp(x) == 0)
+    vals = probe.m.status_values(status, 'vslam_observer')
+    assert float(vals['potential']) > 0 and vals['visible_anchors'] == '4'
+    _, p_hat = probe.m.pose_to_arrays(pose.pose)
+    # X̂_0 is the configured initial estimate after this frame's correction (and jump): it has moved
+    assert np.all(np.isfinite(p_hat)) and not np.allclose(p_hat, [3.6, 1.0, 0.0])
+
+
+@pytest.mark.parametrize('idx', [3])
+def test_controller_node_answers_a_state_with_a_torque(probe, idx):
+    probe.start('controller_node')
+    time.sleep(1.0)
+    R, p = _camera_pose()
+    probe.pubs['/vslam/status'].publish(probe.m.make_status(0, 'vslam_observer', {'potential': 1e-9,
+                                                                                   'measurements': 24}))
+    probe.pubs['/vslam/pose'].publish(probe.m.make_pose_stamped(0, 'base_link', R, p))
+    probe.pubs['/joint_states'].publish(probe.m.make_joint_state(0, NAMES, Q0, [0.0] * 6, [0.0] * 6))
+    cmd = probe.wait_for('/effort_command', lambda x: _stamp(x) == 0)
+    tau = probe.m.joint_vector(cmd, 'effort', NAMES)
+    assert np.all(np.isfinite(tau)) and abs(tau[1]) > 1000         # holds the heavy boom against gravity
+    probe.wait_for('/controller/desired_pose', lambda x: _stamp(x) == 0)
+
+
+@pytest.mark.parametrize('idx', [4])
+def test_simulator_node_steps_when_answered(probe, idx):
+    probe.start('simulator_node')
+    js0 = probe.wait_for('/joint_states', lambda x: _stamp(x) == 0)
+    assert np.allclose(probe.m.joint_vector(js0, 'position', NAMES), Q0)
+    probe.wait_for('/ee_twist', lambda x: _stamp(x) == 0)
+    probe.wait_for('/clock')
+    probe.pubs['/effort_command'].publish(probe.m.make_joint_state(0, NAMES, effort=[0.0] * 6))
+    js1 = probe.wait_for('/joint_states', lambda x: _stamp(x) == 1_000_000)
+    q1 = probe.m.joint_vector(js1, 'position', NAMES)
+    assert not np.allclose(q1, Q0, atol=0, rtol=0)          # zero torque: the boom starts to fall
