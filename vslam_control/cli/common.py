@@ -40,3 +40,18 @@ def prepare_out_dir(name: str, out: str) -> Path:
     except OSError as exc:
         raise ConfigError('--out', f'cannot create {path}: {exc.strerror}') from None
     return path
+
+
+def write_run_outputs(out: Path, log, metrics: dict, figures: bool, warnings: list[str]) -> None:
+    """What vslam_sim and vslam_replay both leave in --out: log.npz, metrics.json, figures, and the table."""
+    from ..metrics import format_table, save_log
+
+    save_log(log, out / 'log.npz')
+    write_json_atomic(out / 'metrics.json', metrics)
+    if figures:
+        from ..plots import make_figures
+        make_figures(log, out)
+    print(format_table(metrics))
+    for warning in warnings:
+        print(f'warning: {warning}', file=sys.stderr)
+    print(f'wrote {out}/metrics.json')

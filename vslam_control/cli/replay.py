@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from ..metrics import RunLog, compute_metrics, error_series, format_table, save_log
-from .common import prepare_out_dir, run_tool, write_json_atomic
+from ..metrics import RunLog, compute_metrics, error_series
+from .common import prepare_out_dir, run_tool, write_run_outputs
 
 #: Keys of the metrics.json ``run`` block taken from the read_run_log info (JSON-safe, short).
 _RUN_KEYS = ('bag', 'storage', 'version', 'scenario_from', 'samples', 'dropped_leading_samples', 'held_samples',
@@ -66,17 +66,9 @@ def main(argv: list[str] | None = None) -> int:
         metrics['run'] = {key: info[key] for key in _RUN_KEYS if key in info}
         metrics['run']['message_counts'] = {k: v for k, v in info['message_counts'].items() if v}
         out = prepare_out_dir('vslam_replay', args.out)     # only after the bag was read
-        save_log(log, out / 'log.npz')
-        write_json_atomic(out / 'metrics.json', metrics)
         if args.csv:
             write_timeseries_csv(log, out / 'timeseries.csv')
-        if not args.no_figures:
-            from ..plots import make_figures
-            make_figures(log, out)
-        print(format_table(metrics))
-        for warning in info.get('warnings', []):
-            print(f'warning: {warning}', file=sys.stderr)
-        print(f'wrote {out}/metrics.json')
+        write_run_outputs(out, log, metrics, not args.no_figures, info.get('warnings', []))
         return 0
 
     return run_tool('vslam_replay', body)

@@ -6,8 +6,8 @@ import argparse
 import sys
 
 from ..config import load_scenario
-from ..metrics import compute_metrics, format_table, save_log
-from .common import prepare_out_dir, run_tool, write_json_atomic
+from ..metrics import compute_metrics
+from .common import prepare_out_dir, run_tool, write_run_outputs
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,15 +42,8 @@ def main(argv: list[str] | None = None) -> int:
             print(file=sys.stderr)
         metrics = compute_metrics(result.log, result.wall_time_s)
         metrics['run'] = result.extra
-        save_log(result.log, out / 'log.npz')
-        write_json_atomic(out / 'metrics.json', metrics)
-        if not args.no_figures:
-            from ..plots import make_figures
-            make_figures(result.log, out)
-        print(format_table(metrics))
-        if 'warning' in result.extra:
-            print(f"warning: {result.extra['warning']}", file=sys.stderr)
-        print(f'wrote {out}/metrics.json')
+        warnings = [result.extra['warning']] if 'warning' in result.extra else []
+        write_run_outputs(out, result.log, metrics, not args.no_figures, warnings)
         return 0
 
     return run_tool('vslam_sim', body)

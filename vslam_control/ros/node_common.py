@@ -86,29 +86,39 @@ def declare_scenario(node: Node, section: str) -> tuple[Scenario, str]:
 
 
 def run_node(name: str, make: Callable[[], Node], args: list[str] | None = None) -> int:
-    """main() of every node: init, build (ConfigError → one line, exit 2), spin on an EventsExecutor, clean exit."""
+    """main() of one node."""
+    return run_nodes(name, [make], args)
+
+
+def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | None = None) -> int:
+    """init, build the nodes (ConfigError → one line, exit 2), spin them on one EventsExecutor, clean exit.
+
+    Several makers compose nodes in one process (``vslam_run --composed``).
+    """
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
 
     rclpy.init(args=args if args is not None else sys.argv)
-    node = None
+    nodes: list = []
     try:
         try:
-            node = make()
+            for make in makers:
+                nodes.append(make())
         except ConfigError as exc:
             print(f'{name}: error: {exc}', file=sys.stderr)
             return 2
         executor = EventsExecutor()
-        executor.add_node(node)
+        for node in nodes:
+            executor.add_node(node)
         try:
             spin(executor)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
             executor.shutdown()
-        return int(getattr(node, 'exit_code', 0))
+        return max(int(getattr(node, 'exit_code', 0)) for node in nodes)
     finally:
-        if node is not None:
+        for node in nodes:
             node.on_shutdown()
             node.destroy_node()
         if rclpy.ok():
