@@ -122,8 +122,9 @@ class Supervisor:
     def exited(self) -> dict[str, int]:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
 
-    def stop(self, timeout: float = 8.0) -> None:
-        """SIGINT, then SIGTERM, then SIGKILL: clean shutdown first."""
+    def stop(self, idle, timeout: float = 8.0) -> None:
+        """SIGINT, then SIGTERM, then SIGKILL: clean shutdown first. ``idle()`` runs while waiting (the recorder
+        keeps recording what the nodes publish on their way out)."""
         for sig, wait in ((signal.SIGINT, timeout), (signal.SIGTERM, 3.0), (signal.SIGKILL, 2.0)):
             alive = [p for p in self.procs.values() if p.poll() is None]
             if not alive:
@@ -134,11 +135,8 @@ class Supervisor:
                 except ProcessLookupError:
                     pass
             deadline = time.monotonic() + wait
-            for p in alive:
-                try:
-                    p.wait(max(deadline - time.monotonic(), 0.01))
-                except subprocess.TimeoutExpired:
-                    pass
+            while time.monotonic() < deadline and any(p.poll() is None for p in alive):
+                idle()
 
     def tail(self, name: str, lines: int = 5) -> str:
         try:
@@ -263,18 +261,11 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                 name, code = next(iter(bad.items()))
                 failure = f'{name} exited with code {code} at simulated t = {t_ns * 1e-9:.3f} s: {sup.tail(name)}'
                 break
-        # Drain: let the recorder receive what was published before the stop.
-        quiet_since = time.monotonic()
-        n_before = sum(recorder.counts.values())
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.5:
-            executor.spin_once(timeout_sec=0.05)
-            n = sum(recorder.counts.values())
-            if n != n_before:
-                n_before, quiet_since = n, time.monotonic()
+        _drain(executor, recorder)
     finally:
         progress.done()
-        sup.stop()
+        sup.stop(lambda: executor.spin_once(timeout_sec=0.02))
+        _drain(executor, recorder)                # what the nodes published while shutting down
         recorder.close()
         executor.shutdown()
         recorder.destroy_node()
@@ -282,9 +273,10 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     counts = dict(recorder.counts)
     print(f'vslam_run: recorded {sum(counts.values())} messages on {sum(1 for v in counts.values() if v)} topics '
           f'to {bag}', file=sys.stderr)
-    completeness = _check_completeness(tmpdir / 'reports', counts, bag)
-    if completeness:
-        print(f'vslam_run: {completeness}', file=sys.stderr)
+    completeness, complete = _check_completeness(tmpdir / 'reports', counts, bag)
+    print(f'vslam_run: {completeness}', file=sys.stderr)
+    if failure is None and not complete:
+        failure = completeness
     if failure is not None:
         print(f'vslam_run: error: {failure}', file=sys.stderr)
         return 130 if stop_signal and stop_signal[0] == signal.SIGINT else 1
@@ -298,7 +290,19 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     return 0
 
 
-def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path) -> str:
+def _drain(executor, recorder, quiet_s: float = 0.3, max_s: float = 5.0) -> None:
+    """Spin the recorder until nothing has arrived for ``quiet_s``."""
+    quiet_since = time.monotonic()
+    n_before = sum(recorder.counts.values())
+    deadline = time.monotonic() + max_s
+    while time.monotonic() < deadline and time.monotonic() - quiet_since < quiet_s:
+        executor.spin_once(timeout_sec=0.02)
+        n = sum(recorder.counts.values())
+        if n != n_before:
+            n_before, quiet_since = n, time.monotonic()
+
+
+def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path) -> tuple[str, bool]:
     """Compare what each node says it published with what the bag holds; write both next to the bag's data."""
     import json
 
@@ -312,13 +316,14 @@ def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path) -
         nodes.append(rep.get('node', f.stem))
         published.update(rep.get('published', {}))
     if not published:
-        return 'no node reported its published counts (killed?)'
+        return 'no node reported its published counts (killed?)', False
     lost = {t: n - recorded.get(t, 0) for t, n in published.items() if recorded.get(t, 0) < n}
     report = {'published': published, 'recorded': recorded, 'lost': lost, 'reporting_nodes': nodes}
     (bag / 'vslam_run_report.json').write_text(json.dumps(report, indent=2) + '\n')
     if lost:
-        return 'messages missing from the bag: ' + ', '.join(f'{t} {n}' for t, n in lost.items())
-    return f'bag complete: all {sum(published.values())} published messages recorded ({len(nodes)} nodes reported)'
+        return 'messages missing from the bag: ' + ', '.join(f'{t} {n}' for t, n in lost.items()), False
+    return (f'bag complete: all {sum(published.values())} published messages recorded ({len(nodes)} nodes '
+            'reported)', True)
 
 
 if __name__ == '__main__':

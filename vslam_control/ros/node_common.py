@@ -95,10 +95,18 @@ def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | Non
 
     Several makers compose nodes in one process (``vslam_run --composed``).
     """
+    import signal
+
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=args if args is not None else sys.argv)
+    # Our own SIGINT/SIGTERM handling: rclpy's would invalidate the context at once, before the nodes could
+    # flush what they published (the recorder must get every message) and report their counts.
+    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    stop: list[int] = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
     nodes: list = []
     try:
         try:
@@ -111,7 +119,7 @@ def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | Non
         for node in nodes:
             executor.add_node(node)
         try:
-            spin(executor)
+            spin(executor, stop=stop)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
@@ -125,14 +133,14 @@ def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | Non
             rclpy.shutdown()
 
 
-def spin(executor, context=None) -> None:
+def spin(executor, context=None, stop: list | None = None) -> None:
     """Spin until the context shuts down.
 
     EventsExecutor.spin() of rclpy 7.1 (Jazzy wheels) neither fires timers nor returns on SIGINT/SIGTERM, and
     it keeps a core busy; spin_once with a timeout in a loop does all three right (measured here).
     """
     ctx = context or rclpy.get_default_context()
-    while ctx.ok():
+    while ctx.ok() and not stop:
         executor.spin_once(timeout_sec=0.1)
 
 
@@ -150,6 +158,10 @@ class CountedPublisher:
     def get_subscription_count(self) -> int:
         return self._pub.get_subscription_count()
 
+    def wait_for_all_acked(self, timeout_s: float) -> bool:
+        from rclpy.duration import Duration
+        return self._pub.wait_for_all_acked(Duration(nanoseconds=int(timeout_s * 1e9)))
+
 
 class PipelineNode(Node):
     """Base of the four nodes: counted publishers and a shutdown report of what was published."""
@@ -157,15 +169,33 @@ class PipelineNode(Node):
     def __init__(self, name: str, **kwargs):
         super().__init__(name, **kwargs)
         self.published: dict[str, int] = {}
+        self._counted: list[CountedPublisher] = []
         self.declare_parameter('report_file', '', ParameterDescriptor(
             description='write the published message counts here as JSON on shutdown (empty: do not)'))
 
     def counted_publisher(self, msg_type, topic: str) -> CountedPublisher:
-        return CountedPublisher(self.create_publisher(msg_type, topic, topic_qos(topic)), self.published, topic)
+        pub = CountedPublisher(self.create_publisher(msg_type, topic, topic_qos(topic)), self.published, topic)
+        self._counted.append(pub)
+        return pub
+
+    def flush(self, timeout_s: float = 2.0) -> bool:
+        """Wait until every subscriber (the recorder too) has acknowledged what was published."""
+        import time
+
+        if not self.context.ok():
+            return True                  # already flushed before the context was shut down
+
+        deadline = time.monotonic() + timeout_s
+        ok = True
+        for pub in self._counted:
+            ok &= pub.wait_for_all_acked(max(deadline - time.monotonic(), 0.0))
+        return ok
 
     def on_shutdown(self) -> None:
         import json
 
+        if not self.flush():
+            self.get_logger().warning('not every published message was acknowledged before shutdown')
         self.get_logger().info('published ' + ', '.join(f'{t}={n}' for t, n in self.published.items()))
         path = self.get_parameter('report_file').value
         if path:

@@ -163,6 +163,7 @@ class SimulatorNode(PipelineNode):
         self._publish_status(final=True)
         self.get_logger().info(f'finished at step {self.sim.step_index}')
         if bool(self.get_parameter('exit_when_done').value):
+            self.flush()                 # the last steps must reach every subscriber before the process exits
             self.context.try_shutdown()
 
 
