@@ -255,6 +255,18 @@ class VslamObserver:
         """Estimated map-landmark positions, (n,3), in the order of :attr:`landmark_ids`."""
         return self.state.eta.T.copy()
 
+    def snapshot(self) -> tuple:
+        """Everything :meth:`correct` may change, for :meth:`restore`."""
+        return (self.state.copy(), dict(self._columns), list(self._landmark_ids), self._t_last, self.jumps)
+
+    def restore(self, snap: tuple) -> None:
+        state, columns, ids, t_last, jumps = snap
+        self.state, self._columns, self._landmark_ids, self._t_last, self.jumps = state, columns, ids, t_last, jumps
+
+    def is_finite(self) -> bool:
+        s = self.state
+        return bool(np.all(np.isfinite(s.R)) and np.all(np.isfinite(s.p)) and np.all(np.isfinite(s.eta)))
+
     def design_geometry(self) -> _AnchorGeometry | None:
         """The §6 constants for the full anchor set (None for the paper variant)."""
         return self._geometry_all

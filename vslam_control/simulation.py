@@ -42,6 +42,9 @@ class ArmSimulator:
         self.dq = np.array(dq0, dtype=float)
         self.dt = float(dt)
         self.step_index = 0
+        self.torque_clamps = 0
+        self.velocity_clamps = 0
+        self.limit_hits = 0
 
     @property
     def t(self) -> float:
@@ -49,7 +52,9 @@ class ArmSimulator:
 
     def step(self, tau: np.ndarray) -> None:
         """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side."""
-        tau = np.clip(tau, -self.robot.tau_max, self.robot.tau_max)
+        tau_in = np.where(np.isfinite(tau), tau, 0.0)          # a non-finite command never reaches the arm
+        tau = np.clip(tau_in, -self.robot.tau_max, self.robot.tau_max)
+        self.torque_clamps += bool(np.any(tau != tau_in))
         h = self.dt
         aba, fric = self.robot.aba, self.friction.torque
         q, dq = self.q, self.dq
@@ -61,8 +66,20 @@ class ArmSimulator:
         a3 = aba(q + (0.5 * h) * dq2, dq3, tau - fric(dq3))
         dq4 = dq + h * a3
         a4 = aba(q + h * dq3, dq4, tau - fric(dq4))
-        self.q = q + (h / 6.0) * (dq + 2.0 * (dq2 + dq3) + dq4)
-        self.dq = dq + (h / 6.0) * (a1 + 2.0 * (a2 + a3) + a4)
+        q_new = q + (h / 6.0) * (dq + 2.0 * (dq2 + dq3) + dq4)
+        dq_new = dq + (h / 6.0) * (a1 + 2.0 * (a2 + a3) + a4)
+        # Limits of the URDF, as hard stops: the velocity saturates, a joint at its end stop stops there.
+        v_max = self.robot.v_max
+        if np.any(np.abs(dq_new) > v_max):
+            dq_new = np.clip(dq_new, -v_max, v_max)
+            self.velocity_clamps += 1
+        lo, hi = self.robot.q_lower, self.robot.q_upper
+        if np.any(q_new < lo) or np.any(q_new > hi):
+            hit = (q_new < lo) | (q_new > hi)
+            q_new = np.clip(q_new, lo, hi)
+            dq_new = np.where(hit, 0.0, dq_new)
+            self.limit_hits += 1
+        self.q, self.dq = q_new, dq_new
         self.step_index += 1
 
 

@@ -34,7 +34,6 @@ class ControllerNode(PipelineNode):
         self.reports: dict[int, tuple[float, int]] = {}
         self.latest_pose: tuple[np.ndarray, np.ndarray] | None = None
         self.k_next = 0
-        self.dropped = 0
         self._last_holding: bool | None = None
         self.pub_cmd = self.counted_publisher(m.msg_class('JointState'), '/effort_command')
         self.pub_des = self.counted_publisher(m.msg_class('PoseStamped'), '/controller/desired_pose')
@@ -46,18 +45,23 @@ class ControllerNode(PipelineNode):
                                  topic_qos('/vslam/status'))
 
     # ------------------------------------------------------------------ inputs
-    def _drop(self, topic: str, exc: Exception) -> None:
-        self.dropped += 1
-        self.get_logger().warning(f'dropped {topic}: {exc}', throttle_duration_sec=1.0)
-
     def _on_joints(self, msg) -> None:
         try:
             q = m.joint_vector(msg, 'position', self.names)
             dq = m.joint_vector(msg, 'velocity', self.names)
         except m.MessageError as exc:
-            return self._drop('/joint_states', exc)
-        k = self.steps.step(m.ns_from_stamp(msg.header.stamp))
+            return self.gate.drop('/joint_states', 'malformed', str(exc))
+        ns = m.ns_from_stamp(msg.header.stamp)
+        if not self.gate.stamp('/joint_states', ns):
+            return
+        k = self.steps.step(ns)
         if k < self.k_next:
+            return
+        if self.mode == 'realtime':
+            # answer every joint state at once with the latest estimate (none yet: nothing to answer with)
+            self.k_next = k + 1
+            if self.latest_pose is not None:
+                self._answer(k, q, dq, self.latest_pose)
             return
         self.states[k] = (q, dq)
         self._advance()
@@ -66,8 +70,12 @@ class ControllerNode(PipelineNode):
         try:
             pose = m.pose_to_arrays(msg.pose)
         except m.MessageError as exc:
-            return self._drop('/vslam/pose', exc)
-        k = self.steps.step(m.ns_from_stamp(msg.header.stamp))
+            return self.gate.drop('/vslam/pose', 'malformed', str(exc))
+        ns = m.ns_from_stamp(msg.header.stamp)
+        if not (self.gate.frame('/vslam/pose', msg.header.frame_id, self.base_frame)
+                and self.gate.stamp('/vslam/pose', ns)):
+            return
+        k = self.steps.step(ns)
         self.latest_pose = pose
         if self.mode == 'lockstep' and k >= self.k_next:
             self.poses[k] = pose
@@ -76,9 +84,16 @@ class ControllerNode(PipelineNode):
     def _on_status(self, msg) -> None:
         vals = m.status_values(msg, OBSERVER_STATUS)
         if vals is None:
+            return self.gate.drop('/vslam/status', 'malformed', 'no vslam_observer status')
+        potential = m.parse_float(vals.get('potential', 'nan'))
+        n_meas = m.parse_float(vals.get('measurements', 'nan'))
+        if not (math.isfinite(potential) and potential >= 0 and math.isfinite(n_meas) and n_meas >= 0):
+            return self.gate.drop('/vslam/status', 'malformed', 'potential or measurements not a finite number')
+        ns = m.ns_from_stamp(msg.header.stamp)
+        if not self.gate.stamp('/vslam/status', ns):
             return
-        k = self.steps.step(m.ns_from_stamp(msg.header.stamp))
-        report = (m.parse_float(vals.get('potential', 'nan')), int(m.parse_float(vals.get('measurements', '0'))))
+        k = self.steps.step(ns)
+        report = (potential, int(n_meas))
         if self.mode == 'realtime':
             if self.controller is not None:
                 self.controller.note_observer_report(*report)
@@ -89,25 +104,21 @@ class ControllerNode(PipelineNode):
 
     # ------------------------------------------------------------------ stepping
     def _advance(self) -> None:
+        """lockstep: compute step k once its joint state, estimate and (camera steps) observer report are in."""
         while self.k_next in self.states:
             k = self.k_next
-            if self.mode == 'lockstep':
-                if k not in self.poses or (self.steps.is_camera_step(k) and k not in self.reports):
-                    return
-                pose = self.poses.pop(k)
-            elif self.latest_pose is None:
-                self.states.pop(k)
-                self.k_next = k + 1
-                continue
-            else:
-                pose = self.latest_pose
+            if k not in self.poses or (self.steps.is_camera_step(k) and k not in self.reports):
+                return
             q, dq = self.states.pop(k)
-            if self.controller is None:
-                self.controller = build_controller(self.scn, self.robot, q)
-            if k in self.reports:
-                self.controller.note_observer_report(*self.reports.pop(k))
-            self._compute(k, q, dq, pose)
+            self._answer(k, q, dq, self.poses.pop(k), self.reports.pop(k, None))
             self.k_next = k + 1
+
+    def _answer(self, k: int, q, dq, pose, report=None) -> None:
+        if self.controller is None:
+            self.controller = build_controller(self.scn, self.robot, q)
+        if report is not None:
+            self.controller.note_observer_report(*report)
+        self._compute(k, q, dq, pose)
 
     def _compute(self, k: int, q, dq, pose) -> None:
         ctl = self.controller
@@ -124,7 +135,7 @@ class ControllerNode(PipelineNode):
                     'saturated': out.saturated, 'saturated_steps': ctl.saturated_steps,
                     'nonfinite_torques': ctl.nonfinite_count, 'window_start_s': float(w0), 'window_end_s': float(w1),
                     'effort_limits': ctl.tau_max, 'joint_names': ','.join(self.names),
-                    'dropped_messages': self.dropped}
+                    'dropped_messages': self.gate.total, 'drops': self.gate.summary()}
             self.pub_status.publish(m.make_status(ns, CONTROLLER_STATUS, vals, level=1 if out.holding else 0,
                                                   message='start-up hold' if out.holding else ''))
 

@@ -21,8 +21,8 @@ class LandmarkNode(PipelineNode):
         self.camera = build_landmark_sensor(self.scn)
         self.steps = StepClock(self.scn)
         self.camera_frame = self.scn.sections['/**']['camera_frame']
+        self.base_frame = self.scn.sections['/**']['base_frame']
         self.last_k = -1
-        self.dropped = 0
         self.pub = self.counted_publisher(m.msg_class('PointCloud2'), '/landmarks')
         self.create_subscription(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose,
                                  topic_qos('/ground_truth/ee_pose'))
@@ -33,14 +33,16 @@ class LandmarkNode(PipelineNode):
 
     def _on_pose(self, msg) -> None:
         ns = m.ns_from_stamp(msg.header.stamp)
-        k = self.steps.step(ns)
-        if not self.steps.is_camera_step(k) or k <= self.last_k:
-            return
+        topic = '/ground_truth/ee_pose'
         try:
             R, p = m.pose_to_arrays(msg.pose)
         except m.MessageError as exc:
-            self.dropped += 1
-            self.get_logger().warning(f'dropped /ground_truth/ee_pose: {exc}', throttle_duration_sec=1.0)
+            self.gate.drop(topic, 'malformed', str(exc))
+            return
+        if not (self.gate.frame(topic, msg.header.frame_id, self.base_frame) and self.gate.stamp(topic, ns)):
+            return
+        k = self.steps.step(ns)
+        if not self.steps.is_camera_step(k) or k <= self.last_k:
             return
         self.last_k = k
         ids, pts = self.camera.measure(R, p, k * self.steps.dt)

@@ -125,6 +125,9 @@ def joint_vector(msg, field: str, names: list[str]) -> np.ndarray:
         missing = [n for n in names if n not in index]
         if missing:
             raise MessageError(f'JointState lacks joints {missing}')
+        unknown = [n for n in msg_names if n not in set(names)]
+        if unknown:
+            raise MessageError(f'JointState has unknown joints {unknown}')
         out = values[[index[n] for n in names]]
     if not np.all(np.isfinite(out)):
         raise MessageError(f'JointState {field} is not finite')

@@ -163,6 +163,48 @@ class CountedPublisher:
         return self._pub.wait_for_all_acked(Duration(nanoseconds=int(timeout_s * 1e9)))
 
 
+class InputGate:
+    """Input hygiene of a node: what is dropped, why, and how often (issue 4: drop, never propagate).
+
+    Every check counts its drops under ``topic:reason`` and logs a throttled warning; the counts go into the
+    node's status topic.
+    """
+
+    def __init__(self, node: Node):
+        self.node = node
+        self.drops: dict[str, int] = {}
+        self._last_ns: dict[str, int] = {}
+
+    @property
+    def total(self) -> int:
+        return sum(self.drops.values())
+
+    def summary(self) -> str:
+        return ';'.join(f'{k}={v}' for k, v in sorted(self.drops.items()))
+
+    def drop(self, topic: str, reason: str, detail: str = '') -> bool:
+        key = f'{topic}:{reason}'
+        self.drops[key] = self.drops.get(key, 0) + 1
+        self.node.get_logger().warning(f'dropped {topic} ({reason}{": " + detail if detail else ""})',
+                                       throttle_duration_sec=1.0)
+        return False
+
+    def stamp(self, topic: str, ns: int) -> bool:
+        """Stamps must strictly increase per topic: a duplicate or an older message is dropped."""
+        if ns < 0:
+            return self.drop(topic, 'negative_stamp')
+        last = self._last_ns.get(topic)
+        if last is not None and ns <= last:
+            return self.drop(topic, 'duplicate_stamp' if ns == last else 'out_of_order')
+        self._last_ns[topic] = ns
+        return True
+
+    def frame(self, topic: str, frame_id: str, expected: str) -> bool:
+        if frame_id != expected:
+            return self.drop(topic, 'wrong_frame', f"'{frame_id}' instead of '{expected}'")
+        return True
+
+
 class PipelineNode(Node):
     """Base of the four nodes: counted publishers and a shutdown report of what was published."""
 
@@ -170,6 +212,7 @@ class PipelineNode(Node):
         super().__init__(name, **kwargs)
         self.published: dict[str, int] = {}
         self._counted: list[CountedPublisher] = []
+        self.gate = InputGate(self)
         self.declare_parameter('report_file', '', ParameterDescriptor(
             description='write the published message counts here as JSON on shutdown (empty: do not)'))
 

@@ -20,6 +20,10 @@ from . import messages as m
 from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
 from .topics import OBSERVER_STATUS
 
+# Physically implausible inputs are dropped before they reach the filter state (a 1e300 twist is finite but
+# would overflow the state to Inf).
+MAX_RATE = 1e3        # rad/s and m/s
+MAX_RANGE_M = 1e4
 MAP_EVERY_FRAMES = 1      # the map changes only on camera frames: publish it on each (10x below the pose rate)
 
 
@@ -37,9 +41,9 @@ class ObserverNode(PipelineNode):
         self.twists: dict[int, np.ndarray] = {}
         self.frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.k_next = 0
+        self._last_twist: tuple[int, np.ndarray] | None = None
         self.frames_done = 0
         self.t_last_measured: float | None = None
-        self.dropped = 0
         self.pub_pose = self.counted_publisher(m.msg_class('PoseStamped'), '/vslam/pose')
         self.pub_map = self.counted_publisher(m.msg_class('PointCloud2'), '/vslam/map')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/vslam/status')
@@ -52,9 +56,24 @@ class ObserverNode(PipelineNode):
         try:
             z = m.twist_to_array(msg.twist)
         except m.MessageError as exc:
-            return self._drop('/ee_twist', exc)
-        k = self.steps.step(m.ns_from_stamp(msg.header.stamp))
+            return self.gate.drop('/ee_twist', 'malformed', str(exc))
+        if np.any(np.abs(z) > MAX_RATE):
+            return self.gate.drop('/ee_twist', 'implausible', f'|z| > {MAX_RATE:g}')
+        ns = m.ns_from_stamp(msg.header.stamp)
+        if not (self.gate.frame('/ee_twist', msg.header.frame_id, self.camera_frame)
+                and self.gate.stamp('/ee_twist', ns)):
+            return
+        k = self.steps.step(ns)
         if k < self.k_next:
+            return
+        if self.mode == 'realtime':
+            # The estimate at t_k: the previous twist held since its stamp (exact for a zero-order-hold twist).
+            if self._last_twist is not None:
+                k_prev, z_prev = self._last_twist
+                self.observer.propagate(z_prev, (k - k_prev) * self.steps.dt)
+            self._publish_pose(k)
+            self._last_twist = (k, z)
+            self.k_next = k + 1
             return
         self.twists[k] = z
         self._advance()
@@ -63,8 +82,14 @@ class ObserverNode(PipelineNode):
         try:
             ids, pts = m.point_cloud_to_arrays(msg)
         except m.MessageError as exc:
-            return self._drop('/landmarks', exc)
-        k = self.steps.step(m.ns_from_stamp(msg.header.stamp))
+            return self.gate.drop('/landmarks', 'malformed', str(exc))
+        if len(pts) and np.any(np.abs(pts) > MAX_RANGE_M):
+            return self.gate.drop('/landmarks', 'implausible', f'a point beyond {MAX_RANGE_M:g} m')
+        ns = m.ns_from_stamp(msg.header.stamp)
+        if not (self.gate.frame('/landmarks', msg.header.frame_id, self.camera_frame)
+                and self.gate.stamp('/landmarks', ns)):
+            return
+        k = self.steps.step(ns)
         if self.mode == 'realtime':
             if k >= self.k_next - 1:
                 self._correct(k, ids, pts)
@@ -74,16 +99,12 @@ class ObserverNode(PipelineNode):
         self.frames[k] = (ids, pts)
         self._advance()
 
-    def _drop(self, topic: str, exc: Exception) -> None:
-        self.dropped += 1
-        self.get_logger().warning(f'dropped {topic}: {exc}', throttle_duration_sec=1.0)
-
     # ------------------------------------------------------------------ stepping
     def _advance(self) -> None:
+        """lockstep: step k once its twist and (camera steps) its frame are in: correct, publish, propagate."""
         while self.k_next in self.twists:
             k = self.k_next
-            camera = self.steps.is_camera_step(k)
-            if self.mode == 'lockstep' and camera:
+            if self.steps.is_camera_step(k):
                 if k not in self.frames:
                     return
                 self._correct(k, *self.frames.pop(k))
@@ -93,7 +114,12 @@ class ObserverNode(PipelineNode):
 
     def _correct(self, k: int, ids: np.ndarray, pts: np.ndarray) -> None:
         t = k * self.steps.dt
+        backup = self.observer.snapshot()
         rep = self.observer.correct(t, ids, pts)
+        if not self.observer.is_finite():
+            self.observer.restore(backup)                # never let a bad frame poison the estimate
+            self.gate.drop('/landmarks', 'nonfinite_result')
+            return
         n = len(ids)
         if n:
             self.t_last_measured = t
@@ -103,7 +129,8 @@ class ObserverNode(PipelineNode):
                 'visible_anchors': rep.visible_anchors, 'measurements': n,
                 'landmarks_in_map': len(self.observer.landmark_ids), 'jump_enabled': rep.jump_enabled,
                 'gain_scale': rep.gain_scale, 'substeps': rep.substeps, 'staleness_s': staleness,
-                'mode': 'corrected' if n else 'dead_reckoning', 'dropped_messages': self.dropped}
+                'mode': 'corrected' if n else 'dead_reckoning', 'dropped_messages': self.gate.total,
+                'drops': self.gate.summary()}
         ns = self.steps.ns(k)
         self.pub_status.publish(m.make_status(ns, OBSERVER_STATUS, vals, level=0 if n else 1,
                                               message='' if n else 'no landmarks visible: velocity only'))

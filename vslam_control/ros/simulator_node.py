@@ -50,7 +50,6 @@ class SimulatorNode(PipelineNode):
         self.deadline_misses = 0
         self.command_age_max = 0
         self.stale_steps = 0
-        self.dropped = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._steady = steady
         self._t_start_wait = time.monotonic()
@@ -105,10 +104,12 @@ class SimulatorNode(PipelineNode):
         try:
             tau = m.joint_vector(msg, 'effort', self.names)
         except m.MessageError as exc:
-            self.dropped += 1
-            self.get_logger().warning(f'dropped /effort_command: {exc}', throttle_duration_sec=1.0)
+            self.gate.drop('/effort_command', 'malformed', str(exc))
             return
-        k_cmd = self.clock_steps.step(m.ns_from_stamp(msg.header.stamp))
+        ns = m.ns_from_stamp(msg.header.stamp)
+        if not self.gate.stamp('/effort_command', ns):
+            return
+        k_cmd = self.clock_steps.step(ns)
         if self.mode == 'realtime':
             self.latest_command = (k_cmd, tau)
             return
@@ -151,7 +152,9 @@ class SimulatorNode(PipelineNode):
         vals = {'mode': self.mode, 'step': k, 'done': final, 'deadline_misses': self.deadline_misses,
                 'wall_lag_s': lag,
                 'command_age_max_steps': self.command_age_max, 'stale_command_steps': self.stale_steps,
-                'dropped_messages': self.dropped}
+                'dropped_messages': self.gate.total, 'drops': self.gate.summary(),
+                'velocity_clamps': self.sim.velocity_clamps, 'joint_limit_hits': self.sim.limit_hits,
+                'torque_clamps': self.sim.torque_clamps}
         self.pub_status.publish(m.make_status(self.clock_steps.ns(k), SIMULATOR_STATUS, vals))
 
     def _finish(self) -> None:
