@@ -62,7 +62,7 @@ def probe(request):
 
     class Probe:
         def __init__(self):
-            self.m, self.received, self.pubs, self.domain = m, received, pubs, domain
+            self.m, self.received, self.pubs, self.domain, self.node = m, received, pubs, domain, node
             self.proc = None
 
         def start(self, module, *extra):

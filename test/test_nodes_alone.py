@@ -79,3 +79,69 @@ def test_simulator_node_steps_when_answered(probe, idx):
     js1 = probe.wait_for('/joint_states', lambda x: _stamp(x) == 1_000_000)
     q1 = probe.m.joint_vector(js1, 'position', NAMES)
     assert not np.allclose(q1, Q0, atol=0, rtol=0)          # zero torque: the boom starts to fall
+
+
+def _set_parameter(probe, node, name, value):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import GetParameters, SetParameters
+
+    client = probe.node.create_client(SetParameters, f'/{node}/set_parameters')
+    assert client.wait_for_service(timeout_sec=20.0)
+    pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=list(value)) \
+        if isinstance(value, list) else ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    fut = client.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=pv)]))
+    while not fut.done():
+        probe.spin(0.05)
+    result = fut.result().results[0]
+    getter = probe.node.create_client(GetParameters, f'/{node}/get_parameters')
+    assert getter.wait_for_service(timeout_sec=20.0)
+    fut = getter.call_async(GetParameters.Request(names=[name]))
+    while not fut.done():
+        probe.spin(0.05)
+    v = fut.result().values[0]
+    current = list(v.double_array_value) if v.type == ParameterType.PARAMETER_DOUBLE_ARRAY else v.double_value
+    return result, current
+
+
+@pytest.mark.parametrize('idx', [5])
+def test_runtime_parameter_changes_are_validated(probe, idx):
+    probe.start('controller_node')
+    result, current = _set_parameter(probe, 'controller_node', 'kd', [-5.0])
+    assert not result.successful and 'controller_node.kd' in result.reason
+    assert current == [20.0] * 6                                   # the old value stays
+    result, current = _set_parameter(probe, 'controller_node', 'G', [1.0, 1.0, -1.0, 1.0])
+    assert not result.successful and 'positive definite' in result.reason
+    result, current = _set_parameter(probe, 'controller_node', 'kd', [25.0])
+    assert result.successful and current == [25.0]
+    result, _ = _set_parameter(probe, 'controller_node', 'square_side_m', 1.0)
+    assert not result.successful and 'restart' in result.reason
+
+
+@pytest.mark.parametrize('idx', [6])
+def test_controller_enters_and_leaves_safe_mode_on_a_stale_estimate(probe, idx):
+    probe.start('controller_node', '-p', 'controller_node:mode:=realtime')
+    time.sleep(1.0)
+    R, p = _camera_pose()
+    m = probe.m
+    probe.pubs['/vslam/pose'].publish(m.make_pose_stamped(0, 'base_link', R, p))
+    probe.spin(0.5)
+
+    def state(k):
+        probe.pubs['/joint_states'].publish(m.make_joint_state(k * 10**6, NAMES, Q0, [0.0] * 6, [0.0] * 6))
+
+    def status_at(k):
+        msg = probe.wait_for('/controller/status', lambda x: _stamp(x) == k * 10**6)
+        return m.status_values(msg, 'vslam_controller')
+    state(1)
+    assert status_at(1)['safe_mode'] == 'false'
+    state(500)                                                     # 0.5 s without a new estimate
+    assert status_at(500)['safe_mode'] == 'true'
+    cmd = probe.wait_for('/effort_command', lambda x: _stamp(x) == 500 * 10**6)
+    from vslam_control.config import load_scenario
+    from vslam_control.simulation import build_robot
+    g = build_robot(load_scenario('paper.yaml')).gravity(np.array(Q0))
+    assert np.allclose(m.joint_vector(cmd, 'effort', NAMES), g, rtol=1e-9, atol=1e-6)   # gravity compensation
+    probe.pubs['/vslam/pose'].publish(m.make_pose_stamped(501 * 10**6, 'base_link', R, p))
+    probe.spin(0.5)
+    state(502)
+    assert status_at(502)['safe_mode'] == 'false'

@@ -169,6 +169,8 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            min=0.0, max=1e9),
         _p('hold_max_s', 'float', 15.0, 'release the hold after this time whatever U is [s]', min=0.0, max=1e6),
         _p('hold_bandwidth', 'float', 5.0, 'natural frequency of the joint-space hold [rad/s]', min=0.0, max=1e3),
+        _p('estimate_timeout_s', 'float', 0.05, 'safe mode (gravity compensation + joint damping) when the pose '
+           'estimate is older than this [s]', min=0.0, max=1e6),
         _p('reference_xyz', 'float[]', [], 'start corner of the square in the base frame (empty: start pose) [m]',
            length=(0, 3)),
         _p('reference_rpy', 'float[]', [], 'orientation of the reference (empty: start orientation) [rad]',

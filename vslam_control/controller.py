@@ -28,6 +28,7 @@ class ControllerConfig:
     hold_release_potential: float = 1e-6
     hold_max_s: float = 15.0
     hold_bandwidth: float = 5.0
+    estimate_timeout_s: float = 0.05
 
 
 @dataclass
@@ -41,6 +42,7 @@ class ControlOutput:
     reference_R: np.ndarray
     reference_p: np.ndarray
     nonfinite: bool          # the law produced NaN/Inf and the fallback torque was used
+    safe_mode: bool = False  # the estimate was stale: gravity compensation + joint damping
 
 
 def damped_pinv_solve(J: np.ndarray, b: np.ndarray, threshold: float, lambda_max: float) -> tuple[np.ndarray, float]:
@@ -87,8 +89,12 @@ class TaskSpaceController:
         return self.robot.rnea(q, dq, -self.cfg.hold_bandwidth * dq) if np.all(np.isfinite(q)) else np.zeros_like(q)
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, R_hat: np.ndarray, p_hat: np.ndarray,
-             dt: float, kin: Kinematics | None = None) -> ControlOutput:
-        """τ for the state (q, q̇) at time t. ``kin`` may pass the camera kinematics at (q, q̇) if already known."""
+             dt: float, kin: Kinematics | None = None, estimate_age_s: float = 0.0) -> ControlOutput:
+        """τ for the state (q, q̇) at time t. ``kin`` may pass the camera kinematics at (q, q̇) if already known.
+
+        An estimate older than ``estimate_timeout_s`` is not acted on: safe mode (gravity compensation and
+        joint damping) until a fresh one arrives.
+        """
         cfg = self.cfg
         if self.q_hold is None:
             self.q_hold = np.array(q, dtype=float)
@@ -99,7 +105,11 @@ class TaskSpaceController:
             if converged or t >= cfg.hold_max_s:
                 self.holding = False
                 self.hold_release_time = t
-        if self.holding:
+        safe = estimate_age_s > cfg.estimate_timeout_s
+        if safe:
+            tau = self._fallback(q, dq) + self.friction.torque(dq)
+            potential, mode, jumped = math.nan, self.law.mode, False
+        elif self.holding:
             # Joint-space hold with gravity compensation: q̈* = ω²(q_hold − q) − 2ωq̇ (critically damped).
             w = cfg.hold_bandwidth
             ddq = w * w * (self.q_hold - q) - 2.0 * w * dq
@@ -122,4 +132,4 @@ class TaskSpaceController:
         clipped = np.clip(tau, -self.tau_max, self.tau_max)
         saturated = bool(np.any(clipped != tau))
         self.saturated_steps += saturated
-        return ControlOutput(clipped, saturated, potential, mode, jumped, self.holding, ref.R, ref.p, nonfinite)
+        return ControlOutput(clipped, saturated, potential, mode, jumped, self.holding, ref.R, ref.p, nonfinite, safe)

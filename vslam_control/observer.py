@@ -255,6 +255,14 @@ class VslamObserver:
         """Estimated map-landmark positions, (n,3), in the order of :attr:`landmark_ids`."""
         return self.state.eta.T.copy()
 
+    def reconfigure(self, cfg: ObserverConfig) -> None:
+        """New gains for a running observer; raises ConfigError (and keeps the old ones) if they are invalid."""
+        if cfg.variant != self.cfg.variant or cfg.anchor_ids != self.cfg.anchor_ids:
+            raise ConfigError(f'{_SECTION}.variant', 'variant and anchors cannot change while running')
+        geometry = validate_observer_config(cfg)
+        self.cfg, self._geometry_all = cfg, geometry
+        self._geometry_cache.clear()
+
     def snapshot(self) -> tuple:
         """Everything :meth:`correct` may change, for :meth:`restore`."""
         return (self.state.copy(), dict(self._columns), list(self._landmark_ids), self._t_last, self.jumps)

@@ -211,7 +211,8 @@ def build_controller(scn: Scenario, robot: RobotModel, q_start: np.ndarray) -> T
                             v['side_duration_s'])
     cfg = ControllerConfig(law=law.cfg, dls_threshold=v['dls_threshold'], dls_lambda_max=v['dls_lambda_max'],
                            startup_hold=v['startup_hold'], hold_release_potential=v['hold_release_potential'],
-                           hold_max_s=v['hold_max_s'], hold_bandwidth=v['hold_bandwidth'])
+                           hold_max_s=v['hold_max_s'], hold_bandwidth=v['hold_bandwidth'],
+                           estimate_timeout_s=v['estimate_timeout_s'])
     return TaskSpaceController(robot, law, traj, cfg, _friction(robot, 'controller_node', v))
 
 

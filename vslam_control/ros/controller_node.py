@@ -21,9 +21,13 @@ from .topics import CONTROLLER_STATUS, OBSERVER_STATUS
 
 
 class ControllerNode(PipelineNode):
+    RUNTIME_PARAMETERS = frozenset({'G', 'kd', 'feedforward', 'axis', 'warp_gains', 'delta', 'aux_angles', 'aux_gamma',
+                                    'aux_k_theta', 'paper_angles', 'paper_printed_gradient', 'estimate_timeout_s'})
+
     def __init__(self, **kwargs):
         super().__init__('controller_node', **kwargs)
         self.scn, self.mode = declare_scenario(self, 'controller_node')
+        self.enable_runtime_parameters('controller_node')
         self.robot = build_robot(self.scn)
         self.names = list(self.robot.joint_names)
         self.steps = StepClock(self.scn)
@@ -33,6 +37,9 @@ class ControllerNode(PipelineNode):
         self.poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.reports: dict[int, tuple[float, int]] = {}
         self.latest_pose: tuple[np.ndarray, np.ndarray] | None = None
+        self.latest_pose_k = 0
+        self._last_safe = False
+        self._last_safe_published = False
         self.k_next = 0
         self._last_holding: bool | None = None
         self.pub_cmd = self.counted_publisher(m.msg_class('JointState'), '/effort_command')
@@ -43,6 +50,20 @@ class ControllerNode(PipelineNode):
         self.create_subscription(m.msg_class('PoseStamped'), '/vslam/pose', self._on_pose, topic_qos('/vslam/pose'))
         self.create_subscription(m.msg_class('DiagnosticArray'), '/vslam/status', self._on_status,
                                  topic_qos('/vslam/status'))
+
+    def apply_scenario(self, scn, changed) -> None:
+        """New gains: a new law (validated: SPD G, positive gains, synergy gap), same mode h."""
+        from dataclasses import replace
+
+        from ..control_laws import TaskSpaceLaw
+        from ..simulation import law_config
+        law = TaskSpaceLaw(law_config(scn))
+        if self.controller is not None:
+            if law.cfg.variant == self.controller.law.cfg.variant:
+                law.reset(mode=self.controller.law.mode)
+            self.controller.law = law
+            self.controller.cfg = replace(self.controller.cfg, law=law.cfg, estimate_timeout_s=scn.value(
+                'controller_node', 'estimate_timeout_s'))
 
     # ------------------------------------------------------------------ inputs
     def _on_joints(self, msg) -> None:
@@ -77,6 +98,7 @@ class ControllerNode(PipelineNode):
             return
         k = self.steps.step(ns)
         self.latest_pose = pose
+        self.latest_pose_k = k
         if self.mode == 'lockstep' and k >= self.k_next:
             self.poses[k] = pose
             self._advance()
@@ -122,12 +144,22 @@ class ControllerNode(PipelineNode):
 
     def _compute(self, k: int, q, dq, pose) -> None:
         ctl = self.controller
-        out = ctl.step(k * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt)
+        age = (k - self.latest_pose_k) * self.steps.dt if self.mode == 'realtime' else 0.0
+        out = ctl.step(k * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt, estimate_age_s=age)
+        if out.safe_mode != self._last_safe:
+            self._last_safe = out.safe_mode
+            text = f'safe mode at t = {k * self.steps.dt:.3f} s (estimate age {age:.3f} s)'
+            if out.safe_mode:
+                self.get_logger().warning('entering ' + text)
+            else:
+                self.get_logger().info('leaving ' + text)
         ns = self.steps.ns(k)
         self.pub_cmd.publish(m.make_joint_state(ns, self.names, effort=out.tau))
         self.pub_des.publish(m.make_pose_stamped(ns, self.base_frame, out.reference_R, out.reference_p))
-        if self.steps.is_camera_step(k) or out.jumped or out.holding != self._last_holding:
+        if (self.steps.is_camera_step(k) or out.jumped or out.holding != self._last_holding
+                or out.safe_mode != self._last_safe_published):
             self._last_holding = out.holding
+            self._last_safe_published = out.safe_mode
             w0, w1 = ctl.trajectory.window
             release = ctl.hold_release_time
             vals = {'potential': float(out.potential), 'mode': out.mode, 'jumped': out.jumped, 'jumps': ctl.jumps,
@@ -135,6 +167,7 @@ class ControllerNode(PipelineNode):
                     'saturated': out.saturated, 'saturated_steps': ctl.saturated_steps,
                     'nonfinite_torques': ctl.nonfinite_count, 'window_start_s': float(w0), 'window_end_s': float(w1),
                     'effort_limits': ctl.tau_max, 'joint_names': ','.join(self.names),
+                    'safe_mode': out.safe_mode, 'estimate_age_s': age,
                     'dropped_messages': self.gate.total, 'drops': self.gate.summary()}
             self.pub_status.publish(m.make_status(ns, CONTROLLER_STATUS, vals, level=1 if out.holding else 0,
                                                   message='start-up hold' if out.holding else ''))

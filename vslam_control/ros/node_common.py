@@ -216,6 +216,49 @@ class PipelineNode(Node):
         self.declare_parameter('report_file', '', ParameterDescriptor(
             description='write the published message counts here as JSON on shutdown (empty: do not)'))
 
+    # ------------------------------------------------------------------ run-time parameter changes
+    #: parameters this node applies while running; all others are rejected (restart the node to change them)
+    RUNTIME_PARAMETERS: frozenset[str] = frozenset()
+
+    def enable_runtime_parameters(self, section: str) -> None:
+        """Validate every run-time change with the schema and the node's own checks; reject with the reason."""
+        from rcl_interfaces.msg import SetParametersResult
+
+        self._section = section
+
+        def callback(params) -> SetParametersResult:
+            try:
+                self._try_parameters(section, params)
+            except ConfigError as exc:
+                self.get_logger().warning(f'rejected parameter change: {exc}')
+                return SetParametersResult(successful=False, reason=str(exc))
+            return SetParametersResult(successful=True)
+        self.add_on_set_parameters_callback(callback)
+
+    def _try_parameters(self, section: str, params) -> None:
+        sections = {s: dict(v) for s, v in self.scn.sections.items()}
+        changed = []
+        for prm in params:
+            sec = section if prm.name in sections[section] else SHARED if prm.name in sections[SHARED] else None
+            if sec is None:
+                continue                              # not a scenario parameter (mode, report_file, ...)
+            if prm.name not in self.RUNTIME_PARAMETERS:
+                raise ConfigError(f'{section}.{prm.name}', 'cannot be changed while running; restart the node')
+            value = prm.value
+            sections[sec][prm.name] = list(value) if hasattr(value, '__len__') and not isinstance(value, str) \
+                else value
+            changed.append(prm.name)
+        if not changed:
+            return
+        raw = {sec: {'ros__parameters': v} for sec, v in sections.items()}
+        new = build_scenario(raw, self.scn.name, self.scn.path)
+        self.apply_scenario(new, changed)             # raises ConfigError to reject; applies on success
+        self.scn = new
+        self.get_logger().info(f"applied {', '.join(changed)}")
+
+    def apply_scenario(self, scn: Scenario, changed: list[str]) -> None:
+        raise ConfigError(f'{self._section}.{changed[0]}', 'cannot be changed while running')
+
     def counted_publisher(self, msg_type, topic: str) -> CountedPublisher:
         pub = CountedPublisher(self.create_publisher(msg_type, topic, topic_qos(topic)), self.published, topic)
         self._counted.append(pub)

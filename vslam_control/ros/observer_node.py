@@ -28,9 +28,13 @@ MAP_EVERY_FRAMES = 1      # the map changes only on camera frames: publish it on
 
 
 class ObserverNode(PipelineNode):
+    RUNTIME_PARAMETERS = frozenset({'k_o', 'k_map', 'k_anchor', 'k_direction', 'delta_fraction', 'flow_step_target',
+                                    'max_substeps'})
+
     def __init__(self, **kwargs):
         super().__init__('observer_node', **kwargs)
         self.scn, self.mode = declare_scenario(self, 'observer_node')
+        self.enable_runtime_parameters('observer_node')
         if self.scn.sections['/**']['directions']:
             raise ConfigError('observer_node.directions', 'known directions need a direction-sensor topic, which '
                               'the ROS pipeline does not have yet; use them offline (vslam_sim)')
@@ -50,6 +54,11 @@ class ObserverNode(PipelineNode):
         self.create_subscription(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist, topic_qos('/ee_twist'))
         self.create_subscription(m.msg_class('PointCloud2'), '/landmarks', self._on_landmarks,
                                  topic_qos('/landmarks'))
+
+    def apply_scenario(self, scn, changed) -> None:
+        """New gains, checked like at start-up (positive, discrete stability bound, synergy gap)."""
+        from ..simulation import observer_config
+        self.observer.reconfigure(observer_config(scn))
 
     # ------------------------------------------------------------------ inputs
     def _on_twist(self, msg) -> None:
