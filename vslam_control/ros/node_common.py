@@ -104,7 +104,8 @@ def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | Non
     # Our own SIGINT/SIGTERM handling: rclpy's would invalidate the context at once, before the nodes could
     # flush what they published (the recorder must get every message) and report their counts.
     rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
-    stop: list[int] = []
+    stop = STOP_REQUESTS
+    stop.clear()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stop.append(signum))
     nodes: list = []
@@ -123,6 +124,8 @@ def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | Non
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
+            for node in nodes:
+                node.flush()             # every node, so that composed nodes also reach the recorder
             executor.shutdown()
         return max(int(getattr(node, 'exit_code', 0)) for node in nodes)
     finally:
@@ -142,6 +145,15 @@ def spin(executor, context=None, stop: list | None = None) -> None:
     ctx = context or rclpy.get_default_context()
     while ctx.ok() and not stop:
         executor.spin_once(timeout_sec=0.1)
+
+
+#: Set by a signal or by a node that has finished its job (the simulator at the end of the run): the spin loop
+#: returns, every node flushes what it published, then the process exits.
+STOP_REQUESTS: list = []
+
+
+def request_stop(reason: str = 'done') -> None:
+    STOP_REQUESTS.append(reason)
 
 
 class CountedPublisher:

@@ -16,7 +16,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from ..simulation import build_robot, build_simulator
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
+from .node_common import PipelineNode, StepClock, declare_scenario, request_stop, run_node, topic_qos
 from .topics import SIMULATOR_STATUS, TOPICS
 
 
@@ -166,8 +166,7 @@ class SimulatorNode(PipelineNode):
         self._publish_status(final=True)
         self.get_logger().info(f'finished at step {self.sim.step_index}')
         if bool(self.get_parameter('exit_when_done').value):
-            self.flush()                 # the last steps must reach every subscriber before the process exits
-            self.context.try_shutdown()
+            request_stop('simulation finished')    # run_nodes flushes every node before the process exits
 
 
 def main(args: list[str] | None = None) -> int:
