@@ -168,6 +168,8 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('hold_release_potential', 'float', 1e-6, 'release the hold when the observer potential U falls below',
            min=0.0, max=1e9),
         _p('hold_max_s', 'float', 15.0, 'release the hold after this time whatever U is [s]', min=0.0, max=1e6),
+        _p('rehold_potential', 'float', 0.1, 'after release, hold again (at the current pose) when the observer '
+           'potential U rises above this, e.g. after an observer restart (0: never)', min=0.0, max=1e9),
         _p('hold_bandwidth', 'float', 5.0, 'natural frequency of the joint-space hold [rad/s]', min=0.0, max=1e3),
         _p('estimate_timeout_s', 'float', 0.05, 'safe mode (gravity compensation + joint damping) when the pose '
            'estimate is older than this [s]', min=0.0, max=1e6),

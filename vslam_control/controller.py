@@ -29,6 +29,7 @@ class ControllerConfig:
     hold_max_s: float = 15.0
     hold_bandwidth: float = 5.0
     estimate_timeout_s: float = 0.05
+    rehold_potential: float = 0.1
 
 
 @dataclass
@@ -73,6 +74,9 @@ class TaskSpaceController:
         self.tau_max = robot.tau_max
         self.q_hold: np.ndarray | None = None
         self.holding = cfg.startup_hold
+        self.hold_started = 0.0
+        self.reholds = 0
+        self.converged_once = False
         self.hold_release_time: float | None = None if cfg.startup_hold else 0.0
         self.jumps = 0
         self.nonfinite_count = 0
@@ -99,12 +103,20 @@ class TaskSpaceController:
         if self.q_hold is None:
             self.q_hold = np.array(q, dtype=float)
         ref = self.trajectory.sample(t)
+        u = self.observer_potential
+        if u is not None and u <= cfg.hold_release_potential:
+            self.converged_once = True
+        if (not self.holding and self.converged_once and cfg.rehold_potential > 0 and u is not None
+                and u > cfg.rehold_potential):
+            # The estimate has diverged (e.g. a restarted observer): hold where the arm is until it re-converges.
+            self.holding, self.q_hold, self.hold_started = True, np.array(q, dtype=float), t
+            self.reholds += 1
         if self.holding:
-            u = self.observer_potential
             converged = u is not None and u <= cfg.hold_release_potential
-            if converged or t >= cfg.hold_max_s:
+            if converged or t - self.hold_started >= cfg.hold_max_s:
                 self.holding = False
-                self.hold_release_time = t
+                if self.hold_release_time is None:
+                    self.hold_release_time = t
         safe = estimate_age_s > cfg.estimate_timeout_s
         if safe:
             tau = self._fallback(q, dq) + self.friction.torque(dq)

@@ -212,7 +212,7 @@ def build_controller(scn: Scenario, robot: RobotModel, q_start: np.ndarray) -> T
     cfg = ControllerConfig(law=law.cfg, dls_threshold=v['dls_threshold'], dls_lambda_max=v['dls_lambda_max'],
                            startup_hold=v['startup_hold'], hold_release_potential=v['hold_release_potential'],
                            hold_max_s=v['hold_max_s'], hold_bandwidth=v['hold_bandwidth'],
-                           estimate_timeout_s=v['estimate_timeout_s'])
+                           estimate_timeout_s=v['estimate_timeout_s'], rehold_potential=v['rehold_potential'])
     return TaskSpaceController(robot, law, traj, cfg, _friction(robot, 'controller_node', v))
 
 

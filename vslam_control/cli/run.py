@@ -65,7 +65,47 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--stall-timeout', type=float, default=60.0,
                     help='give up when simulated time does not advance for this many wall seconds')
     ap.add_argument('--no-metrics', action='store_true', help='skip the replay metrics at the end')
+    ap.add_argument('--kill', action='append', default=[], metavar='NODE@T',
+                    help='fault injection: SIGKILL NODE when simulated time reaches T s (separate processes only)')
+    ap.add_argument('--restart', action='append', default=[], metavar='NODE',
+                    help='supervision: start NODE again whenever it dies (reported, not fatal)')
+    ap.add_argument('--restart-set', action='append', default=[], metavar='NODE.PARAM=VALUE',
+                    help='parameter overrides for restarted nodes, e.g. observer_node.initial_position=[4,1,0]')
     return ap
+
+
+def _parse_faults(args) -> tuple[list[tuple[str, float]], set[str], dict[str, list[str]]]:
+    kills = []
+    for text in args.kill:
+        name, _, t = text.partition('@')
+        try:
+            kills.append((name, float(t)))
+        except ValueError:
+            raise ConfigError('--kill', f"expected NODE@SECONDS (got '{text}')") from None
+    nodes = set(NODE_MODULES)
+    for name in [k for k, _ in kills] + list(args.restart):
+        if name not in nodes:
+            raise ConfigError('--kill/--restart', f"unknown node '{name}' (known: {', '.join(sorted(nodes))})")
+    if (kills or args.restart) and args.composed:
+        raise ConfigError('--composed', 'cannot kill or restart single nodes of a composed run')
+    extra: dict[str, list[str]] = {}
+    for text in args.restart_set:
+        lhs, eq, rhs = text.partition('=')
+        node, dot, param = lhs.partition('.')
+        if not (eq and dot) or node not in nodes:
+            raise ConfigError('--restart-set', f"expected NODE.PARAM=VALUE (got '{text}')")
+        extra.setdefault(node, []).extend(['-p', f'{node}:{param}:={_ros_value(yaml.safe_load(rhs))}'])
+    return kills, set(args.restart), extra
+
+
+def _ros_value(v) -> str:
+    if isinstance(v, list):
+        return '[' + ', '.join(_ros_value(x) for x in v) + ']'
+    if isinstance(v, bool):
+        return 'true' if v else 'false'
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    return str(v)
 
 
 class DomainLock:
@@ -113,11 +153,27 @@ class Supervisor:
     def __init__(self, names_and_cmds: list[tuple[str, list[str]]], env: dict, log_dir: Path):
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
+        self.cmds = dict(names_and_cmds)
+        self.env = env
+        self.restarts: dict[str, int] = {}
         for name, cmd in names_and_cmds:
-            log = log_dir / f'{name}.log'
-            self.logs[name] = log
-            self.procs[name] = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=log.open('w'),
-                                                stderr=subprocess.STDOUT, start_new_session=True)
+            self.logs[name] = log_dir / f'{name}.log'
+            self._start(name, cmd)
+
+    def _start(self, name: str, cmd: list[str]) -> None:
+        self.procs[name] = subprocess.Popen(cmd, env=self.env, stdin=subprocess.DEVNULL,
+                                            stdout=self.logs[name].open('a'), stderr=subprocess.STDOUT,
+                                            start_new_session=True)
+
+    def kill(self, name: str) -> None:
+        p = self.procs[name]
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+
+    def restart(self, name: str, extra: list[str]) -> None:
+        self.restarts[name] = self.restarts.get(name, 0) + 1
+        self._start(name, self.cmds[name] + extra)
 
     def exited(self) -> dict[str, int]:
         return {n: p.returncode for n, p in self.procs.items() if p.poll() is not None}
@@ -180,6 +236,7 @@ def _run(args) -> int:
         overrides.append(f'simulator_node.duration_s={args.duration}')
     scn = load_scenario(args.config, overrides)
     ClosedLoop(scn)                                      # validate every section before anything starts
+    faults = _parse_faults(args)
     bag = Path(args.bag) if args.bag else Path('bags') / f"{scn.name}_{_dt.datetime.now():%Y%m%d_%H%M%S}"
     if bag.exists():
         raise ConfigError('--bag', f'{bag} exists already; not overwriting a recording')
@@ -205,7 +262,7 @@ def _run(args) -> int:
         os.environ.pop('ROS_LOCALHOST_ONLY', None)
         env = dict(os.environ)
         try:
-            return _supervise(args, scn, bag, params, env, tmpdir, duration, stop_signal, lock.domain)
+            return _supervise(args, scn, bag, params, env, tmpdir, duration, stop_signal, lock.domain, faults)
         finally:
             lock.release()
             for s, h in old.items():
@@ -213,7 +270,7 @@ def _run(args) -> int:
 
 
 def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, duration: float,
-               stop_signal: list[int], domain: int) -> int:
+               stop_signal: list[int], domain: int, faults) -> int:
     import rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
@@ -235,6 +292,8 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     log_dir.mkdir()
     sup = Supervisor(cmds, env, log_dir)
     sim_name = 'composed' if args.composed else 'simulator_node'
+    kills, restartable, restart_extra = faults
+    events: list[str] = []
     progress = Progress(duration)
     failure: str | None = None
     last_sim, last_advance = -1, time.monotonic()
@@ -253,6 +312,19 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
             elif time.monotonic() - last_advance > args.stall_timeout:
                 failure = f'no progress for {args.stall_timeout:g} s at simulated t = {t_ns * 1e-9:.3f} s'
                 break
+            for name, t_kill in list(kills):
+                if t_ns * 1e-9 >= t_kill:
+                    sup.kill(name)
+                    kills.remove((name, t_kill))
+                    events.append(f'killed {name} (SIGKILL) at simulated t = {t_ns * 1e-9:.3f} s')
+                    print(f'\nvslam_run: {events[-1]}', file=sys.stderr)
+            exited = sup.exited()
+            for name in [n for n in exited if n in restartable and n != sim_name]:
+                events.append(f'{name} exited with code {exited[name]}; restarted at simulated t = '
+                              f'{t_ns * 1e-9:.3f} s')
+                print(f'\nvslam_run: {events[-1]}', file=sys.stderr)
+                sup.restart(name, restart_extra.get(name, []))
+                last_advance = time.monotonic()
             exited = sup.exited()
             if sim_name in exited and exited[sim_name] == 0 and len(exited) == 1:
                 break
@@ -273,7 +345,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     counts = dict(recorder.counts)
     print(f'vslam_run: recorded {sum(counts.values())} messages on {sum(1 for v in counts.values() if v)} topics '
           f'to {bag}', file=sys.stderr)
-    completeness, complete = _check_completeness(tmpdir / 'reports', counts, bag)
+    completeness, complete = _check_completeness(tmpdir / 'reports', counts, bag, events)
     print(f'vslam_run: {completeness}', file=sys.stderr)
     if failure is None and not complete:
         failure = completeness
@@ -302,7 +374,8 @@ def _drain(executor, recorder, quiet_s: float = 0.3, max_s: float = 5.0) -> None
             n_before, quiet_since = n, time.monotonic()
 
 
-def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path) -> tuple[str, bool]:
+def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
+                        events: list[str]) -> tuple[str, bool]:
     """Compare what each node says it published with what the bag holds; write both next to the bag's data."""
     import json
 
@@ -318,7 +391,10 @@ def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path) -
     if not published:
         return 'no node reported its published counts (killed?)', False
     lost = {t: n - recorded.get(t, 0) for t, n in published.items() if recorded.get(t, 0) < n}
-    report = {'published': published, 'recorded': recorded, 'lost': lost, 'reporting_nodes': nodes}
+    # A node killed with SIGKILL cannot report; its restarted instance reports what it published itself, so
+    # recorded ≥ published on its topics and nothing counts as lost.
+    report = {'published': published, 'recorded': recorded, 'lost': lost, 'reporting_nodes': nodes,
+              'events': events}
     (bag / 'vslam_run_report.json').write_text(json.dumps(report, indent=2) + '\n')
     if lost:
         return 'messages missing from the bag: ' + ', '.join(f'{t} {n}' for t, n in lost.items()), False

@@ -73,6 +73,9 @@ class ObserverNode(PipelineNode):
                 and self.gate.stamp('/ee_twist', ns)):
             return
         k = self.steps.step(ns)
+        if self.k_next == 0 and not self.twists and k > 0:
+            self.k_next = k        # (re)started mid-run: begin with the oldest step the history still holds
+            self.get_logger().info(f'joining the run at step {k} (t = {k * self.steps.dt:.3f} s)')
         if k < self.k_next:
             return
         if self.mode == 'realtime':
