@@ -329,3 +329,38 @@ def load_log(path: str | Path) -> RunLog:
             else:
                 kwargs[f.name] = value
     return RunLog(**kwargs)  # type: ignore[arg-type]
+
+
+def recovery_metrics(log: RunLog, t_fault: float, t_fault_end: float | None = None,
+                     threshold_m: float = 1e-3) -> dict:
+    """How a run recovered from a fault at ``t_fault`` (ending at ``t_fault_end``, default: instantaneous).
+
+    ``time_to_recover_s``: from the end of the fault until the true tracking error is below ``threshold_m`` for
+    the rest of the run (None if it never is); ``max_position_error_during_m``: from the fault start until then.
+    """
+    t = np.asarray(log.t, dtype=float)
+    series = error_series(log)
+    err = series['position_tracking_m']
+    t_end = t_fault if t_fault_end is None else t_fault_end
+    after = t >= t_end
+
+    def settled(x: FloatArray) -> float | None:
+        """First time after the fault from which ``x`` stays below the threshold."""
+        bad = np.flatnonzero(after & (x >= threshold_m))
+        if bad.size and bad[-1] == len(t) - 1:
+            return None
+        if bad.size:
+            return float(t[bad[-1] + 1])
+        return float(t[np.argmax(after)]) if np.any(after) else None
+    recovered_at = settled(err)
+    estimate_at = settled(series['position_estimation_m'])
+    stop = recovered_at if recovered_at is not None else float(t[-1])
+    during = (t >= t_fault) & (t <= stop)
+    return {
+        'fault_start_s': float(t_fault), 'fault_end_s': float(t_end),
+        'time_to_recover_s': None if recovered_at is None else recovered_at - t_end,
+        'time_to_estimate_within_s': None if estimate_at is None else estimate_at - t_end,
+        'max_position_error_during_m': float(np.max(err[during])) if np.any(during) else 0.0,
+        'threshold_m': threshold_m,
+        'nonfinite_torques': int(np.count_nonzero(~np.all(np.isfinite(log.tau), axis=1))),
+    }
