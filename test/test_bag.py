@@ -326,3 +326,51 @@ def test_replay_cli_missing_bag(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1 and 'Traceback' not in proc.stderr
     assert proc.stderr.startswith('vslam_replay: error: bag: ')
     assert not (tmp_path / 'out').exists()
+
+
+# --------------------------------------------------------------------------- damaged bags (recorder killed)
+def _damaged_copy(bag, tmp_path, how):
+    import shutil
+    dst = tmp_path / how
+    shutil.copytree(bag, dst)
+    if how == 'no_metadata':
+        (dst / 'metadata.yaml').unlink()
+    else:
+        f = next(dst.glob('*.mcap'))
+        data = f.read_bytes()
+        f.write_bytes(data[: len(data) // 2])
+    return dst
+
+
+def test_bag_without_metadata_is_still_read_and_repair_writes_it(bag, tmp_path):
+    from vslam_control.bag import repair_bag
+    full, _ = read_run_log(bag)
+    damaged = _damaged_copy(bag, tmp_path, 'no_metadata')
+    log, info = read_run_log(damaged)
+    assert np.array_equal(log.t, full.t) and info['recovered']['messages'] > 0
+    assert any('damaged' in w for w in info['warnings'])
+    result = repair_bag(damaged)
+    assert result['repaired'] and (damaged / 'metadata.yaml').is_file()
+    assert (damaged / result['kept_original_as']).is_file()            # nothing is lost
+    log2, info2 = read_run_log(damaged)
+    assert np.array_equal(log2.t, full.t) and info2['recovered'] is None
+    assert repair_bag(damaged)['repaired'] is False                     # idempotent
+
+
+def test_a_bag_with_nothing_readable_is_a_one_line_error(bag, tmp_path):
+    damaged = _damaged_copy(bag, tmp_path, 'truncated')       # a single 1 MiB chunk, cut: nothing survives
+    with pytest.raises(ConfigError, match='nothing readable'):
+        read_run_log(damaged)
+
+
+def test_replay_repair_cli(bag, tmp_path):
+    damaged = _damaged_copy(bag, tmp_path, 'no_metadata')
+    proc = subprocess.run([sys.executable, '-m', 'vslam_control.cli.replay', str(damaged), '--repair'],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and 'repaired' in proc.stdout, proc.stderr
+    garbage = tmp_path / 'garbage'
+    garbage.mkdir()
+    (garbage / 'x.mcap').write_bytes(b'not an mcap file at all')
+    proc = subprocess.run([sys.executable, '-m', 'vslam_control.cli.replay', str(garbage), '--out',
+                           str(tmp_path / 'o')], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and 'Traceback' not in proc.stderr

@@ -261,3 +261,18 @@ def test_observer_status_is_published_on_camera_frames(composed_bag):
                 for c, _, raw in reader.messages(connections=conns)]
     assert {'potential', 'jumps', 'visible_map', 'staleness_s', 'mode'} <= set(vals[0])
     assert int(vals[-1]['visible_map']) > 0 and vals[-1]['mode'] == 'corrected'
+
+
+def test_truncated_recording_gives_its_readable_prefix(composed_bag, tmp_path):
+    import shutil
+    bag, _ = composed_bag
+    full, _ = read_run_log(bag)
+    damaged = tmp_path / 'truncated'
+    shutil.copytree(bag, damaged)
+    f = next(damaged.glob('*.mcap'))
+    data = f.read_bytes()
+    f.write_bytes(data[: int(len(data) * 0.6)])
+    log, info = read_run_log(damaged)
+    assert 0 < len(log.t) < len(full.t)
+    assert np.array_equal(log.t, full.t[: len(log.t)])        # a prefix of the real run
+    assert info['recovered']['complete_file'] is False

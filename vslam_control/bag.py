@@ -254,7 +254,7 @@ def _open_reader(bag: Path):
     return reader
 
 
-def _read_streams(bag: Path) -> tuple[_Streams, dict[str, int], dict[str, str]]:
+def _read_streams(bag: Path, require: bool = True) -> tuple[_Streams, dict[str, int], dict[str, str]]:
     """Decode the replay topics of ``bag``: (streams, message count per topic, type per topic)."""
     from rosbags.highlevel import AnyReaderError
     from rosbags.rosbag2 import ReaderError
@@ -267,7 +267,7 @@ def _read_streams(bag: Path) -> tuple[_Streams, dict[str, int], dict[str, str]]:
             counts[conn.topic] = counts.get(conn.topic, 0) + int(conn.msgcount)
             types.setdefault(conn.topic, conn.msgtype)
         missing = [name for name in tp.REPLAY_REQUIRED if name not in counts or counts[name] == 0]
-        if missing:
+        if missing and require:
             raise ConfigError('bag', f"bag {bag} lacks topics: {', '.join(missing)} "
                               f"(has: {', '.join(sorted(counts)) or 'nothing'})")
         wrong = [f'{c.topic} is {c.msgtype}, expected {REPLAY_TYPES[c.topic]}' for c in reader.connections
@@ -318,6 +318,96 @@ def _last_value(status: list[tuple[int, dict[str, str]]], key: str) -> str | Non
     return None
 
 
+# --------------------------------------------------------------------------- damaged bags
+def read_mcap_prefix(mcap_path: Path) -> tuple[dict[int, tuple[str, str]], list[tuple[int, int, bytes]], bool]:
+    """Everything readable from an MCAP file, in order, even if it is truncated (recorder killed).
+
+    Returns ({channel id: (topic, msgtype)}, [(channel id, log time ns, CDR bytes)], complete).
+    """
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+    messages: list[tuple[int, int, bytes]] = []
+    complete = True
+    with open(mcap_path, 'rb') as fh:
+        try:
+            for rec in StreamReader(fh, skip_magic=False).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec.name
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ''))
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    messages.append((rec.channel_id, rec.log_time, bytes(rec.data)))
+        except Exception:        # noqa: BLE001 - any decoding error ends the readable prefix
+            complete = False
+    return channels, messages, complete
+
+
+def rebuild_bag(mcap_path: Path, dst: Path, custom_data: Mapping[str, str] | None = None) -> dict:
+    """Write the readable prefix of ``mcap_path`` as a complete new bag ``dst`` (metadata.yaml + .mcap)."""
+    channels, messages, complete = read_mcap_prefix(mcap_path)
+    known = {t.name: t for t in tp.TOPICS}
+    topics = [known.get(topic) or tp.Topic(topic, msgtype, '', (), tp.Qos(), 'recovered')
+              for topic, msgtype in dict(channels.values()).items()]
+    with BagWriter(dst, topics, custom_data) as writer:
+        for cid, t_ns, raw in messages:
+            writer.write(channels[cid][0], t_ns, raw)
+    return {'messages': len(messages), 'complete_file': complete, 'topics': len(topics)}
+
+
+def _single_mcap(bag: Path) -> Path | None:
+    files = sorted(bag.glob('*.mcap')) if bag.is_dir() else []
+    return files[0] if len(files) == 1 else None
+
+
+def repair_bag(bag_dir: str | Path) -> dict:
+    """Make a damaged bag (no metadata.yaml, or a truncated .mcap) readable again, losing nothing.
+
+    The readable prefix is written as a new .mcap with metadata.yaml; the original file is kept beside it as
+    ``<name>.mcap.orig``. A bag that opens and decodes already is left alone.
+    """
+    import shutil
+    import tempfile
+
+    bag = Path(bag_dir)
+    mcap_path = _single_mcap(bag)
+    if mcap_path is None:
+        raise ConfigError('bag', f'{bag}: no single .mcap file to repair')
+    if (bag / 'metadata.yaml').is_file():
+        try:
+            _read_streams(bag, require=False)
+            return {'repaired': False, 'reason': 'the bag is readable as it is'}
+        except ConfigError:
+            pass
+    custom = {str(k): str(v) for k, v in (_bag_metadata(bag).get('custom_data') or {}).items()} \
+        if (bag / 'metadata.yaml').is_file() else None
+    with tempfile.TemporaryDirectory(dir=bag.parent, prefix='.repair_') as tmp:
+        new = Path(tmp) / 'bag'
+        info = rebuild_bag(mcap_path, new, custom)
+        orig = mcap_path.with_name(mcap_path.name + '.orig')
+        mcap_path.rename(orig)
+        (bag / 'metadata.yaml').unlink(missing_ok=True)
+        for f in new.iterdir():
+            shutil.move(str(f), str(bag / (mcap_path.name if f.suffix == '.mcap' else f.name)))
+    _fix_relative_path(bag, mcap_path.name)
+    return {'repaired': True, 'kept_original_as': orig.name, **info}
+
+
+def _fix_relative_path(bag: Path, mcap_name: str) -> None:
+    """Point metadata.yaml at the (renamed) .mcap file."""
+    meta_path = bag / 'metadata.yaml'
+    meta = yaml.safe_load(meta_path.read_text())
+    info = meta['rosbag2_bagfile_information']
+    old = info['relative_file_paths'][0]
+    info['relative_file_paths'] = [mcap_name]
+    for f in info.get('files', []):
+        if f.get('path') == old:
+            f['path'] = mcap_name
+    meta_path.write_text(yaml.safe_dump(meta, sort_keys=False))
+
+
 def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     """Rebuild the RunLog of a recorded run from its topics alone; returns (log, info).
 
@@ -328,9 +418,26 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     needed the hold per stream and warnings about missing status fields (filled with safe defaults).
     Raises ConfigError (one line) for a path that is not a bag, missing topics or undecodable messages.
     """
+    import tempfile
+
     bag = Path(bag_dir)
-    streams, counts, types = _read_streams(bag)
-    meta = _bag_metadata(bag)
+    recovered = None
+    with tempfile.TemporaryDirectory(prefix='vslam_replay_') as tmp:
+        damaged = _single_mcap(bag) is not None and not (bag / 'metadata.yaml').is_file()
+        if not damaged:
+            try:
+                streams, counts, types = _read_streams(bag)
+            except ConfigError as exc:
+                if 'lacks topics' in exc.message or 'wrong type' in exc.message or _single_mcap(bag) is None:
+                    raise
+                damaged = True
+        if damaged:
+            # No metadata (recorder killed) or an unreadable file: read what the MCAP file still holds.
+            recovered = rebuild_bag(_single_mcap(bag), Path(tmp) / 'recovered')
+            if recovered['messages'] == 0:
+                raise ConfigError('bag', f'{bag}: nothing readable in {_single_mcap(bag).name}')
+            streams, counts, types = _read_streams(Path(tmp) / 'recovered')
+    meta = _bag_metadata(bag) if (bag / 'metadata.yaml').is_file() else {}
     custom = meta.get('custom_data') or {}
     custom = {str(k): str(v) for k, v in custom.items()} if isinstance(custom, dict) else {}
     warnings: list[str] = []
@@ -415,7 +522,11 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     if streams.unnamed_status:
         warnings.append(f'{streams.unnamed_status} status messages without a '
                         f'{tp.OBSERVER_STATUS}/{tp.CONTROLLER_STATUS} entry were ignored')
+    if recovered is not None:
+        warnings.append(f"bag is damaged (no metadata.yaml or a truncated file): read the {recovered['messages']} "
+                        "messages its MCAP file still holds; `vslam_replay --repair` makes it a complete bag again")
     info = {
+        'recovered': recovered,
         'bag': str(bag),
         'scenario': scenario,
         'scenario_from': 'custom_data' if custom.get(SCENARIO_KEY) else 'directory name',

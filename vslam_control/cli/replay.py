@@ -20,7 +20,10 @@ _RUN_KEYS = ('bag', 'storage', 'version', 'scenario_from', 'samples', 'dropped_l
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog='vslam_replay', description=__doc__)
     ap.add_argument('bag', help='rosbag2 directory recorded from the pipeline (mcap or sqlite3)')
-    ap.add_argument('--out', required=True, help='output folder for metrics.json, log.npz and figures')
+    ap.add_argument('--out', default=None, help='output folder for metrics.json, log.npz and figures')
+    ap.add_argument('--repair', action='store_true',
+                    help='rewrite a damaged bag (no metadata.yaml after a SIGKILL, or a truncated .mcap) as a '
+                         'complete one; the original file is kept as <name>.mcap.orig')
     ap.add_argument('--csv', action='store_true', help='also write timeseries.csv (one row per control step)')
     ap.add_argument('--no-figures', action='store_true', help='skip the figures')
     return ap
@@ -56,7 +59,20 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        from ..bag import read_run_log
+        from ..bag import read_run_log, repair_bag
+
+        if args.repair:
+            result = repair_bag(args.bag)
+            if result['repaired']:
+                print(f"repaired {args.bag}: {result['messages']} messages on {result['topics']} topics"
+                      f"{'' if result['complete_file'] else ' (the file was truncated: its readable prefix)'}; "
+                      f"original kept as {result['kept_original_as']}")
+            else:
+                print(f"{args.bag}: {result['reason']}")
+            if args.out is None:
+                return 0
+        if args.out is None:
+            raise ConfigError('--out', 'an output folder is needed (or --repair alone)')
 
         log, info = read_run_log(args.bag)
         try:
