@@ -81,6 +81,14 @@ def test_simulator_node_steps_when_answered(probe, idx):
     assert not np.allclose(q1, Q0, atol=0, rtol=0)          # zero torque: the boom starts to fall
 
 
+def _wait(probe, fut, timeout=30.0):
+    t0 = time.monotonic()
+    while not fut.done():
+        assert time.monotonic() - t0 < timeout, 'no answer from the parameter service'
+        assert probe.proc.poll() is None, probe.proc.communicate()[1]
+        probe.spin(0.05)
+
+
 def _set_parameter(probe, node, name, value):
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import GetParameters, SetParameters
@@ -90,14 +98,12 @@ def _set_parameter(probe, node, name, value):
     pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=list(value)) \
         if isinstance(value, list) else ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
     fut = client.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=pv)]))
-    while not fut.done():
-        probe.spin(0.05)
+    _wait(probe, fut)
     result = fut.result().results[0]
     getter = probe.node.create_client(GetParameters, f'/{node}/get_parameters')
     assert getter.wait_for_service(timeout_sec=20.0)
     fut = getter.call_async(GetParameters.Request(names=[name]))
-    while not fut.done():
-        probe.spin(0.05)
+    _wait(probe, fut)
     v = fut.result().values[0]
     current = list(v.double_array_value) if v.type == ParameterType.PARAMETER_DOUBLE_ARRAY else v.double_value
     return result, current

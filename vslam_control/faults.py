@@ -72,7 +72,7 @@ def run_fault(fault: Fault, workdir: Path | None = None) -> dict:
         bag = base / fault.name
         cmd = [sys.executable, '-m', 'vslam_control.cli.run', '--duration', str(fault.duration), '--bag', str(bag),
                '--no-metrics', *fault.run_args, *[a for o in fault.overrides for a in ('--set', o)]]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
         if proc.returncode != 0:
             raise RuntimeError(f'{fault.name}: vslam_run failed: {proc.stderr.strip().splitlines()[-1:]}')
         log, _ = read_run_log(bag)
