@@ -88,6 +88,10 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('twist_bias_linear', 'float[]', [0.0, 0.0, 0.0], 'constant bias of the measured linear velocity [m/s]',
            length=3),
         _p('seed', 'int', 1, 'seed of the velocity-sensor noise', min=0, max=2**31 - 1),
+        _p('torque_limit_scale', 'float', 1.0, 'fault injection: the actuators deliver at most this fraction of '
+           'the URDF effort limits (the controller does not know)', min=0.0, max=1.0),
+        _p('torque_fault_window', 'float[]', [], 'when torque_limit_scale applies [t0 t1] (empty: always) [s]',
+           length=(0, 2)),
     ),
     'landmark_node': (
         _p('landmark_ids', 'int[]', [], 'ids of the map landmarks (unknown to the observer)'),

@@ -49,6 +49,10 @@ FAULTS: tuple[Fault, ...] = (
           'velocity-only propagation drifts with the bias, then the anchors pull it back (5 mm threshold)',
           'offline', 9.0, 11.0, overrides=('landmarks.occlusion_windows=[9.0, 11.0]',), config='realistic.yaml',
           threshold_m=5e-3),
+    Fault('torque_saturation', 'actuators deliver at most 34 % of the URDF effort limits during 9-11 s',
+          'the lift saturates (gravity alone needs 35 %), the arm sags and lags; tracking recovers when the '
+          'torque returns', 'offline', 9.0, 11.0,
+          overrides=('simulator.torque_limit_scale=0.34', 'simulator.torque_fault_window=[9.0, 11.0]')),
     Fault('dropouts', '30 % of landmarks and 20 % of camera frames lost at random, whole run',
           'convergence as without dropouts, a little slower', 'offline', 0.0,
           overrides=('landmarks.dropout_probability=0.3', 'landmarks.frame_dropout_probability=0.2')),

@@ -35,8 +35,11 @@ from .trajectory import SquareTrajectory
 class ArmSimulator:
     """Rigid-body dynamics of the arm with true friction, integrated with RK4 under a zero-order-hold torque."""
 
-    def __init__(self, robot: RobotModel, friction: Friction, q0: np.ndarray, dq0: np.ndarray, dt: float):
+    def __init__(self, robot: RobotModel, friction: Friction, q0: np.ndarray, dq0: np.ndarray, dt: float,
+                 torque_limit_scale: float = 1.0, torque_fault_window: tuple[float, float] | None = None):
         self.robot = robot
+        self.torque_limit_scale = torque_limit_scale
+        self.torque_fault_window = torque_fault_window
         self.friction = friction
         self.q = np.array(q0, dtype=float)
         self.dq = np.array(dq0, dtype=float)
@@ -53,7 +56,11 @@ class ArmSimulator:
     def step(self, tau: np.ndarray) -> None:
         """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side."""
         tau_in = np.where(np.isfinite(tau), tau, 0.0)          # a non-finite command never reaches the arm
-        tau = np.clip(tau_in, -self.robot.tau_max, self.robot.tau_max)
+        limit = self.robot.tau_max
+        w = self.torque_fault_window
+        if self.torque_limit_scale < 1.0 and (w is None or w[0] <= self.t < w[1]):
+            limit = limit * self.torque_limit_scale            # injected actuator fault
+        tau = np.clip(tau_in, -limit, limit)
         self.torque_clamps += bool(np.any(tau != tau_in))
         h = self.dt
         aba, fric = self.robot.aba, self.friction.torque
@@ -122,7 +129,9 @@ def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator, Twi
     if np.any(q0 < robot.q_lower) or np.any(q0 > robot.q_upper):
         raise ConfigError('simulator_node.q0', f'outside the joint limits [{robot.q_lower}, {robot.q_upper}]')
     dq0 = _joint_vector(robot, 'simulator_node', 'dq0', v['dq0'], default=0.0)
-    sim = ArmSimulator(robot, _friction(robot, 'simulator_node', v), q0, dq0, scn.control_dt)
+    window = tuple(v['torque_fault_window']) if v['torque_fault_window'] else None
+    sim = ArmSimulator(robot, _friction(robot, 'simulator_node', v), q0, dq0, scn.control_dt,
+                       v['torque_limit_scale'], window)
     sensor = TwistSensor(TwistSensorConfig(v['twist_noise_angular'], v['twist_noise_linear'],
                                            tuple(v['twist_bias_angular']), tuple(v['twist_bias_linear']), v['seed']))
     return sim, sensor
