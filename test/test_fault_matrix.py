@@ -14,4 +14,4 @@ def test_fault_row(fault, tmp_path):
     assert r['messages_lost'] == 0
     assert r['nonfinite_torques'] == 0
     assert r['time_to_recover_s'] is not None and r['time_to_recover_s'] <= RECOVERY_LIMIT_S[fault.name], r
-    assert r['final_position_error_m'] < 1e-3
+    assert r['final_position_error_m'] < fault.threshold_m
