@@ -276,3 +276,28 @@ def test_truncated_recording_gives_its_readable_prefix(composed_bag, tmp_path):
     assert 0 < len(log.t) < len(full.t)
     assert np.array_equal(log.t, full.t[: len(log.t)])        # a prefix of the real run
     assert info['recovered']['complete_file'] is False
+
+
+def test_sigkill_of_vslam_run_leaves_a_bag_replay_can_read_and_repair(tmp_path):
+    from vslam_control.bag import repair_bag
+    bag = tmp_path / 'killed'
+    proc = subprocess.Popen([*RUN, '--composed', '--duration', '60', '--bag', str(bag), '--no-metrics'],
+                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        _wait_for_progress(proc)
+        time.sleep(3.0)                                  # past the first 1 MiB chunk of the recording
+        children = list(_children(proc.pid))
+        proc.kill()
+        proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    deadline = time.monotonic() + 30
+    while any(Path(f'/proc/{c}').exists() for c in children) and time.monotonic() < deadline:
+        time.sleep(0.2)                                  # the nodes die with their parent (PR_SET_PDEATHSIG)
+    assert not any(Path(f'/proc/{c}').exists() for c in children)
+    assert not (bag / 'metadata.yaml').exists()
+    log, info = read_run_log(bag)
+    assert len(log.t) > 100 and info['recovered'] is not None
+    assert repair_bag(bag)['repaired'] and (bag / 'metadata.yaml').is_file()
+    log2, _ = read_run_log(bag)
+    assert np.array_equal(log2.t, log.t)

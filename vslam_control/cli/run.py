@@ -163,7 +163,7 @@ class Supervisor:
     def _start(self, name: str, cmd: list[str]) -> None:
         self.procs[name] = subprocess.Popen(cmd, env=self.env, stdin=subprocess.DEVNULL,
                                             stdout=self.logs[name].open('a'), stderr=subprocess.STDOUT,
-                                            start_new_session=True)
+                                            start_new_session=True, preexec_fn=_die_with_parent)
 
     def kill(self, name: str) -> None:
         p = self.procs[name]
@@ -200,6 +200,16 @@ class Supervisor:
         except OSError:
             return ''
         return ' | '.join(text[-lines:])
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: get SIGTERM if vslam_run itself dies (even by SIGKILL), so no node is orphaned."""
+    import ctypes
+
+    try:
+        ctypes.CDLL('libc.so.6', use_errno=True).prctl(1, signal.SIGTERM)     # PR_SET_PDEATHSIG
+    except OSError:
+        pass
 
 
 class Progress:
