@@ -72,8 +72,8 @@ class ControllerNode(PipelineNode):
             dq = m.joint_vector(msg, 'velocity', self.names)
         except m.MessageError as exc:
             return self.gate.drop('/joint_states', 'malformed', str(exc))
-        ns = m.ns_from_stamp(msg.header.stamp)
-        if not self.gate.stamp('/joint_states', ns):
+        ns = self.gate.header('/joint_states', msg.header)
+        if ns is None:
             return
         k = self.steps.step(ns)
         if k < self.k_next:
@@ -92,9 +92,8 @@ class ControllerNode(PipelineNode):
             pose = m.pose_to_arrays(msg.pose)
         except m.MessageError as exc:
             return self.gate.drop('/vslam/pose', 'malformed', str(exc))
-        ns = m.ns_from_stamp(msg.header.stamp)
-        if not (self.gate.frame('/vslam/pose', msg.header.frame_id, self.base_frame)
-                and self.gate.stamp('/vslam/pose', ns)):
+        ns = self.gate.header('/vslam/pose', msg.header, self.base_frame)
+        if ns is None:
             return
         k = self.steps.step(ns)
         self.latest_pose = pose
@@ -111,8 +110,8 @@ class ControllerNode(PipelineNode):
         n_meas = m.parse_float(vals.get('measurements', 'nan'))
         if not (math.isfinite(potential) and potential >= 0 and math.isfinite(n_meas) and n_meas >= 0):
             return self.gate.drop('/vslam/status', 'malformed', 'potential or measurements not a finite number')
-        ns = m.ns_from_stamp(msg.header.stamp)
-        if not self.gate.stamp('/vslam/status', ns):
+        ns = self.gate.header('/vslam/status', msg.header)
+        if ns is None:
             return
         k = self.steps.step(ns)
         report = (potential, int(n_meas))

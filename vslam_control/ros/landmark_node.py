@@ -32,14 +32,14 @@ class LandmarkNode(PipelineNode):
                                                   self.camera.positions))
 
     def _on_pose(self, msg) -> None:
-        ns = m.ns_from_stamp(msg.header.stamp)
         topic = '/ground_truth/ee_pose'
         try:
             R, p = m.pose_to_arrays(msg.pose)
         except m.MessageError as exc:
             self.gate.drop(topic, 'malformed', str(exc))
             return
-        if not (self.gate.frame(topic, msg.header.frame_id, self.base_frame) and self.gate.stamp(topic, ns)):
+        ns = self.gate.header(topic, msg.header, self.base_frame)
+        if ns is None:
             return
         k = self.steps.step(ns)
         if not self.steps.is_camera_step(k) or k <= self.last_k:

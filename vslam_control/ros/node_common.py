@@ -216,6 +216,13 @@ class InputGate:
             return self.drop(topic, 'wrong_frame', f"'{frame_id}' instead of '{expected}'")
         return True
 
+    def header(self, topic: str, header, frame: str | None = None) -> int | None:
+        """The stamp (ns) of a message that passes the frame (if given) and stamp checks, else None."""
+        if frame is not None and not self.frame(topic, header.frame_id, frame):
+            return None
+        ns = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+        return ns if self.stamp(topic, ns) else None
+
 
 class PipelineNode(Node):
     """Base of the four nodes: counted publishers and a shutdown report of what was published."""

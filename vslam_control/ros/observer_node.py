@@ -68,9 +68,8 @@ class ObserverNode(PipelineNode):
             return self.gate.drop('/ee_twist', 'malformed', str(exc))
         if np.any(np.abs(z) > MAX_RATE):
             return self.gate.drop('/ee_twist', 'implausible', f'|z| > {MAX_RATE:g}')
-        ns = m.ns_from_stamp(msg.header.stamp)
-        if not (self.gate.frame('/ee_twist', msg.header.frame_id, self.camera_frame)
-                and self.gate.stamp('/ee_twist', ns)):
+        ns = self.gate.header('/ee_twist', msg.header, self.camera_frame)
+        if ns is None:
             return
         k = self.steps.step(ns)
         if self.k_next == 0 and not self.twists and k > 0:
@@ -97,9 +96,8 @@ class ObserverNode(PipelineNode):
             return self.gate.drop('/landmarks', 'malformed', str(exc))
         if len(pts) and np.any(np.abs(pts) > MAX_RANGE_M):
             return self.gate.drop('/landmarks', 'implausible', f'a point beyond {MAX_RANGE_M:g} m')
-        ns = m.ns_from_stamp(msg.header.stamp)
-        if not (self.gate.frame('/landmarks', msg.header.frame_id, self.camera_frame)
-                and self.gate.stamp('/landmarks', ns)):
+        ns = self.gate.header('/landmarks', msg.header, self.camera_frame)
+        if ns is None:
             return
         k = self.steps.step(ns)
         if self.mode == 'realtime':

@@ -25,7 +25,6 @@ class BagRecorder(Node):
         self.topics = list(topics)
         self.writer = BagWriter(bag_path, self.topics, custom_data)
         self.counts = {t.name: 0 for t in self.topics}
-        self.last_message_wall = time.monotonic()
         self.sim_time_ns = 0
         for t in self.topics:
             cls = m.msg_class(t.msgtype.rsplit('/', 1)[-1])
@@ -40,7 +39,6 @@ class BagRecorder(Node):
             now = time.time_ns()
             write(name, now, raw)
             counts[name] += 1
-            self.last_message_wall = time.monotonic()
             if is_clock:
                 self.sim_time_ns = _clock_ns(raw)
         return callback

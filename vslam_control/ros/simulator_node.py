@@ -106,8 +106,8 @@ class SimulatorNode(PipelineNode):
         except m.MessageError as exc:
             self.gate.drop('/effort_command', 'malformed', str(exc))
             return
-        ns = m.ns_from_stamp(msg.header.stamp)
-        if not self.gate.stamp('/effort_command', ns):
+        ns = self.gate.header('/effort_command', msg.header)
+        if ns is None:
             return
         k_cmd = self.clock_steps.step(ns)
         if self.mode == 'realtime':
