@@ -5,7 +5,7 @@ import pytest
 from vslam_control.faults import FAULTS, run_fault
 
 RECOVERY_LIMIT_S = {'observer_restart': 8.0, 'landmark_restart': 1.0, 'occlusion': 1.0, 'occlusion_noisy': 3.0, 'torque_saturation': 3.0,
-                    'dropouts': 9.0}
+                    'dropouts': 9.0, 'latency': 9.0, 'latency_uncompensated': 9.0}
 
 
 @pytest.mark.parametrize('fault', FAULTS, ids=[f.name for f in FAULTS])

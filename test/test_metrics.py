@@ -20,6 +20,7 @@ from vslam_control.metrics import (
     error_series,
     format_table,
     load_log,
+    recovery_metrics,
     relative_rotation_angles,
     rotation_angles,
     save_log,
@@ -271,3 +272,21 @@ def test_make_figures(log: RunLog, tmp_path: Path, with_map: bool) -> None:
         data = p.read_bytes()
         assert len(data) > 1000 and data[:8] == b'\x89PNG\r\n\x1a\n', p
     assert len(plt.get_fignums()) == before  # figures are closed
+
+
+def test_recovery_metrics_for_instant_windowed_and_whole_run_faults(log: RunLog) -> None:
+    """Tracking error 50 mm before t = 2 s, 2 mm after (grid 0.01 s)."""
+    err = np.where(log.t < 2.0 - 1e-9, 0.05, 0.002)
+    d = _unit(np.array([1.0, 2.0, -0.5]))
+    run = replace(log, p_true=log.p_des + err[:, None] * d, R_true=log.R_des.copy())
+    instant = recovery_metrics(run, 1.0, None, 0.01)
+    assert instant['time_to_recover_s'] == pytest.approx(1.0)
+    assert instant['max_position_error_during_m'] == pytest.approx(0.05)
+    window = recovery_metrics(run, 0.5, 1.5, 0.01)
+    assert window['time_to_recover_s'] == pytest.approx(0.5) and window['fault_end_s'] == 1.5
+    whole = recovery_metrics(run, 0.0, math.inf, 0.01)
+    assert whole['time_to_recover_s'] == pytest.approx(2.0) and whole['fault_end_s'] == pytest.approx(run.t[-1])
+    never_above = recovery_metrics(run, 0.0, math.inf, 0.1)
+    assert never_above['time_to_recover_s'] == 0.0
+    assert never_above['max_position_error_during_m'] == pytest.approx(0.05)   # over the whole run, not [0, 0]
+    assert recovery_metrics(run, 0.0, None, 0.001)['time_to_recover_s'] is None

@@ -70,6 +70,12 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            multiple_of=3),
         _p('directions', 'float[]', [], 'known base-frame directions measured in the camera frame (e.g. gravity), '
            'x y z per direction', multiple_of=3),
+        # Shared because the lockstep observer must know when each frame is due (the landmark node injects it).
+        _p('latency_s', 'float', 0.0, 'fault injection: camera frames reach the observer this long after their '
+           'stamp [s]', min=0.0, max=0.5),
+        _p('latency_jitter_s', 'float', 0.0, 'fault injection: extra latency, uniform in [0, jitter], per frame; '
+           'frames stay in order [s]', min=0.0, max=0.5),
+        _p('latency_seed', 'int', 3, 'seed of the latency jitter', min=0, max=2**31 - 1),
     ),
     'simulator_node': (
         _p('q0', 'float[]', [0.0, -0.9, 1.2, 0.0, -0.3, 0.0], 'initial joint positions [rad]'),
@@ -133,6 +139,9 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('stability_margin', 'float', 1.0, 'bound on h·k_o·ρ per exact step (spec §4)', min=0.0, max=2.0),
         _p('flow_step_target', 'float', 0.5, 'h·k_o·ρ aimed for per flow sub-step', min=0.0, max=2.0),
         _p('max_substeps', 'int', 50, 'most exact flow steps per camera frame', min=1, max=10000),
+        _p('latency_compensation', 'bool', True, 'apply a late frame at its stamp and carry the correction to '
+           'now (exact, spec §12); false: correct the current estimate (the latency error stays)'),
+        _p('latency_horizon_s', 'float', 0.25, 'how far back poses are kept for late frames [s]', min=0.0, max=10.0),
         _p('initial_position', 'float[]', [3.6, 1.0, 0.0], 'initial position estimate p̂(0) [m]', length=3),
         _p('initial_rpy', 'float[]', [0.0, 0.0, 0.0], 'initial attitude estimate R̂(0) (rpy, base frame) [rad]',
            length=3),
@@ -406,6 +415,11 @@ def _cross_checks(scn: Scenario) -> None:
     for t0, t1 in zip(windows[0::2], windows[1::2]):
         if t1 < t0:
             raise ConfigError('landmark_node.occlusion_windows', f'window [{t0}, {t1}] ends before it starts')
+    late = shared['latency_s'] + shared['latency_jitter_s']
+    obs = scn.sections['observer_node']
+    if obs['latency_compensation'] and late > obs['latency_horizon_s']:
+        raise ConfigError('observer_node.latency_horizon_s', f'{obs["latency_horizon_s"]} s does not cover '
+                          f'latency_s + latency_jitter_s = {late} s')
     if np.linalg.norm(scn.sections['controller_node']['axis']) == 0:
         raise ConfigError('controller_node.axis', 'must be a non-zero vector')
 

@@ -8,6 +8,7 @@ Shared by the test suite (``test/test_fault_matrix.py``, which asserts the expec
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -32,6 +33,8 @@ class Fault:
     threshold_m: float = 1e-3
 
 
+WHOLE_RUN = math.inf                       # t_fault_end of a fault that lasts the whole run
+
 WRONG_START = ("--restart-set", "observer_node.initial_position=[4.2, -1.0, 2.0]",
                "--restart-set", "observer_node.initial_rpy=[2.0, 0.5, -1.0]")
 
@@ -53,8 +56,16 @@ FAULTS: tuple[Fault, ...] = (
           'the lift saturates (gravity alone needs 35 %), the arm sags and lags; tracking recovers when the '
           'torque returns', 'offline', 9.0, 11.0,
           overrides=('simulator.torque_limit_scale=0.34', 'simulator.torque_fault_window=[9.0, 11.0]')),
+    Fault('latency', 'every camera frame 40-60 ms late (40 ms latency + uniform 20 ms jitter), whole run, real '
+          'nodes', 'frames applied at their stamp (exact compensation): tracking as without latency', 'pipeline',
+          0.0, WHOLE_RUN, overrides=('/**.latency_s=0.04', '/**.latency_jitter_s=0.02')),
+    Fault('latency_uncompensated', 'the same latency, compensation off (observer_node.latency_compensation=false)',
+          'the estimate lags the motion by about v·latency: a centimetre-level error while the square is drawn '
+          '(25 mm threshold)', 'offline', 0.0, WHOLE_RUN,
+          overrides=('/**.latency_s=0.04', '/**.latency_jitter_s=0.02', 'observer_node.latency_compensation=false'),
+          threshold_m=25e-3),
     Fault('dropouts', '30 % of landmarks and 20 % of camera frames lost at random, whole run',
-          'convergence as without dropouts, a little slower', 'offline', 0.0,
+          'convergence as without dropouts, a little slower', 'offline', 0.0, WHOLE_RUN,
           overrides=('landmarks.dropout_probability=0.3', 'landmarks.frame_dropout_probability=0.2')),
 )
 

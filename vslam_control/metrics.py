@@ -337,11 +337,14 @@ def recovery_metrics(log: RunLog, t_fault: float, t_fault_end: float | None = No
 
     ``time_to_recover_s``: from the end of the fault until the true tracking error is below ``threshold_m`` for
     the rest of the run (None if it never is); ``max_position_error_during_m``: from the fault start until then.
+    A fault that lasts the whole run (``t_fault_end = inf``) is timed from its start, and its maximum error is
+    taken over the whole run.
     """
     t = np.asarray(log.t, dtype=float)
     series = error_series(log)
     err = series['position_tracking_m']
-    t_end = t_fault if t_fault_end is None else t_fault_end
+    whole_run = t_fault_end is not None and math.isinf(t_fault_end)
+    t_end = t_fault if t_fault_end is None or whole_run else t_fault_end
     after = t >= t_end
 
     def settled(x: FloatArray) -> float | None:
@@ -354,10 +357,10 @@ def recovery_metrics(log: RunLog, t_fault: float, t_fault_end: float | None = No
         return float(t[np.argmax(after)]) if np.any(after) else None
     recovered_at = settled(err)
     estimate_at = settled(series['position_estimation_m'])
-    stop = recovered_at if recovered_at is not None else float(t[-1])
+    stop = recovered_at if recovered_at is not None and not whole_run else float(t[-1])
     during = (t >= t_fault) & (t <= stop)
     return {
-        'fault_start_s': float(t_fault), 'fault_end_s': float(t_end),
+        'fault_start_s': float(t_fault), 'fault_end_s': float(t[-1]) if whole_run else float(t_end),
         'time_to_recover_s': None if recovered_at is None else recovered_at - t_end,
         'time_to_estimate_within_s': None if estimate_at is None else estimate_at - t_end,
         'max_position_error_during_m': float(np.max(err[during])) if np.any(during) else 0.0,

@@ -247,6 +247,11 @@ class VslamObserver:
     def pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self.state.R, self.state.p
 
+    def set_pose(self, R: np.ndarray, p: np.ndarray) -> None:
+        """Replace the pose part of X̂ (the map stays): used to apply a late frame at its stamp (latency.py)."""
+        self.state.R = np.array(R, dtype=float)
+        self.state.p = np.array(p, dtype=float)
+
     @property
     def landmark_ids(self) -> list[int]:
         return list(self._landmark_ids)

@@ -126,3 +126,54 @@ class DirectionSensor:
             axes = np.cross(b, self.rng.normal(size=b.shape))
             b = np.array([exp_so3(self.noise_rad * w) @ bi for w, bi in zip(axes, b)])
         return b
+
+
+class MeasurementDelay:
+    """When each camera frame reaches the observer: latency plus uniform jitter, rounded to control steps.
+
+    The delay of frame k is a pure function of (seed, k), so every process that builds this object (the landmark
+    node that injects the delay, a lockstep observer that must wait for the frame, a restarted node, the offline
+    loop) agrees on the schedule. Frames keep their order, as a camera driver delivers them: a frame is never
+    delivered before an earlier one.
+    """
+
+    def __init__(self, latency_s: float, jitter_s: float, seed: int, dt: float, camera_every: int):
+        self.dt = float(dt)
+        self.every = int(camera_every)
+        self.seed = int(seed)
+        self._base = float(latency_s) / self.dt
+        self._spread = float(jitter_s) / self.dt
+        self.max_delay_steps = int(math.floor(self._base + self._spread + 0.5))
+        self._delay: dict[int, int] = {}
+
+    @property
+    def active(self) -> bool:
+        return self.max_delay_steps > 0
+
+    def delay_steps(self, k: int) -> int:
+        """Latency of the frame stamped at step k alone, in control steps."""
+        d = self._delay.get(k)
+        if d is None:
+            u = np.random.default_rng((self.seed, k)).random() if self._spread > 0 else 0.0
+            d = min(int(math.floor(self._base + u * self._spread + 0.5)), self.max_delay_steps)
+            if len(self._delay) > 4096:
+                self._delay.clear()
+            self._delay[k] = d
+        return d
+
+    def arrival(self, k: int) -> int:
+        """Control step at which the frame stamped at step k (a camera step) is delivered."""
+        if not self.active:
+            return k
+        # In order: frame k waits for every earlier frame; only those within max_delay_steps can be later than k.
+        first = max(0, k - self.max_delay_steps)
+        first += (-first) % self.every
+        return max(j + self.delay_steps(j) for j in range(first, k + 1, self.every))
+
+    def frames_arriving(self, k: int) -> list[int]:
+        """Stamps (camera steps) of the frames delivered at control step k, oldest first."""
+        if not self.active:
+            return [k] if k % self.every == 0 else []
+        first = max(0, k - self.max_delay_steps)
+        first += (-first) % self.every
+        return [j for j in range(first, k + 1, self.every) if self.arrival(j) == k]

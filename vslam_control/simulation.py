@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,11 +24,19 @@ from .config import SHARED, Scenario, xyz_rows
 from .control_laws import TaskSpaceLaw, law_config_for
 from .controller import ControllerConfig, TaskSpaceController
 from .errors import ConfigError
+from .latency import DelayedCorrection
 from .lie import rpy_matrix
 from .metrics import RunLog
 from .observer import ObserverConfig, VslamObserver
 from .robot import Friction, RobotModel
-from .sensors import DirectionSensor, LandmarkSensor, LandmarkSensorConfig, TwistSensor, TwistSensorConfig
+from .sensors import (
+    DirectionSensor,
+    LandmarkSensor,
+    LandmarkSensorConfig,
+    MeasurementDelay,
+    TwistSensor,
+    TwistSensorConfig,
+)
 from .trajectory import SquareTrajectory
 
 
@@ -154,6 +163,13 @@ def build_landmark_sensor(scn: Scenario) -> LandmarkSensor:
     return LandmarkSensor(cfg, ids, pos)
 
 
+def build_measurement_delay(scn: Scenario) -> MeasurementDelay:
+    """The camera-link latency schedule (fault injection; zero by default)."""
+    s = scn.sections[SHARED]
+    return MeasurementDelay(s['latency_s'], s['latency_jitter_s'], s['latency_seed'], scn.control_dt,
+                            scn.camera_every)
+
+
 def build_direction_sensor(scn: Scenario) -> DirectionSensor | None:
     """Known directions measured in the camera frame, if the scenario has any (e.g. gravity from an IMU)."""
     d = xyz_rows(scn.sections[SHARED]['directions'])
@@ -194,6 +210,13 @@ def build_observer(scn: Scenario, true_start: tuple[np.ndarray, np.ndarray] | No
             raise ConfigError('observer_node.initial_relative_to_truth', 'needs the true start pose')
         r0, p0 = r0 @ true_start[0], true_start[1] + p0
     return VslamObserver(observer_config(scn), r0, p0)
+
+
+def build_delayed_correction(scn: Scenario, observer) -> DelayedCorrection:
+    """The observer with the pose history that applies late frames at their stamp (spec §12)."""
+    v = scn.sections['observer_node']
+    return DelayedCorrection(observer, int(math.ceil(v['latency_horizon_s'] / scn.control_dt)),
+                             enabled=v['latency_compensation'])
 
 
 def law_config(scn: Scenario):
@@ -243,6 +266,8 @@ class ClosedLoop:
         self.camera = build_landmark_sensor(scn)
         self.directions = build_direction_sensor(scn)
         self.observer = build_observer(scn, self.robot.camera_pose(self.sim.q))
+        self.fusion = build_delayed_correction(scn, self.observer)
+        self.delay = build_measurement_delay(scn)
         self.controller = build_controller(scn, self.robot, self.sim.q)
 
     def run(self, progress=None) -> RunResult:
@@ -269,6 +294,9 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
     tau_log, q_log = np.empty((n, nj)), np.empty((n, nj))
     u_obs, u_ctl = np.full(n, np.nan), np.empty(n)
     obs_jumps, ctl_jumps = [], []
+    fusion, delay = loop.fusion, loop.delay
+    in_flight: deque = deque()             # camera frames taken, not yet delivered (latency)
+    fusion.start(0)
     wall0 = time.perf_counter()
     for k in range(n):
         t = k * dt
@@ -277,10 +305,18 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         if k % every == 0:
             ids, pts = cam.measure(kin.R, kin.p, t)
             dirs = loop.directions.measure(kin.R) if loop.directions is not None else None
-            rep = observer.correct(t, ids, pts, dirs)
-            controller.note_observer_report(rep.potential, len(ids))
+            in_flight.append((k, delay.arrival(k), ids, pts, dirs))
+        rep, n_meas, jumped = None, 0, False
+        while in_flight and in_flight[0][1] <= k:
+            j, _, ids, pts, dirs = in_flight.popleft()
+            frame_rep = fusion.correct(j, j * dt, ids, pts, dirs)
+            if frame_rep is not None:
+                rep, n_meas, jumped = frame_rep, len(ids), jumped or frame_rep.jumped
+        if rep is not None:
+            # One report per delivery step, the latest frame's: what the observer node publishes.
+            controller.note_observer_report(rep.potential, n_meas)
             u_obs[k] = rep.potential
-            if rep.jumped:
+            if jumped:
                 obs_jumps.append(t)
         rh, ph = observer.pose
         out = controller.step(t, sim.q, sim.dq, rh, ph, dt, kin)
@@ -292,7 +328,7 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         p_hat[k], r_hat[k] = ph, rh
         tau_log[k], q_log[k] = out.tau, sim.q
         u_ctl[k] = out.potential
-        observer.propagate(z_meas, dt)
+        fusion.propagate(z_meas, dt, k + 1)
         sim.step(out.tau)
         if progress is not None and k % 1000 == 0:
             progress(t)
@@ -308,6 +344,8 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
                       if observer.landmark_ids else None),
         hold_release_time=controller.hold_release_time)
     extra = {'nonfinite_torques': controller.nonfinite_count, 'observer_gain_clamps': observer.gain_clamps,
+             'late_frames_compensated': fusion.compensated, 'late_frames_uncompensated': fusion.uncompensated,
+             'frames_rejected': fusion.rejected,
              'q_final': q_log[-1].tolist() if n else [], 'hold_released': controller.hold_release_time is not None}
     if controller.hold_release_time is not None and controller.hold_release_time > traj.window[0]:
         extra['warning'] = (f'start-up hold released at {controller.hold_release_time:.2f} s, after the square '

@@ -3,7 +3,8 @@
 Input: /joint_states (q, q̇), /vslam/pose (the estimate X̂_k), /vslam/status (U, for the start-up hold).
 Output: /effort_command stamped with the state it answers, /controller/desired_pose, /controller/status.
 
-lockstep: step k is computed once q_k, X̂_k and, on camera steps, that frame's observer status are in.
+lockstep: step k is computed once q_k, X̂_k and, on the steps a camera frame is delivered at, the observer status
+are in.
 realtime: every joint state is answered at once with the latest estimate.
 """
 
@@ -14,7 +15,7 @@ import sys
 
 import numpy as np
 
-from ..simulation import build_controller, build_robot
+from ..simulation import build_controller, build_measurement_delay, build_robot
 from . import messages as m
 from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
 from .topics import CONTROLLER_STATUS, OBSERVER_STATUS
@@ -31,6 +32,7 @@ class ControllerNode(PipelineNode):
         self.robot = build_robot(self.scn)
         self.names = list(self.robot.joint_names)
         self.steps = StepClock(self.scn)
+        self.delay = build_measurement_delay(self.scn)     # the steps at which the observer reports a frame
         self.base_frame = self.scn.sections['/**']['base_frame']
         self.controller = None            # built at the first joint state: the reference starts at that pose
         self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -128,7 +130,7 @@ class ControllerNode(PipelineNode):
         """lockstep: compute step k once its joint state, estimate and (camera steps) observer report are in."""
         while self.k_next in self.states:
             k = self.k_next
-            if k not in self.poses or (self.steps.is_camera_step(k) and k not in self.reports):
+            if k not in self.poses or (self.delay.frames_arriving(k) and k not in self.reports):
                 return
             q, dq = self.states.pop(k)
             self._answer(k, q, dq, self.poses.pop(k), self.reports.pop(k, None))

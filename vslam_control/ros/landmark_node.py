@@ -2,14 +2,17 @@
 
 On camera steps (every control_rate/camera_rate steps) it measures the landmarks at the pose stamped t_k and
 publishes them stamped t_k, with float64 x, y, z and int32 ids. A frame in which nothing is seen is published
-empty, so that a lockstep observer knows the frame happened.
+empty, so that a lockstep observer knows the frame happened. With injected latency (``latency_s``,
+``latency_jitter_s``) the frame keeps its stamp t_k and is published when the pose of its delivery step arrives
+(sensors.MeasurementDelay), in order.
 """
 
 from __future__ import annotations
 
 import sys
+from collections import deque
 
-from ..simulation import build_landmark_sensor
+from ..simulation import build_landmark_sensor, build_measurement_delay
 from . import messages as m
 from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
 
@@ -22,6 +25,8 @@ class LandmarkNode(PipelineNode):
         self.steps = StepClock(self.scn)
         self.camera_frame = self.scn.sections['/**']['camera_frame']
         self.base_frame = self.scn.sections['/**']['base_frame']
+        self.delay = build_measurement_delay(self.scn)
+        self.in_flight: deque = deque()      # (stamp step, delivery step, ids, points)
         self.last_k = -1
         self.pub = self.counted_publisher(m.msg_class('PointCloud2'), '/landmarks')
         self.create_subscription(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose,
@@ -42,11 +47,15 @@ class LandmarkNode(PipelineNode):
         if ns is None:
             return
         k = self.steps.step(ns)
-        if not self.steps.is_camera_step(k) or k <= self.last_k:
+        if k <= self.last_k:
             return
         self.last_k = k
-        ids, pts = self.camera.measure(R, p, k * self.steps.dt)
-        self.pub.publish(m.make_point_cloud(ns, self.camera_frame, ids, pts))
+        if self.steps.is_camera_step(k):
+            ids, pts = self.camera.measure(R, p, k * self.steps.dt)
+            self.in_flight.append((k, self.delay.arrival(k), ids, pts))
+        while self.in_flight and self.in_flight[0][1] <= k:
+            j, _, ids, pts = self.in_flight.popleft()
+            self.pub.publish(m.make_point_cloud(self.steps.ns(j), self.camera_frame, ids, pts))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -3,9 +3,12 @@
 Input: /ee_twist (every control step) and /landmarks (camera steps). Output: /vslam/pose every step,
 /vslam/status on camera frames, /vslam/map at a lower rate.
 
-lockstep: step k is processed once its twist and, on camera steps, its landmarks have arrived: correct with the
-frame, publish X̂_k, propagate with z_k (the order of the offline loop). realtime: every message is used when it
-arrives; a frame that arrives late corrects the current estimate (the latency error is accepted).
+lockstep: step k is processed once its twist and every frame delivered at step k have arrived (on camera steps,
+that step's frame; with injected latency, the frames the shared schedule delivers then): correct with the frames,
+publish X̂_k, propagate with z_k (the order of the offline loop). realtime: every message is used when it arrives.
+Either way a late frame is applied at its stamp and the correction carried to now (latency.py, spec §12), unless
+``latency_compensation`` is off. /vslam/status is stamped with the step the correction took effect at and carries
+the frame's own stamp and latency.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import sys
 import numpy as np
 
 from ..errors import ConfigError
-from ..simulation import build_observer
+from ..simulation import build_delayed_correction, build_measurement_delay, build_observer
 from . import messages as m
 from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
 from .topics import OBSERVER_STATUS
@@ -39,6 +42,8 @@ class ObserverNode(PipelineNode):
             raise ConfigError('observer_node.directions', 'known directions need a direction-sensor topic, which '
                               'the ROS pipeline does not have yet; use them offline (vslam_sim)')
         self.observer = build_observer(self.scn, None)
+        self.fusion = build_delayed_correction(self.scn, self.observer)
+        self.delay = build_measurement_delay(self.scn)
         self.steps = StepClock(self.scn)
         shared = self.scn.sections['/**']
         self.base_frame, self.camera_frame = shared['base_frame'], shared['camera_frame']
@@ -77,11 +82,13 @@ class ObserverNode(PipelineNode):
             self.get_logger().info(f'joining the run at step {k} (t = {k * self.steps.dt:.3f} s)')
         if k < self.k_next:
             return
+        if self.fusion.step is None:
+            self.fusion.start(k)
         if self.mode == 'realtime':
             # The estimate at t_k: the previous twist held since its stamp (exact for a zero-order-hold twist).
             if self._last_twist is not None:
                 k_prev, z_prev = self._last_twist
-                self.observer.propagate(z_prev, (k - k_prev) * self.steps.dt)
+                self.fusion.propagate(z_prev, (k - k_prev) * self.steps.dt, k)
             self._publish_pose(k)
             self._last_twist = (k, z)
             self.k_next = k + 1
@@ -101,10 +108,10 @@ class ObserverNode(PipelineNode):
             return
         k = self.steps.step(ns)
         if self.mode == 'realtime':
-            if k >= self.k_next - 1:
-                self._correct(k, ids, pts)
+            step_now = k if self.fusion.step is None else max(self.fusion.step, k)
+            self._correct(step_now, [(k, ids, pts)])
             return
-        if k < self.k_next:
+        if self.delay.arrival(k) < self.k_next:
             return
         self.frames[k] = (ids, pts)
         self._advance()
@@ -114,31 +121,38 @@ class ObserverNode(PipelineNode):
         """lockstep: step k once its twist and (camera steps) its frame are in: correct, publish, propagate."""
         while self.k_next in self.twists:
             k = self.k_next
-            if self.steps.is_camera_step(k):
-                if k not in self.frames:
-                    return
-                self._correct(k, *self.frames.pop(k))
+            due = self.delay.frames_arriving(k)
+            if any(j not in self.frames for j in due):
+                return
+            if due:
+                self._correct(k, [(j, *self.frames.pop(j)) for j in due])
             self._publish_pose(k)
-            self.observer.propagate(self.twists.pop(k), self.steps.dt)
+            self.fusion.propagate(self.twists.pop(k), self.steps.dt, k + 1)
             self.k_next = k + 1
 
-    def _correct(self, k: int, ids: np.ndarray, pts: np.ndarray) -> None:
-        t = k * self.steps.dt
-        backup = self.observer.snapshot()
-        rep = self.observer.correct(t, ids, pts)
-        if not self.observer.is_finite():
-            self.observer.restore(backup)                # never let a bad frame poison the estimate
-            self.gate.drop('/landmarks', 'nonfinite_result')
+    def _correct(self, k: int, frames: list[tuple[int, np.ndarray, np.ndarray]]) -> None:
+        """Apply the frames delivered at step k (stamps j ≤ k, oldest first); one status for them, stamped k."""
+        rep, j, n, jumped = None, k, 0, False
+        for stamp, ids, pts in frames:
+            frame_rep = self.fusion.correct(stamp, stamp * self.steps.dt, ids, pts)
+            if frame_rep is None:                        # not finite: the estimate was restored
+                self.gate.drop('/landmarks', 'nonfinite_result')
+                continue
+            rep, j, n, jumped = frame_rep, stamp, len(ids), jumped or frame_rep.jumped
+            if n:
+                self.t_last_measured = stamp * self.steps.dt
+        if rep is None:
             return
-        n = len(ids)
-        if n:
-            self.t_last_measured = t
+        t = k * self.steps.dt
         staleness = float('nan') if self.t_last_measured is None else t - self.t_last_measured
         vals = {'potential': rep.potential, 'potential_before_jump': rep.potential_before_jump,
-                'jumped': rep.jumped, 'jumps': self.observer.jumps, 'visible_map': rep.visible_map,
+                'jumped': jumped, 'jumps': self.observer.jumps, 'visible_map': rep.visible_map,
                 'visible_anchors': rep.visible_anchors, 'measurements': n,
                 'landmarks_in_map': len(self.observer.landmark_ids), 'jump_enabled': rep.jump_enabled,
                 'gain_scale': rep.gain_scale, 'substeps': rep.substeps, 'staleness_s': staleness,
+                'frame_stamp_s': j * self.steps.dt, 'latency_s': (k - j) * self.steps.dt,
+                'late_frames_compensated': self.fusion.compensated,
+                'late_frames_uncompensated': self.fusion.uncompensated,
                 'mode': 'corrected' if n else 'dead_reckoning', 'dropped_messages': self.gate.total,
                 'drops': self.gate.summary()}
         ns = self.steps.ns(k)
