@@ -32,13 +32,38 @@ NODE_MODULES = {
     'controller_node': 'vslam_control.ros.controller_node',
 }
 COMPOSED_MODULE = 'vslam_control.ros.composed'
+REMOTE_NODES = ('observer_node', 'controller_node')     # the compute host of --netns
 DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'vslam_control_domains'
 
-FAST_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <participant profile_name="vslam_fast_discovery" is_default_profile="true">
-    <rtps>
-      <builtin>
+def fastdds_profile(own_ip: str | None = None, peers: tuple[str, ...] = ()) -> str:
+    """The Fast DDS participant profile of the run: fast discovery announcements.
+
+    With ``own_ip`` (``--netns``) the participant talks UDPv4 on that address only, with no shared-memory
+    transport (which would bypass the link between the namespaces), and discovers by unicast to ``peers``.
+    """
+    transports = link = ''
+    if own_ip is not None:
+        transports = f"""
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>vslam_link</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList><address>{own_ip}</address></interfaceWhiteList>
+    </transport_descriptor>
+  </transport_descriptors>"""
+        locators = ''.join(f'<locator><udpv4><address>{a}</address></udpv4></locator>' for a in (own_ip, *peers))
+        link = """
+      <userTransports><transport_id>vslam_link</transport_id></userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>"""
+        locators = f"""
+        <initialPeersList>{locators}</initialPeersList>"""
+    else:
+        locators = ''
+    return f"""<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">{transports}
+  <participant profile_name="vslam_run" is_default_profile="true">
+    <rtps>{link}
+      <builtin>{locators}
         <discovery_config>
           <initialAnnouncements>
             <count>20</count>
@@ -51,6 +76,16 @@ FAST_DISCOVERY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
   </participant>
 </profiles>
 """
+
+
+def dds_environment(domain: int, profile: Path, across_link: bool = False) -> dict[str, str]:
+    """Environment of every process of a run: its own domain, discovery on localhost only by default.
+
+    Across the ``--netns`` link the range must include the link's subnet; the profiles still keep DDS on the link
+    addresses, which exist only between the two namespaces.
+    """
+    return {'ROS_DOMAIN_ID': str(domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET' if across_link else 'LOCALHOST',
+            'FASTRTPS_DEFAULT_PROFILES_FILE': str(profile)}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -71,6 +106,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help='supervision: start NODE again whenever it dies (reported, not fatal)')
     ap.add_argument('--restart-set', action='append', default=[], metavar='NODE.PARAM=VALUE',
                     help='parameter overrides for restarted nodes, e.g. observer_node.initial_position=[4,1,0]')
+    ap.add_argument('--netns', action='store_true',
+                    help='two-host rehearsal: run observer_node and controller_node in a new network namespace '
+                         'joined to this one by a veth pair, all DDS traffic between them over that link (root)')
     return ap
 
 
@@ -150,18 +188,20 @@ def write_params(scn, mode: str, path: Path, report_dir: Path) -> None:
 class Supervisor:
     """Starts, watches and stops the node processes (no shell)."""
 
-    def __init__(self, names_and_cmds: list[tuple[str, list[str]]], env: dict, log_dir: Path):
+    def __init__(self, names_and_cmds: list[tuple[str, list[str]]], env: dict, log_dir: Path,
+                 node_envs: dict[str, dict] | None = None):
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs: dict[str, Path] = {}
         self.cmds = dict(names_and_cmds)
         self.env = env
+        self.node_envs = node_envs or {}
         self.restarts: dict[str, int] = {}
         for name, cmd in names_and_cmds:
             self.logs[name] = log_dir / f'{name}.log'
             self._start(name, cmd)
 
     def _start(self, name: str, cmd: list[str]) -> None:
-        self.procs[name] = subprocess.Popen(cmd, env=self.env, stdin=subprocess.DEVNULL,
+        self.procs[name] = subprocess.Popen(cmd, env=self.node_envs.get(name, self.env), stdin=subprocess.DEVNULL,
                                             stdout=self.logs[name].open('a'), stderr=subprocess.STDOUT,
                                             start_new_session=True, preexec_fn=_die_with_parent)
 
@@ -259,28 +299,44 @@ def _run(args) -> int:
         stop_signal.append(signum)
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if args.netns and args.composed:
+        raise ConfigError('--netns', 'needs separate node processes (not --composed)')
     lock = DomainLock()
+    link = None
     with tempfile.TemporaryDirectory(prefix='vslam_run_') as tmp:
         tmpdir = Path(tmp)
         params = tmpdir / 'params.yaml'
         (tmpdir / 'reports').mkdir()
         write_params(scn, args.mode, params, tmpdir / 'reports')
         profile = tmpdir / 'fastdds_profile.xml'
-        profile.write_text(FAST_DISCOVERY_PROFILE)
-        os.environ.update({'ROS_DOMAIN_ID': str(lock.domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST',
-                           'FASTRTPS_DEFAULT_PROFILES_FILE': str(profile)})
-        os.environ.pop('ROS_LOCALHOST_ONLY', None)
-        env = dict(os.environ)
+        node_envs: dict[str, dict] = {}
         try:
-            return _supervise(args, scn, bag, params, env, tmpdir, duration, stop_signal, lock.domain, faults)
+            if args.netns:
+                from .netns import VethLink
+
+                link = VethLink(lock.domain)
+                profile.write_text(fastdds_profile(link.host_ip, (link.remote_ip,)))
+                remote_profile = tmpdir / 'fastdds_profile_remote.xml'
+                remote_profile.write_text(fastdds_profile(link.remote_ip, (link.host_ip,)))
+            else:
+                profile.write_text(fastdds_profile())
+            os.environ.update(dds_environment(lock.domain, profile, across_link=link is not None))
+            os.environ.pop('ROS_LOCALHOST_ONLY', None)
+            env = dict(os.environ)
+            if link is not None:
+                node_envs = {n: {**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': str(remote_profile)} for n in REMOTE_NODES}
+            return _supervise(args, scn, bag, params, env, tmpdir, duration, stop_signal, lock.domain, faults,
+                              link, node_envs)
         finally:
+            if link is not None:
+                link.close()
             lock.release()
             for s, h in old.items():
                 signal.signal(s, h)
 
 
 def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, duration: float,
-               stop_signal: list[int], domain: int, faults) -> int:
+               stop_signal: list[int], domain: int, faults, link=None, node_envs=None) -> int:
     import rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
@@ -297,18 +353,21 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     if args.composed:
         cmds = [('composed', [sys.executable, '-m', COMPOSED_MODULE, *ros_args])]
     else:
-        cmds = [(name, [sys.executable, '-m', mod, *ros_args]) for name, mod in NODE_MODULES.items()]
+        cmds = [(name, [*(link.prefix() if link is not None and name in REMOTE_NODES else []), sys.executable,
+                        '-m', mod, *ros_args]) for name, mod in NODE_MODULES.items()]
     log_dir = tmpdir / 'logs'
     log_dir.mkdir()
-    sup = Supervisor(cmds, env, log_dir)
+    sup = Supervisor(cmds, env, log_dir, node_envs)
+    extra_report: dict = {}
     sim_name = 'composed' if args.composed else 'simulator_node'
     kills, restartable, restart_extra = faults
     events: list[str] = []
     progress = Progress(duration)
     failure: str | None = None
     last_sim, last_advance = -1, time.monotonic()
-    print(f'vslam_run: {scn.name}, {args.mode}{", composed" if args.composed else ""}, ROS_DOMAIN_ID={domain}, '
-          f'recording to {bag}', file=sys.stderr)
+    where = f', {"+".join(REMOTE_NODES)} in network namespace {link.namespace}' if link is not None else ''
+    print(f'vslam_run: {scn.name}, {args.mode}{", composed" if args.composed else ""}, ROS_DOMAIN_ID={domain}'
+          f'{where}, recording to {bag}', file=sys.stderr)
     try:
         while True:
             executor.spin_once(timeout_sec=0.02)
@@ -316,6 +375,11 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                 failure = f'stopped by {signal.Signals(stop_signal[0]).name}'
                 break
             t_ns = recorder.sim_time_ns
+            if link is not None and t_ns > 0 and 'network_namespaces' not in extra_report:
+                from .netns import net_namespace_of
+
+                # Stepping has begun, so every node is up (lockstep): where each one runs.
+                extra_report['network_namespaces'] = {n: net_namespace_of(p.pid) for n, p in sup.procs.items()}
             if t_ns != last_sim:
                 last_sim, last_advance = t_ns, time.monotonic()
                 progress.show(t_ns * 1e-9)
@@ -355,7 +419,12 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     counts = dict(recorder.counts)
     print(f'vslam_run: recorded {sum(counts.values())} messages on {sum(1 for v in counts.values() if v)} topics '
           f'to {bag}', file=sys.stderr)
-    completeness, complete = _check_completeness(tmpdir / 'reports', counts, bag, events)
+    if link is not None:
+        extra_report['link'] = {'namespace': link.namespace, 'host_ip': link.host_ip, 'remote_ip': link.remote_ip,
+                                **link.counters()}
+        print(f"vslam_run: {extra_report['link']['rx_packets'] + extra_report['link']['tx_packets']} packets "
+              f"crossed the veth link", file=sys.stderr)
+    completeness, complete = _check_completeness(tmpdir / 'reports', counts, bag, events, extra_report)
     print(f'vslam_run: {completeness}', file=sys.stderr)
     if failure is None and not complete:
         failure = completeness
@@ -385,7 +454,7 @@ def _drain(executor, recorder, quiet_s: float = 0.3, max_s: float = 5.0) -> None
 
 
 def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
-                        events: list[str]) -> tuple[str, bool]:
+                        events: list[str], extra: dict | None = None) -> tuple[str, bool]:
     """Compare what each node says it published with what the bag holds; write both next to the bag's data."""
     import json
 
@@ -404,7 +473,7 @@ def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
     # A node killed with SIGKILL cannot report; its restarted instance reports what it published itself, so
     # recorded ≥ published on its topics and nothing counts as lost.
     report = {'published': published, 'recorded': recorded, 'lost': lost, 'reporting_nodes': nodes,
-              'events': events}
+              'events': events, **(extra or {})}
     (bag / 'vslam_run_report.json').write_text(json.dumps(report, indent=2) + '\n')
     if lost:
         return 'messages missing from the bag: ' + ', '.join(f'{t} {n}' for t, n in lost.items()), False
