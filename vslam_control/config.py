@@ -123,8 +123,8 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('seed', 'int', 2, 'seed of the measurement noise and dropouts', min=0, max=2**31 - 1),
     ),
     'observer_node': (
-        _p('variant', 'str', 'hybrid', 'hybrid (spec §6), continuous (no jumps) or paper (eq. 20 as printed)',
-           choices=('hybrid', 'continuous', 'paper')),
+        _p('variant', 'str', 'hybrid', 'hybrid (spec §6), continuous (no jumps), paper (eq. 20 as printed) or '
+           'inekf (the right-invariant EKF baseline, inekf.py)', choices=('hybrid', 'continuous', 'paper', 'inekf')),
         _p('k_o', 'float', 5.0, 'scalar observer gain k_o (spec §4, C4)', min=0.0, max=1e6),
         _p('k_map', 'float', 20.0, 'total weight of the map landmarks, split over the visible ones (spec §9)',
            min=0.0, max=1e6),
@@ -151,6 +151,18 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('paper_jump_axis', 'float[]', [0.0, 0.0, 1.0], 'paper variant: ℓ', length=3),
         _p('paper_jump_count', 'int', 3, 'paper variant: number of candidates q = 1..N', min=1, max=100),
         _p('paper_delta', 'float', 1.0, 'paper variant: jump threshold δ', min=0.0, max=1e9),
+        _p('inekf_twist_noise_angular', 'float', 0.002, 'inekf: assumed std of the measured ω per control sample '
+           '[rad/s]', min=0.0, max=10.0),
+        _p('inekf_twist_noise_linear', 'float', 0.002, 'inekf: assumed std of the measured v per control sample '
+           '[m/s]', min=0.0, max=10.0),
+        _p('inekf_landmark_noise_m', 'float', 0.005, 'inekf: assumed std per axis of a landmark measurement [m]',
+           min=1e-9, max=10.0),
+        _p('inekf_anchor_noise_m', 'float', 0.005, 'inekf: assumed std per axis of an anchor measurement [m]',
+           min=1e-9, max=10.0),
+        _p('inekf_direction_noise', 'float', 0.01, 'inekf: assumed std per axis of a direction measurement',
+           min=1e-9, max=10.0),
+        _p('inekf_initial_rotation_std_rad', 'float', 1.0, 'inekf: initial attitude std [rad]', min=1e-9, max=10.0),
+        _p('inekf_initial_position_std_m', 'float', 1.0, 'inekf: initial position std [m]', min=1e-9, max=1e3),
     ),
     'controller_node': (
         _p('variant', 'str', 'warped', 'warped (spec §7.3), auxiliary (§7.4), smooth, or paper (eq. 21-24)',

@@ -184,6 +184,19 @@ def validate_observer_config(cfg: ObserverConfig) -> _AnchorGeometry | None:
     return geom
 
 
+def measurement_potential(s: SlamState, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> float:
+    """U = ½ Σ k ‖r − X̂b‖² from measurements only (spec §3, C3).
+
+    ``cols``: state columns of the visible map landmarks, ``y`` (3,k) their body-frame measurements, weight k_i
+    each; anchors ``a`` (m,3) seen as ``b_anchor`` (m,3), weights ``k_a``; directions ``d`` seen as ``b_dir``.
+    """
+    e_map = s.eta[:, cols] - s.p[:, None] - s.R @ y
+    e_anc = a - s.p - b_anchor @ s.R.T
+    e_dir = d - b_dir @ s.R.T
+    return 0.5 * float(k_i * np.sum(e_map * e_map) + np.sum(k_a * np.sum(e_anc * e_anc, axis=1))
+                       + np.sum(k_d * np.sum(e_dir * e_dir, axis=1)))
+
+
 def correction_origin(cfg: ObserverConfig) -> np.ndarray:
     """Origin of the frame in which the correction is computed.
 
@@ -407,12 +420,7 @@ class VslamObserver:
 
     @staticmethod
     def _potential(s: SlamState, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> float:
-        """U = ½ Σ k ‖r − X̂b‖² from measurements only (spec §3, C3)."""
-        e_map = s.eta[:, cols] - s.p[:, None] - s.R @ y
-        e_anc = a - s.p - b_anchor @ s.R.T
-        e_dir = d - b_dir @ s.R.T
-        return 0.5 * float(k_i * np.sum(e_map * e_map) + np.sum(k_a * np.sum(e_anc * e_anc, axis=1))
-                           + np.sum(k_d * np.sum(e_dir * e_dir, axis=1)))
+        return measurement_potential(s, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
 
     def _hybrid_jump(self, u0, geom: _AnchorGeometry, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> bool:
         """Jump to the best rigid rotation of the whole estimated scene about c if it lowers U by δ_o (§6)."""

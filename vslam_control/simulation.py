@@ -24,6 +24,7 @@ from .config import SHARED, Scenario, xyz_rows
 from .control_laws import TaskSpaceLaw, law_config_for
 from .controller import ControllerConfig, TaskSpaceController
 from .errors import ConfigError
+from .inekf import InekfConfig, InvariantEKF
 from .latency import DelayedCorrection
 from .lie import rpy_matrix
 from .metrics import RunLog
@@ -195,13 +196,33 @@ def observer_config(scn: Scenario) -> ObserverConfig:
         paper_delta=v['paper_delta'])
 
 
+def inekf_config(scn: Scenario) -> InekfConfig:
+    v = scn.sections['observer_node']
+    s = scn.sections[SHARED]
+    return InekfConfig(
+        anchor_ids=tuple(s['anchor_ids']), anchor_positions=xyz_rows(s['anchor_positions']),
+        directions=_unit_rows(xyz_rows(s['directions'])), twist_noise_angular=v['inekf_twist_noise_angular'],
+        twist_noise_linear=v['inekf_twist_noise_linear'], landmark_noise_m=v['inekf_landmark_noise_m'],
+        anchor_noise_m=v['inekf_anchor_noise_m'], direction_noise=v['inekf_direction_noise'],
+        initial_rotation_std_rad=v['inekf_initial_rotation_std_rad'],
+        initial_position_std_m=v['inekf_initial_position_std_m'], k_map=v['k_map'],
+        normalise_map_weights=v['normalise_map_weights'], k_anchor=v['k_anchor'], k_direction=v['k_direction'])
+
+
+def estimator_config(scn: Scenario) -> ObserverConfig | InekfConfig:
+    """The configuration of the estimator ``observer_node.variant`` selects."""
+    return inekf_config(scn) if scn.value('observer_node', 'variant') == 'inekf' else observer_config(scn)
+
+
 def _unit_rows(d: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(d, axis=1, keepdims=True)
     return d / np.where(n > 0, n, 1.0)
 
 
-def build_observer(scn: Scenario, true_start: tuple[np.ndarray, np.ndarray] | None = None) -> VslamObserver:
-    """The observer started at the configured initial estimate (optionally relative to the true start pose)."""
+def build_observer(scn: Scenario, true_start: tuple[np.ndarray, np.ndarray] | None = None
+                   ) -> VslamObserver | InvariantEKF:
+    """The estimator ``observer_node.variant`` selects, started at the configured initial estimate (optionally
+    relative to the true start pose): the observer of spec §4-§6, or the invariant EKF baseline."""
     v = scn.sections['observer_node']
     r0 = rpy_matrix(v['initial_rpy'])
     p0 = np.asarray(v['initial_position'], dtype=float)
@@ -209,6 +230,8 @@ def build_observer(scn: Scenario, true_start: tuple[np.ndarray, np.ndarray] | No
         if true_start is None:
             raise ConfigError('observer_node.initial_relative_to_truth', 'needs the true start pose')
         r0, p0 = r0 @ true_start[0], true_start[1] + p0
+    if v['variant'] == 'inekf':
+        return InvariantEKF(inekf_config(scn), r0, p0)
     return VslamObserver(observer_config(scn), r0, p0)
 
 

@@ -32,7 +32,8 @@ MAP_EVERY_FRAMES = 1      # the map changes only on camera frames: publish it on
 
 class ObserverNode(PipelineNode):
     RUNTIME_PARAMETERS = frozenset({'k_o', 'k_map', 'k_anchor', 'k_direction', 'delta_fraction', 'flow_step_target',
-                                    'max_substeps'})
+                                    'max_substeps', 'inekf_twist_noise_angular', 'inekf_twist_noise_linear',
+                                    'inekf_landmark_noise_m', 'inekf_anchor_noise_m', 'inekf_direction_noise'})
 
     def __init__(self, **kwargs):
         super().__init__('observer_node', **kwargs)
@@ -61,9 +62,9 @@ class ObserverNode(PipelineNode):
                                  topic_qos('/landmarks'))
 
     def apply_scenario(self, scn, changed) -> None:
-        """New gains, checked like at start-up (positive, discrete stability bound, synergy gap)."""
-        from ..simulation import observer_config
-        self.observer.reconfigure(observer_config(scn))
+        """New gains (or InEKF noise levels), checked like at start-up (positive, stability bound, synergy gap)."""
+        from ..simulation import estimator_config
+        self.observer.reconfigure(estimator_config(scn))
 
     # ------------------------------------------------------------------ inputs
     def _on_twist(self, msg) -> None:
