@@ -151,13 +151,15 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('paper_jump_axis', 'float[]', [0.0, 0.0, 1.0], 'paper variant: ℓ', length=3),
         _p('paper_jump_count', 'int', 3, 'paper variant: number of candidates q = 1..N', min=1, max=100),
         _p('paper_delta', 'float', 1.0, 'paper variant: jump threshold δ', min=0.0, max=1e9),
-        _p('inekf_twist_noise_angular', 'float', 0.002, 'inekf: assumed std of the measured ω per control sample '
+        # Defaults from a sweep on realistic.yaml (twist {0.002, 0.01, 0.05} x landmark {0.003, 0.01}, best RMS
+        # tracking): inflated twist noise absorbs the velocity bias the filter does not model.
+        _p('inekf_twist_noise_angular', 'float', 0.05, 'inekf: assumed std of the measured ω per control sample '
            '[rad/s]', min=0.0, max=10.0),
-        _p('inekf_twist_noise_linear', 'float', 0.002, 'inekf: assumed std of the measured v per control sample '
+        _p('inekf_twist_noise_linear', 'float', 0.05, 'inekf: assumed std of the measured v per control sample '
            '[m/s]', min=0.0, max=10.0),
-        _p('inekf_landmark_noise_m', 'float', 0.005, 'inekf: assumed std per axis of a landmark measurement [m]',
+        _p('inekf_landmark_noise_m', 'float', 0.003, 'inekf: assumed std per axis of a landmark measurement [m]',
            min=1e-9, max=10.0),
-        _p('inekf_anchor_noise_m', 'float', 0.005, 'inekf: assumed std per axis of an anchor measurement [m]',
+        _p('inekf_anchor_noise_m', 'float', 0.003, 'inekf: assumed std per axis of an anchor measurement [m]',
            min=1e-9, max=10.0),
         _p('inekf_direction_noise', 'float', 0.01, 'inekf: assumed std per axis of a direction measurement',
            min=1e-9, max=10.0),

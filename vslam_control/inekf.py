@@ -43,10 +43,10 @@ class InekfConfig:
     anchor_ids: tuple[int, ...] = ()
     anchor_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     directions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    twist_noise_angular: float = 0.002     # std of the measured ω per control sample [rad/s]
-    twist_noise_linear: float = 0.002      # std of the measured v per control sample [m/s]
-    landmark_noise_m: float = 0.005        # std per axis of a landmark measurement
-    anchor_noise_m: float = 0.005
+    twist_noise_angular: float = 0.05      # assumed std of the measured ω per control sample [rad/s]
+    twist_noise_linear: float = 0.05       # assumed std of the measured v per control sample [m/s]
+    landmark_noise_m: float = 0.003        # assumed std per axis of a landmark measurement
+    anchor_noise_m: float = 0.003
     direction_noise: float = 0.01
     initial_rotation_std_rad: float = 1.0
     initial_position_std_m: float = 1.0
