@@ -46,6 +46,7 @@ setup(
             'vslam_sim = vslam_control.cli.sim:main',
             'vslam_run = vslam_control.cli.run:main',
             'vslam_replay = vslam_control.cli.replay:main',
+            'vslam_study = vslam_control.cli.study:main',
             'simulator_node = vslam_control.ros.simulator_node:main',
             'landmark_node = vslam_control.ros.landmark_node:main',
             'observer_node = vslam_control.ros.observer_node:main',

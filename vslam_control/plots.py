@@ -211,3 +211,67 @@ def make_figures(log: RunLog, out_dir: str | Path) -> list[Path]:
         _fig6(log, paths[3]),
         _fig7(log, paths[4]),
     ]
+
+
+# --------------------------------------------------------------------------- Monte-Carlo study (study.py)
+STUDY_FIGURE_NAMES = (
+    'study_convergence_time.png',
+    'study_error_vs_initial_attitude.png',
+    'study_controllers_vs_initial_tracking.png',
+)
+
+
+def _study_runs(results: list[dict], noise: str, **match) -> list[dict]:
+    return [r for r in results if r['noise'] == noise and all(r[k] == v for k, v in match.items())]
+
+
+def study_figures(results: list[dict], out_dir: str | Path, noise: str = 'none', controller: str = 'warped',
+                  estimator: str = 'hybrid', threshold_m: float = 1e-3) -> list[Path]:
+    """Convergence-time histograms per estimator, final error against the initial attitude error per estimator
+    (both with ``controller``), and final error against the initial tracking error per controller (with
+    ``estimator``), all at noise level ``noise``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / name for name in STUDY_FIGURE_NAMES]
+    estimators = sorted({r['estimator'] for r in results}, key=['hybrid', 'continuous', 'paper', 'inekf'].index)
+    controllers = sorted({r['controller'] for r in results}, key=['warped', 'auxiliary', 'smooth', 'paper'].index)
+
+    fig, axes = plt.subplots(1, len(estimators), figsize=(3.2 * len(estimators), 3.0), sharey=True, squeeze=False)
+    for ax, e in zip(axes[0], estimators):
+        rs = _study_runs(results, noise, estimator=e, controller=controller)
+        times = [r['t_converge_s'] for r in rs if r['converged']]
+        if times:
+            ax.hist(times, bins=20, color='C0')
+        ax.set_title(f'{e}: {len(times)}/{len(rs)} converged', fontsize=9)
+        ax.set_xlabel('time to converge [s]')
+    axes[0][0].set_ylabel('runs')
+    fig.suptitle(f'Time to converge (1 mm, 0.05°), controller {controller}, noise {noise}', fontsize=10)
+    _save(fig, paths[0])
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for k, e in enumerate(estimators):
+        rs = _study_runs(results, noise, estimator=e, controller=controller)
+        ax.scatter([r['attitude_error_deg'] for r in rs],
+                   _positive(np.array([r['final_position_error_m'] for r in rs]), 1e-9), s=8, color=f'C{k}', label=e)
+    ax.axhline(threshold_m, color='k', lw=0.8, ls='--', label='1 mm')
+    ax.set_yscale('log')
+    ax.set_xlabel('initial attitude error of the estimate [deg]')
+    ax.set_ylabel('final true position error [m]')
+    ax.set_title(f'Final tracking error against the initial attitude error (controller {controller})', fontsize=10)
+    ax.legend(fontsize=8)
+    _save(fig, paths[1])
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for k, c in enumerate(controllers):
+        rs = _study_runs(results, noise, estimator=estimator, controller=c)
+        ax.scatter([r['initial_tracking_error_deg'] for r in rs],
+                   _positive(np.array([r['final_orientation_error_deg'] for r in rs]), 1e-9), s=8, color=f'C{k}',
+                   label=c)
+    ax.axhline(0.05, color='k', lw=0.8, ls='--', label='0.05°')
+    ax.set_yscale('log')
+    ax.set_xlabel('initial orientation tracking error [deg]')
+    ax.set_ylabel('final orientation tracking error [deg]')
+    ax.set_title(f'Controllers: final against initial tracking error (estimator {estimator})', fontsize=10)
+    ax.legend(fontsize=8)
+    _save(fig, paths[2])
+    return paths
