@@ -561,6 +561,27 @@ def design_report(cfg: LawConfig) -> dict:
     ``gaps_per_mode``, ``min_gap``. auxiliary: ``critical_points`` with gap and the closed-form β_m, ``min_gap``.
     smooth / paper: the G₁ eigenvalues only (the paper's design has no valid gap, C5/C9).
     """
+    try:
+        cached = _REPORTS.get(cfg)
+    except TypeError:                       # a config built with lists instead of tuples: not hashable
+        cached = None
+    if cached is not None:
+        return dict(cached)
+    rep = _design_report(cfg)
+    try:
+        if len(_REPORTS) > 64:
+            _REPORTS.clear()
+        _REPORTS[cfg] = rep
+    except TypeError:
+        pass
+    return dict(rep)
+
+
+# The critical-point search behind a report takes ~0.3 s; a study builds the same law thousands of times.
+_REPORTS: dict[LawConfig, dict] = {}
+
+
+def _design_report(cfg: LawConfig) -> dict:
     g, _, u = _validate_basic(cfg)
     if cfg.variant == 'warped':
         return _warped_report(cfg, g, u)
