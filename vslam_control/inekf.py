@@ -32,7 +32,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ConfigError
-from .lie import SlamState, exp_so3, hat, left_jacobian_so3, se3_exp
+from .estimator import SlamEstimator
+from .lie import exp_so3, hat, left_jacobian_so3, se3_exp
 from .observer import CorrectionReport, measurement_potential
 
 _SECTION = 'observer_node'
@@ -69,40 +70,21 @@ def validate_inekf_config(cfg: InekfConfig) -> None:
             raise ConfigError(f'{_SECTION}.inekf_{name}', f'must be >= 0 (got {v})')
 
 
-class InvariantEKF:
+class InvariantEKF(SlamEstimator):
     """The estimator interface of :class:`~vslam_control.observer.VslamObserver`, with a covariance."""
 
     def __init__(self, cfg: InekfConfig, R0: np.ndarray, p0: np.ndarray):
         validate_inekf_config(cfg)
         self.cfg = cfg
-        self.state = SlamState(np.array(R0, dtype=float), np.array(p0, dtype=float), np.zeros((3, 0)))
+        super().__init__(R0, p0, {int(i): np.asarray(a, dtype=float) for i, a in
+                                  zip(cfg.anchor_ids, np.asarray(cfg.anchor_positions).reshape(-1, 3))}, cfg.directions)
         self.P = np.diag([cfg.initial_rotation_std_rad ** 2] * 3 + [cfg.initial_position_std_m ** 2] * 3)
-        self._columns: dict[int, int] = {}
-        self._landmark_ids: list[int] = []
-        self._anchor_pos = {int(i): np.asarray(a, dtype=float)
-                            for i, a in zip(cfg.anchor_ids, np.asarray(cfg.anchor_positions).reshape(-1, 3))}
-        self._directions = np.asarray(cfg.directions, dtype=float).reshape(-1, 3)
         self._acc = (0.0, np.zeros(3), np.zeros((3, 3)))     # Σdt², Σdt² p̂, Σdt² p̂p̂ᵀ since the last frame
         self.jumps = 0                     # an EKF never jumps; kept for the common interface
         self.gain_clamps = 0
         self.last_report: CorrectionReport | None = None
 
     # ------------------------------------------------------------------ the common estimator interface
-    @property
-    def pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.state.R, self.state.p
-
-    def set_pose(self, R: np.ndarray, p: np.ndarray) -> None:
-        self.state.R = np.array(R, dtype=float)
-        self.state.p = np.array(p, dtype=float)
-
-    @property
-    def landmark_ids(self) -> list[int]:
-        return list(self._landmark_ids)
-
-    def map_positions(self) -> np.ndarray:
-        return self.state.eta.T.copy()
-
     def design_geometry(self):
         return None
 
@@ -122,9 +104,7 @@ class InvariantEKF:
         self.state, self.P, self._columns, self._landmark_ids, self._acc = snap
 
     def is_finite(self) -> bool:
-        s = self.state
-        return bool(np.all(np.isfinite(s.R)) and np.all(np.isfinite(s.p)) and np.all(np.isfinite(s.eta))
-                    and np.all(np.isfinite(self.P)))
+        return super().is_finite() and bool(np.all(np.isfinite(self.P)))
 
     @property
     def dimension(self) -> int:
@@ -170,16 +150,10 @@ class InvariantEKF:
     def correct(self, t: float, ids: np.ndarray, points: np.ndarray,
                 directions: np.ndarray | None = None) -> CorrectionReport:
         cfg = self.cfg
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        points = np.asarray(points, dtype=float).reshape(-1, 3)
         self._add_process_noise()
         s = self.state
-        is_anchor = np.fromiter((int(i) in self._anchor_pos for i in ids), dtype=bool, count=len(ids))
-        map_ids, y = ids[~is_anchor], points[~is_anchor]
-        anchor_ids, b_anchor = ids[is_anchor], points[is_anchor]
-        a = np.array([self._anchor_pos[int(i)] for i in anchor_ids]).reshape(-1, 3)
-        b_dir = np.zeros((0, 3)) if directions is None else np.asarray(directions, dtype=float).reshape(-1, 3)
-        d = self._directions[: len(b_dir)] if len(b_dir) else np.zeros((0, 3))
+        fr = self._split(ids, points, directions)
+        map_ids, y, a, b_anchor, d, b_dir = fr.map_ids, fr.y, fr.a, fr.b_anchor, fr.d, fr.b_dir
 
         known = np.array([int(i) in self._columns for i in map_ids], dtype=bool)
         cols = np.array([self._columns[int(i)] for i in map_ids[known]], dtype=np.int64)

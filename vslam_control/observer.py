@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ConfigError
+from .estimator import SlamEstimator
 from .lie import SlamState, cross3, exp_so3, hat, left_jacobian_so3, rot, se3_exp
 
 VARIANTS = ('hybrid', 'continuous', 'paper')
@@ -227,7 +228,7 @@ def _check_stability(cfg: ObserverConfig, rho: float) -> None:
                           f'{cfg.stability_margin} (spec §4); lower k_o or the weights, or raise max_substeps')
 
 
-class VslamObserver:
+class VslamObserver(SlamEstimator):
     """The observer of spec §4-§6 with landmarks that come and go.
 
     Usage per control step: :meth:`propagate` with the measured body twist; on
@@ -237,15 +238,12 @@ class VslamObserver:
     def __init__(self, cfg: ObserverConfig, R0: np.ndarray, p0: np.ndarray):
         self._geometry_all = validate_observer_config(cfg)
         self.cfg = cfg
-        self.state = SlamState(np.array(R0, dtype=float), np.array(p0, dtype=float), np.zeros((3, 0)))
-        self._columns: dict[int, int] = {}
-        self._landmark_ids: list[int] = []
         self._origin = correction_origin(cfg)
-        self._anchor_pos = {int(i): np.asarray(a, dtype=float) - self._origin
-                            for i, a in zip(cfg.anchor_ids, np.asarray(cfg.anchor_positions).reshape(-1, 3))}
+        anchor_pos = {int(i): np.asarray(a, dtype=float) - self._origin
+                      for i, a in zip(cfg.anchor_ids, np.asarray(cfg.anchor_positions).reshape(-1, 3))}
         if cfg.variant == 'paper':
-            self._anchor_pos = {}   # the paper's observer has landmark-only measurements (C1)
-        self._directions = np.asarray(cfg.directions, dtype=float).reshape(-1, 3)
+            anchor_pos = {}   # the paper's observer has landmark-only measurements (C1)
+        super().__init__(R0, p0, anchor_pos, cfg.directions)
         self._geometry_cache: dict[tuple[tuple[int, ...], int], _AnchorGeometry] = {}
         axis = np.asarray(cfg.paper_jump_axis, dtype=float)
         self._paper_candidates = [rot(q * cfg.paper_jump_angle, axis / np.linalg.norm(axis))
@@ -256,23 +254,6 @@ class VslamObserver:
         self.last_report: CorrectionReport | None = None
 
     # ------------------------------------------------------------------ accessors
-    @property
-    def pose(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.state.R, self.state.p
-
-    def set_pose(self, R: np.ndarray, p: np.ndarray) -> None:
-        """Replace the pose part of X̂ (the map stays): used to apply a late frame at its stamp (latency.py)."""
-        self.state.R = np.array(R, dtype=float)
-        self.state.p = np.array(p, dtype=float)
-
-    @property
-    def landmark_ids(self) -> list[int]:
-        return list(self._landmark_ids)
-
-    def map_positions(self) -> np.ndarray:
-        """Estimated map-landmark positions, (n,3), in the order of :attr:`landmark_ids`."""
-        return self.state.eta.T.copy()
-
     def reconfigure(self, cfg: ObserverConfig) -> None:
         """New gains for a running observer; raises ConfigError (and keeps the old ones) if they are invalid."""
         if cfg.variant != self.cfg.variant or cfg.anchor_ids != self.cfg.anchor_ids:
@@ -288,10 +269,6 @@ class VslamObserver:
     def restore(self, snap: tuple) -> None:
         state, columns, ids, t_last, jumps = snap
         self.state, self._columns, self._landmark_ids, self._t_last, self.jumps = state, columns, ids, t_last, jumps
-
-    def is_finite(self) -> bool:
-        s = self.state
-        return bool(np.all(np.isfinite(s.R)) and np.all(np.isfinite(s.p)) and np.all(np.isfinite(s.eta)))
 
     def design_geometry(self) -> _AnchorGeometry | None:
         """The §6 constants for the full anchor set (None for the paper variant)."""
@@ -309,8 +286,7 @@ class VslamObserver:
                 directions: np.ndarray | None = None) -> CorrectionReport:
         """Apply one camera frame: ids (k,), body-frame points (k,3), measured directions (l,3) (spec §4, §6)."""
         cfg = self.cfg
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        fr = self._split(ids, points, directions)
         dt = cfg.camera_period if self._t_last is None else max(t - self._t_last, 0.0)
         self._t_last = t
         s = self.state
@@ -318,14 +294,8 @@ class VslamObserver:
         s.p = s.p - origin                 # work in the correction frame (see correction_origin)
         s.eta = s.eta - origin[:, None]
 
-        is_anchor = np.fromiter((int(i) in self._anchor_pos for i in ids), dtype=bool, count=len(ids))
-        map_ids = ids[~is_anchor]
-        y = points[~is_anchor].T                      # (3, k_map)
-        anchor_ids = ids[is_anchor]
-        b_anchor = points[is_anchor]                  # (m, 3)
-        a = np.array([self._anchor_pos[int(i)] for i in anchor_ids]).reshape(-1, 3)
-        b_dir = np.zeros((0, 3)) if directions is None else np.asarray(directions, dtype=float).reshape(-1, 3)
-        d = self._directions[: len(b_dir)] if len(b_dir) else np.zeros((0, 3))
+        map_ids, y, anchor_ids = fr.map_ids, fr.y.T, fr.anchor_ids      # y: (3, k_map)
+        a, b_anchor, d, b_dir = fr.a, fr.b_anchor, fr.d, fr.b_dir
 
         # First sighting: initialise from the current estimate, η̂_i = p̂ + R̂y_i (spec §5.3, F2).
         cols = np.empty(len(map_ids), dtype=np.int64)

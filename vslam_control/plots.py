@@ -248,30 +248,27 @@ def study_figures(results: list[dict], out_dir: str | Path, noise: str = 'none',
     fig.suptitle(f'Time to converge (1 mm, 0.05°), controller {controller}, noise {noise}', fontsize=10)
     _save(fig, paths[0])
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for k, e in enumerate(estimators):
-        rs = _study_runs(results, noise, estimator=e, controller=controller)
-        ax.scatter([r['attitude_error_deg'] for r in rs],
-                   _positive(np.array([r['final_position_error_m'] for r in rs]), 1e-9), s=8, color=f'C{k}', label=e)
-    ax.axhline(threshold_m, color='k', lw=0.8, ls='--', label='1 mm')
-    ax.set_yscale('log')
-    ax.set_xlabel('initial attitude error of the estimate [deg]')
-    ax.set_ylabel('final true position error [m]')
-    ax.set_title(f'Final tracking error against the initial attitude error (controller {controller})', fontsize=10)
-    ax.legend(fontsize=8)
-    _save(fig, paths[1])
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for k, c in enumerate(controllers):
-        rs = _study_runs(results, noise, estimator=estimator, controller=c)
-        ax.scatter([r['initial_tracking_error_deg'] for r in rs],
-                   _positive(np.array([r['final_orientation_error_deg'] for r in rs]), 1e-9), s=8, color=f'C{k}',
-                   label=c)
-    ax.axhline(0.05, color='k', lw=0.8, ls='--', label='0.05°')
-    ax.set_yscale('log')
-    ax.set_xlabel('initial orientation tracking error [deg]')
-    ax.set_ylabel('final orientation tracking error [deg]')
-    ax.set_title(f'Controllers: final against initial tracking error (estimator {estimator})', fontsize=10)
-    ax.legend(fontsize=8)
-    _save(fig, paths[2])
+    _study_scatter(paths[1], [(e, _study_runs(results, noise, estimator=e, controller=controller)) for e in estimators],
+                   'attitude_error_deg', 'final_position_error_m', threshold_m, '1 mm',
+                   'initial attitude error of the estimate [deg]', 'final true position error [m]',
+                   f'Final tracking error against the initial attitude error (controller {controller})')
+    _study_scatter(paths[2], [(c, _study_runs(results, noise, estimator=estimator, controller=c)) for c in controllers],
+                   'initial_tracking_error_deg', 'final_orientation_error_deg', 0.05, '0.05°',
+                   'initial orientation tracking error [deg]', 'final orientation tracking error [deg]',
+                   f'Controllers: final against initial tracking error (estimator {estimator})')
     return paths
+
+
+def _study_scatter(path: Path, groups: list[tuple[str, list[dict]]], x_key: str, y_key: str, line: float,
+                   line_label: str, xlabel: str, ylabel: str, title: str) -> Path:
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for k, (label, rs) in enumerate(groups):
+        ax.scatter([r[x_key] for r in rs], _positive(np.array([r[y_key] for r in rs], dtype=float), 1e-9), s=8,
+                   color=f'C{k}', label=label)
+    ax.axhline(line, color='k', lw=0.8, ls='--', label=line_label)
+    ax.set_yscale('log')
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
