@@ -90,8 +90,8 @@ def test_an_interrupted_study_resumes_and_other_settings_are_refused(small_study
                           timeout=900)
     assert proc.returncode == 0, proc.stderr
     assert '(117 done before)' in proc.stderr
-    redone = [json.loads(x) for x in (copy / 'runs.jsonl').read_text().splitlines()[1:] if x.endswith('}')]
-    assert len({(r['estimator'], r['controller'], r['run']) for r in redone}) == 120
+    redone = [json.loads(x) for x in (copy / 'runs.jsonl').read_text().splitlines()[1:]]   # every line whole
+    assert len(redone) == 120 and len({(r['estimator'], r['controller'], r['run']) for r in redone}) == 120
     other = subprocess.run([*STUDY, '--runs', '3', '--out', str(copy)], cwd=ROOT, capture_output=True, text=True,
                            timeout=120)
     assert other.returncode == 2 and len(other.stderr.strip().splitlines()) == 1 and 'other settings' in other.stderr

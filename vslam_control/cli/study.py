@@ -86,12 +86,17 @@ def _load_runs(path: Path, spec_d: dict) -> list[dict]:
         head = {}
     if head.get('spec') != spec_d:
         raise ConfigError('--out', f'{path.parent} holds a study with other settings; choose another --out')
-    runs = []
+    runs, torn = [], False
     for line in lines[1:]:
         try:
             runs.append(json.loads(line))
         except ValueError:
-            continue              # a line cut by a kill: that run is simply run again
+            torn = True           # a line cut by a kill: that run is simply run again
+    if torn or not path.read_text().endswith('\n'):
+        # Rewrite without the torn line, so that new records do not get appended to it.
+        tmp = path.with_suffix('.jsonl.tmp')
+        tmp.write_text(''.join(json.dumps(x) + '\n' for x in [head, *runs]))
+        tmp.replace(path)
     return runs
 
 
