@@ -7,6 +7,7 @@ import pytest
 from conftest import expm_dense
 
 from vslam_control import lie
+from vslam_control.dense_observer import measurement_vectors, observer_step
 from vslam_control.errors import ConfigError
 from vslam_control.observer import ObserverConfig, VslamObserver, anchor_geometry
 
@@ -57,23 +58,11 @@ def test_one_correction_equals_the_dense_formula(rng):
     n = x0.n
     xh = x0.matrix()
     k_i = cfg.k_map / n
-    m = np.zeros((n + 4, n + 4))
-    u = 0.0
-    for i in range(n):
-        r = np.zeros(n + 4); r[3] = 1; r[4 + i] = -1
-        b = r.copy(); b[0:3] = pts[i]
-        m += k_i * np.outer(r - xh @ b, r); u += 0.5 * k_i * np.sum((r - xh @ b) ** 2)
-    for j, a in enumerate(ANCHORS):
-        r = np.zeros(n + 4); r[0:3] = a; r[3] = 1
-        b = np.zeros(n + 4); b[0:3] = pts[n + j]; b[3] = 1
-        m += cfg.k_anchor * np.outer(r - xh @ b, r); u += 0.5 * cfg.k_anchor * np.sum((r - xh @ b) ** 2)
-    r = np.zeros(n + 4); r[0:3] = d_true[0]
-    b = np.zeros(n + 4); b[0:3] = dirs[0]
-    m += cfg.k_direction * np.outer(r - xh @ b, r); u += 0.5 * cfg.k_direction * np.sum((r - xh @ b) ** 2)
-    w, v, xi = lie.upsilon(m)
-    delta = -cfg.k_o * lie.algebra_matrix(w, v, xi)
+    r_cols, b_cols = measurement_vectors(n, np.arange(n), pts[:n], ANCHORS, pts[n:], d_true, dirs)
+    k = np.r_[np.full(n, k_i), np.full(len(ANCHORS), cfg.k_anchor), cfg.k_direction]
+    m = ((r_cols - xh @ b_cols) * k) @ r_cols.T
     dt = 0.001          # one exact step (h·k_o·ρ below flow_step_target)
-    expected = expm_dense(-dt * delta) @ xh
+    expected, u = observer_step(xh, r_cols, b_cols, k, cfg.k_o, dt)      # the dense reference
     rep = obs.correct(dt, ids, pts, dirs)
     assert rep.substeps == 1
     assert rep.potential == pytest.approx(u, rel=1e-12)

@@ -72,7 +72,9 @@ def results_page(study: dict, runs: list[dict], out: Path, page: Path) -> str:
         f"{spec['threshold_m'] * 1e3:g} mm and {spec['threshold_deg']:g}° of the desired pose at the end of the run; "
         'the time to converge is the first time from which it stays so. Noise level `realistic` is the sensing noise '
         'and velocity bias of `config/realistic.yaml` (no dropouts). Machine: '
-        f"{study.get('machine', {}).get('cpus', '?')} CPUs, Python {study.get('machine', {}).get('python', '?')}.",
+        f"{study.get('machine', {}).get('cpus', '?')} CPUs, Python {study.get('machine', {}).get('python', '?')}"
+        + (f"; code at commit `{study['machine']['commit'][:12]}`" if study.get('machine', {}).get('commit') else '')
+        + '.',
         '',
     ]
     hw = _cell(cells, 'hybrid', 'warped', 'none')

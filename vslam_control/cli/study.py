@@ -185,9 +185,19 @@ def _write_study(spec, runs: list[dict], out: Path) -> dict:
 
 
 def _machine() -> dict:
+    """Where and with which code the study ran (the git commit, when the package is a git checkout)."""
     import platform
+    import subprocess
 
-    return {'python': platform.python_version(), 'cpus': os.cpu_count(), 'platform': platform.platform()}
+    info = {'python': platform.python_version(), 'cpus': os.cpu_count(), 'platform': platform.platform()}
+    try:
+        proc = subprocess.run(['git', 'rev-parse', 'HEAD'], cwd=Path(__file__).resolve().parent,
+                              capture_output=True, text=True, timeout=10)
+        if proc.returncode == 0:
+            info['commit'] = proc.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return info
 
 
 def _print_cells(cells: list[dict]) -> None:
