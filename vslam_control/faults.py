@@ -1,7 +1,7 @@
 """The fault matrix: each fault, how it is injected, what is expected, and its measured outcome.
 
 Shared by the test suite (``test/test_fault_matrix.py``, which asserts the expectations) and
-``benchmarks/fault_matrix.py`` (which prints the README table). Pipeline faults run the real nodes through
+``bench/fault_matrix.py`` (which prints the README table). Pipeline faults run the real nodes through
 ``vslam_run``; sensing faults use the offline loop, which lockstep runs reproduce sample for sample.
 """
 

@@ -1,6 +1,6 @@
 """Lockstep throughput of the ROS 2 pipeline: simulated steps per wall second, separate processes and composed.
 
-    python benchmarks/lockstep_throughput.py [--duration 5] [--repeats 1]
+    python bench/lockstep_throughput.py [--duration 5] [--repeats 1]
 
 Runs ``vslam_run`` on the paper scenario and measures, from the bag's receive times of /clock, how many control
 steps per wall second the loop made once it was stepping (start-up and discovery excluded). Prints a table; the

@@ -1,6 +1,6 @@
 """Print the fault matrix of the README: every fault of vslam_control.faults.FAULTS, injected and measured.
 
-    python benchmarks/fault_matrix.py [--only NAME ...]
+    python bench/fault_matrix.py [--only NAME ...]
 """
 
 from __future__ import annotations
