@@ -263,8 +263,10 @@ def _study_scatter(path: Path, groups: list[tuple[str, list[dict]]], x_key: str,
                    line_label: str, xlabel: str, ylabel: str, title: str) -> Path:
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for k, (label, rs) in enumerate(groups):
-        ax.scatter([r[x_key] for r in rs], _positive(np.array([r[y_key] for r in rs], dtype=float), 1e-9), s=8,
-                   color=f'C{k}', label=label)
+        # distinct markers: groups that coincide (e.g. hybrid and continuous from generic starts) stay visible
+        ax.scatter([r[x_key] for r in rs], _positive(np.array([r[y_key] for r in rs], dtype=float), 1e-9),
+                   s=14 if k % 2 else 8, marker='oD^s'[k % 4], facecolors='none' if k % 2 else f'C{k}',
+                   edgecolors=f'C{k}', linewidths=0.8, label=label)
     ax.axhline(line, color='k', lw=0.8, ls='--', label=line_label)
     ax.set_yscale('log')
     ax.set_xlabel(xlabel)

@@ -138,12 +138,24 @@ def results_page(study: dict, runs: list[dict], out: Path, page: Path) -> str:
     for name in study.get('figures', []):
         lines.append(f'![{name}]({fig_rel}/{name})')
     lines += ['', '## Reading the numbers', '',
-              '* `µs per update` is the wall time of one camera correction (with its flow sub-steps for the '
-              'observers), measured in the runs on this machine while the other worker ran: a cost indication, '
-              'not a benchmark.',
+              '* *Converged* is judged on the true pose, so it needs both a converged estimate and a controller at '
+              'the right equilibrium; *estimate converged* is the observer or filter alone.',
+              '* With noise the 1 mm / 0.05° criterion sits at the noise floor: the converged fraction there is the '
+              'share of runs that happened to be under it at the last sample. Compare the steady-state RMS columns '
+              f"(RMS over the last {spec['steady_window_s']:g} s, median over the runs).",
+              '* `continuous` (no jumps) and `smooth` (one mode) stall only from starts near their critical points '
+              '(rotations by π about particular axes), which random draws almost never hit; where they agree with '
+              '`hybrid` and `warped` that is why. The stall itself is shown by '
+              '`test_observer.py::test_hybrid_jumps_from_the_saddle_where_continuous_stalls` and the controller '
+              'tests.',
+              '* `auxiliary` with its default `aux_k_theta` lets the orientation error decay slowly: its estimate '
+              'converges as in the other cells, its tracking is often not within 0.05° by the end of the run.',
               '* The InEKF is the textbook right-invariant filter (`vslam_control/inekf.py`) with noise levels tuned '
-              'on `realistic.yaml`; the start-up hold releases when the measurement potential falls below '
-              '`hold_release_potential`, the same rule for every estimator.',
+              'on `realistic.yaml`; it linearises about its estimate, so it needs a good initial one (table above). '
+              'The start-up hold releases when the measurement potential falls below `hold_release_potential`, the '
+              'same rule for every estimator; an estimate that never converges keeps the arm held.',
+              '* `µs per update` is the wall time of one camera correction (with its flow sub-steps for the '
+              'observers), measured inside the runs while the other worker ran: a cost indication, not a benchmark.',
               '']
     return '\n'.join(lines)
 

@@ -111,6 +111,9 @@ def _run(args) -> int:
         spec = spec_from_dict(study['spec'])
         runs = _load_runs(Path(args.from_dir) / 'runs.jsonl', study['spec'])
         out = Path(args.from_dir)
+        from ..plots import study_figures
+
+        study_figures(runs, out, threshold_m=spec.threshold_m)      # the figures, redrawn from the records
     else:
         if not args.out:
             raise ConfigError('--out', 'needed (the directory for study.json, runs.jsonl and the figures)')
