@@ -27,26 +27,31 @@ def clock_rate(bag: Path) -> tuple[float, int]:
     return (len(times) - 1) / span, len(times)
 
 
+def pipeline_rate(duration: float, composed: bool, extra: tuple[str, ...] = ()) -> tuple[float, int, float, Path]:
+    """(steps per wall second once stepping, steps, wall s incl. start-up, bag) of one ``vslam_run``."""
+    tmp = Path(tempfile.mkdtemp(prefix='lockstep_'))
+    bag = tmp / ('composed' if composed else 'separate')
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, '-m', 'vslam_control.cli.run', '--duration', str(duration), '--bag',
+                           str(bag), '--no-metrics', *(['--composed'] if composed else []), *extra],
+                          capture_output=True, text=True)
+    wall = time.monotonic() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f'vslam_run failed: {proc.stderr.strip().splitlines()[-1:]}')
+    rate, n = clock_rate(bag)
+    return rate, n, wall, bag
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--duration', type=float, default=5.0, help='simulated seconds per run')
     ap.add_argument('--repeats', type=int, default=1)
     args = ap.parse_args()
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for label, extra in (('separate processes', []), ('composed', ['--composed'])):
-            for r in range(args.repeats):
-                bag = Path(tmp) / f'{label.split()[0]}_{r}'
-                t0 = time.monotonic()
-                proc = subprocess.run([sys.executable, '-m', 'vslam_control.cli.run', '--duration',
-                                       str(args.duration), '--bag', str(bag), '--no-metrics', *extra],
-                                      capture_output=True, text=True)
-                wall = time.monotonic() - t0
-                if proc.returncode != 0:
-                    print(proc.stderr, file=sys.stderr)
-                    return 1
-                rate, n = clock_rate(bag)
-                rows.append((label, n, rate, wall))
+    for label, composed in (('separate processes', False), ('composed', True)):
+        for _ in range(args.repeats):
+            rate, n, wall, _bag = pipeline_rate(args.duration, composed)
+            rows.append((label, n, rate, wall))
     from vslam_control.config import load_scenario
     from vslam_control.simulation import run_closed_loop
 

@@ -32,19 +32,25 @@ def _scene(n: int, seed: int = 0):
     return scn, r_true, p_true, ids, pts
 
 
-def _median_us(fn, repeats: int, *args) -> float:
+def _median_us(fn, repeats: int, *args, setup=None) -> float:
+    """Median wall time of ``fn(*args)``; ``setup()`` runs before each call, untimed."""
     times = []
     for _ in range(repeats):
+        if setup is not None:
+            setup()
         t0 = time.perf_counter()
         fn(*args)
         times.append(time.perf_counter() - t0)
     return 1e6 * float(np.median(times))
 
 
-def _one_frame(est, snap, ids, pts) -> None:
-    """One timed update: back to the state after the first frame, then the next frame 10 ms later."""
-    est.restore(snap)
-    est.correct(0.01, ids, pts)
+def _frame_timer(est, ids, pts):
+    """(timed call, untimed setup) for one update from the state after the first frame. The estimators change
+    their state in place, so every repeat starts from a fresh copy of the snapshot."""
+    import copy
+
+    snap = est.snapshot()
+    return (lambda: est.correct(0.01, ids, pts)), (lambda: est.restore(copy.deepcopy(snap)))
 
 
 def _dense_frame(x_mat, r_cols, b_cols, k, k_o: float, h: float, substeps: int) -> None:
@@ -70,11 +76,13 @@ def measure(sizes=(10, 100, 1000), repeats: int = 20, dense_max: int = 300) -> d
         obs = VslamObserver(observer_config(scn), r0, p0)
         obs.correct(0.0, ids, pts)
         snap = obs.snapshot()
-        out['structured'][n] = _median_us(_one_frame, repeats, obs, snap, ids, pts)
+        timed, setup = _frame_timer(obs, ids, pts)
+        out['structured'][n] = _median_us(timed, repeats, setup=setup)
         substeps[n] = obs.last_report.substeps
         ekf = InvariantEKF(inekf_config(scn), r0, p0)
         ekf.correct(0.0, ids, pts)
-        out['inekf'][n] = _median_us(_one_frame, max(1, repeats // (1 + n // 100)), ekf, ekf.snapshot(), ids, pts)
+        timed, setup = _frame_timer(ekf, ids, pts)
+        out['inekf'][n] = _median_us(timed, max(1, repeats // (1 + n // 100)), setup=setup)
         if n <= dense_max:
             cfg = obs.cfg
             obs.restore(snap)

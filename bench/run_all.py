@@ -1,0 +1,150 @@
+"""Every benchmark of bench/ in one run: prints the tables and writes bench/results.json.
+
+    python bench/run_all.py [--quick] [--out bench/results.json]
+
+``--quick`` (under 3 minutes) uses shorter runs and gives the same keys. Benchmarks print numbers; none of them is
+a test. Keys not measured yet are listed under ``not_measured`` instead of being given a value.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import controller_cost  # noqa: E402  (bench/ is not a package)
+import dds_ring  # noqa: E402
+import lockstep_throughput  # noqa: E402
+import observer_cost  # noqa: E402
+
+
+def _realtime(duration: float) -> dict:
+    """Deadline misses and command age of a composed realtime run at 1 kHz, from /simulator/status."""
+    from rosbags.highlevel import AnyReader
+
+    from vslam_control.ros.messages import status_values
+
+    _rate, _n, _wall, bag = lockstep_throughput.pipeline_rate(duration, True, ('--mode', 'realtime'))
+    last = None
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == '/simulator/status']
+        for c, _, raw in reader.messages(connections=conns):
+            last = status_values(reader.deserialize(raw, c.msgtype), 'vslam_simulator')
+    steps = int(last['step']) + 1
+    return {'steps': steps, 'deadline_misses': int(last['deadline_misses']),
+            'deadline_miss_fraction': int(last['deadline_misses']) / steps,
+            'command_age_max_steps': int(last['command_age_max_steps'])}
+
+
+TARGETS = {   # issue 6's "done when", for the page
+    'observer_speedup_vs_dense_n100': ('≥ 20', lambda v: v >= 20),
+    'observer_cost_ratio_n1000_over_n100': ('≤ 12', lambda v: v <= 12),
+    'observer_us_per_update_n1000': ('≤ 1000 µs', lambda v: v <= 1000),
+    'offline_real_time_factor': ('≥ 10', lambda v: v >= 10),
+    'lockstep_processes_ratio_vs_ring': ('≥ 0.7', lambda v: v >= 0.7),
+    'composed_real_time_factor': ('≥ 3', lambda v: v >= 3),
+    'realtime_deadline_miss_fraction': ('< 0.01', lambda v: v < 0.01),
+}
+
+
+def benchmarks_page(res: dict, args) -> str:
+    import os
+
+    us = res['observer']['us_per_update']
+    cmd = 'python bench/run_all.py' + (' --quick' if res['quick'] else '') + ' --doc docs/benchmarks.md'
+    lines = ['# Benchmarks', '', '<!-- written by bench/run_all.py; do not edit by hand -->', '',
+             f'Produced by `{cmd}` ({res["wall_s"]:.0f} s) on {os.cpu_count()} CPUs, Python '
+             f'{res["machine"]["python"]}, {res["machine"]["platform"]}. Each comparison is measured in that one run.',
+             '', '## Against the targets of issue 6', '', '| key | measured | target | met |', '|---|---|---|---|']
+    for key, (target, ok) in TARGETS.items():
+        v = res[key]
+        lines.append(f'| `{key}` | {v:.3g} | {target} | {"yes" if ok(v) else "**no**"} |')
+    lines += ['', '## Observer update cost (one camera frame, all landmarks and 4 anchors visible)', '',
+              '| landmarks | exact sub-steps | structured µs | dense (n+4)² µs | InEKF µs |', '|---|---|---|---|---|']
+    for n in sorted(us['structured'], key=int):
+        d = us['dense'].get(n)
+        lines.append(f"| {n} | {res['observer']['substeps'][n]} | {us['structured'][n]:.0f} | "
+                     f"{'-' if d is None else f'{d:.0f}'} | {us['inekf'][n]:.0f} |")
+    c = res['controller']
+    lines += ['', '## Controller step', '',
+              f"{c['controller_step_us']:.1f} µs per step with the camera kinematics passed in "
+              f"({c['kinematics_us']:.1f} µs); of kinematics + step, Pinocchio and LAPACK calls take "
+              f"{c['pinocchio_calls_us']:.1f} µs and Python/numpy overhead {c['python_overhead_us']:.1f} µs.",
+              '', '## Loops', '', '| loop | steps per wall second | bare DDS ring | ratio |', '|---|---|---|---|',
+              f"| offline closed loop (`vslam_sim`), real-time factor {res['offline']['real_time_factor']:.2f} | "
+              f"{1000 * res['offline']['real_time_factor']:.0f} | - | - |"]
+    for label in ('separate', 'composed'):
+        p = res['lockstep'][label]
+        lines.append(f"| lockstep, {label} | {p['steps_per_s']:.0f} | {p['ring_steps_per_s']:.0f} | "
+                     f"{p['ratio_vs_ring']:.2f} |")
+    rt = res['realtime']
+    lines += ['', f"Realtime, composed, 1 kHz: {rt['deadline_misses']} deadline misses in {rt['steps']} steps, "
+              f"command age up to {rt['command_age_max_steps']} steps.", '',
+              'Not measured yet: ' + '; '.join(res['not_measured']) + '.', '']
+    return '\n'.join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--quick', action='store_true')
+    ap.add_argument('--out', default=str(Path(__file__).resolve().parent / 'results.json'))
+    ap.add_argument('--doc', default=None, help='also write the tables as markdown here (docs/benchmarks.md)')
+    args = ap.parse_args()
+    q = args.quick
+    t_start = time.monotonic()
+    res: dict = {'quick': q, 'machine': {'python': platform.python_version(), 'platform': platform.platform()}}
+
+    obs = observer_cost.measure((10, 100, 1000), repeats=5 if q else 20, dense_max=100)
+    us = obs['us_per_update']
+    res['observer'] = obs
+    print('observer µs per update:', {k: {n: round(v) for n, v in d.items()} for k, d in us.items()})
+
+    ctl = controller_cost.measure(500 if q else 3000)
+    res['controller'] = ctl
+    print('controller:', {k: round(v, 1) for k, v in ctl.items()})
+
+    from vslam_control.config import load_scenario
+    from vslam_control.simulation import run_closed_loop
+
+    dur = 5.0 if q else 20.0
+    off = run_closed_loop(load_scenario('paper.yaml', [f'simulator.duration_s={dur}']))
+    res['offline'] = {'duration_s': dur, 'wall_s': off.wall_time_s, 'real_time_factor': dur / off.wall_time_s}
+    print(f"offline loop: real-time factor {res['offline']['real_time_factor']:.2f}")
+
+    pipe = {}
+    for label, composed in (('separate', False), ('composed', True)):
+        rate, n, wall, _bag = lockstep_throughput.pipeline_rate(3.0 if q else 10.0, composed)
+        ring = dds_ring.measure(2000 if q else 6000, composed)
+        pipe[label] = {'steps_per_s': rate, 'ring_steps_per_s': ring, 'ratio_vs_ring': rate / ring}
+        print(f'lockstep {label}: {rate:.0f} steps/s, bare ring {ring:.0f} steps/s, ratio {rate / ring:.2f}')
+    res['lockstep'] = pipe
+    rt = _realtime(5.0 if q else 20.0)
+    res['realtime'] = rt
+    print(f"realtime composed: {rt['deadline_misses']} deadline misses in {rt['steps']} steps")
+
+    res.update({
+        'observer_speedup_vs_dense_n100': us['dense'][100] / us['structured'][100],
+        'observer_cost_ratio_n1000_over_n100': us['structured'][1000] / us['structured'][100],
+        'observer_us_per_update_n1000': us['structured'][1000],
+        'offline_real_time_factor': res['offline']['real_time_factor'],
+        'lockstep_processes_ratio_vs_ring': pipe['separate']['ratio_vs_ring'],
+        'composed_real_time_factor': pipe['composed']['steps_per_s'] / 1000.0,
+        'realtime_deadline_miss_fraction': rt['deadline_miss_fraction'],
+        'not_measured': ['realtime command age p50/p99 (the simulator reports only the maximum)',
+                         'CPU use per node'],
+        'wall_s': time.monotonic() - t_start,
+    })
+    Path(args.out).write_text(json.dumps(res, indent=2, default=str) + '\n')
+    if args.doc:
+        Path(args.doc).write_text(benchmarks_page(res, args))
+    print(json.dumps({k: v for k, v in res.items() if not isinstance(v, dict)}, indent=2, default=str))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
