@@ -222,3 +222,25 @@ def test_correction_frame_origin_changes_the_metric_not_the_potential(rng):
     err_a, err_b = true_error(a, r_true, p_true)[1], true_error(b, r_true, p_true)[1]
     assert err_a < 1e-6 and err_a < err_b < 0.1
     assert rb.substeps > ra.substeps      # the base-origin metric is stiffer (ρ grows with ‖c‖²)
+
+
+def test_landmark_column_lookup_is_vectorised_and_survives_restore(rng):
+    from vslam_control.estimator import column_index
+
+    lm = landmarks(rng, 6)
+    obs = VslamObserver(make_cfg(), np.eye(3), np.zeros(3))
+    ids = np.array([7, 3, 11])
+    obs.correct(0.0, ids, lm[:3])
+    assert obs.landmark_ids == [7, 3, 11]
+    np.testing.assert_array_equal(obs._lookup(np.array([11, 5, 7, 3])), [2, -1, 0, 1])
+    snap = obs.snapshot()
+    obs.correct(0.01, np.array([5]), lm[3:4])                  # a new landmark takes column 3
+    assert obs._lookup(np.array([5]))[0] == 3
+    obs.restore(snap)                                          # ... and is forgotten with the restore
+    assert obs._lookup(np.array([5]))[0] == -1
+    obs.correct(0.02, np.array([9]), lm[4:5])                  # same length as before the restore, other id
+    np.testing.assert_array_equal(obs._lookup(np.array([9, 5])), [3, -1])
+    with pytest.raises(ValueError):
+        obs.correct(0.03, np.array([20, 20]), lm[:2])
+    assert column_index(np.array([2, 3, 4])) == slice(2, 5)
+    assert isinstance(column_index(np.array([2, 4, 5])), np.ndarray) and len(column_index(np.array([], int))) == 0

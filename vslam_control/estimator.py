@@ -34,6 +34,7 @@ class SlamEstimator:
         self._landmark_ids: list[int] = []
         self._anchor_pos = anchor_pos
         self._directions = np.asarray(directions, dtype=float).reshape(-1, 3)
+        self._lookup_cache: tuple | None = None     # (list object, sorted ids, their columns)
 
     @property
     def pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -66,3 +67,36 @@ class SlamEstimator:
                      a=np.array([self._anchor_pos[int(i)] for i in anchor_ids]).reshape(-1, 3),
                      b_anchor=points[is_anchor], d=self._directions[: len(b_dir)] if len(b_dir) else np.zeros((0, 3)),
                      b_dir=b_dir)
+
+    def _lookup(self, ids: np.ndarray) -> np.ndarray:
+        """State columns of ``ids`` (-1 for ids not in the map), vectorised: a frame of a thousand landmarks costs
+        one searchsorted, not a thousand dict lookups."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if not self._landmark_ids:
+            return np.full(len(ids), -1, dtype=np.int64)
+        cache = self._lookup_cache
+        if cache is None or cache[0] is not self._landmark_ids or len(cache[1]) != len(self._landmark_ids):
+            known = np.asarray(self._landmark_ids, dtype=np.int64)
+            order = np.argsort(known, kind='stable')
+            cache = self._lookup_cache = (self._landmark_ids, known[order], order)
+        keys, order = cache[1], cache[2]
+        pos = np.minimum(np.searchsorted(keys, ids), len(keys) - 1)
+        return np.where(keys[pos] == ids, order[pos], -1)
+
+    def _append_landmarks(self, ids: np.ndarray) -> np.ndarray:
+        """Give new landmark ids the next state columns, in the order given; returns those columns."""
+        if len(np.unique(ids)) != len(ids):
+            raise ValueError('a frame lists a landmark id twice')   # the nodes drop such frames before
+        start = len(self._landmark_ids)
+        for offset, lid in enumerate(ids):
+            self._columns[int(lid)] = start + offset
+            self._landmark_ids.append(int(lid))
+        self._lookup_cache = None
+        return np.arange(start, start + len(ids), dtype=np.int64)
+
+
+def column_index(cols: np.ndarray):
+    """``cols`` as a slice when it is a run of consecutive columns (a view instead of a gathered copy), else itself."""
+    if len(cols) and cols[-1] - cols[0] == len(cols) - 1 and np.all(np.diff(cols) == 1):
+        return slice(int(cols[0]), int(cols[-1]) + 1)
+    return cols

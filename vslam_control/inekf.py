@@ -155,8 +155,9 @@ class InvariantEKF(SlamEstimator):
         fr = self._split(ids, points, directions)
         map_ids, y, a, b_anchor, d, b_dir = fr.map_ids, fr.y, fr.a, fr.b_anchor, fr.d, fr.b_dir
 
-        known = np.array([int(i) in self._columns for i in map_ids], dtype=bool)
-        cols = np.array([self._columns[int(i)] for i in map_ids[known]], dtype=np.int64)
+        all_cols = self._lookup(map_ids)
+        known = all_cols >= 0
+        cols = all_cols[known]
         n_vis = len(map_ids)
         k_i = (cfg.k_map / n_vis if cfg.normalise_map_weights else cfg.k_map) if n_vis else 0.0
         k_a = np.full(len(a), cfg.k_anchor)
@@ -225,9 +226,7 @@ class InvariantEKF(SlamEstimator):
         k = len(ids)
         old = self.dimension
         s.eta = np.hstack((s.eta, s.p[:, None] + s.R @ y.T))
-        for lid in ids:
-            self._columns[int(lid)] = len(self._landmark_ids)
-            self._landmark_ids.append(int(lid))
+        self._append_landmarks(ids)
         sel = np.r_[np.arange(old), np.tile(np.arange(3, 6), k)]     # new block rows are copies of ξ_p
         p_new = self.P[np.ix_(sel, sel)]
         p_new[old:, old:] += self.cfg.landmark_noise_m ** 2 * np.eye(3 * k)

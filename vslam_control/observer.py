@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ConfigError
-from .estimator import SlamEstimator
+from .estimator import SlamEstimator, column_index
 from .lie import SlamState, cross3, exp_so3, hat, left_jacobian_so3, rot, se3_exp
 
 VARIANTS = ('hybrid', 'continuous', 'paper')
@@ -298,21 +298,16 @@ class VslamObserver(SlamEstimator):
         a, b_anchor, d, b_dir = fr.a, fr.b_anchor, fr.d, fr.b_dir
 
         # First sighting: initialise from the current estimate, η̂_i = p̂ + R̂y_i (spec §5.3, F2).
-        cols = np.empty(len(map_ids), dtype=np.int64)
-        new = []
-        for k, lid in enumerate(map_ids):
-            col = self._columns.get(int(lid))
-            if col is None:
-                new.append(k)
-                col = len(self._landmark_ids)
-                self._columns[int(lid)] = col
-                self._landmark_ids.append(int(lid))
-            cols[k] = col
-        if new:
+        cols = self._lookup(map_ids)
+        new = np.flatnonzero(cols < 0)
+        if len(new):
+            cols[new] = self._append_landmarks(map_ids[new])
             init = s.p[:, None] + s.R @ y[:, new]
             s.eta = np.hstack((s.eta, init))
+        n_cols = len(cols)
+        cols = column_index(cols)          # all landmarks in view, in order: views instead of gathered copies
 
-        n_vis = len(map_ids)
+        n_vis = n_cols
         k_i = (cfg.k_map / n_vis if cfg.normalise_map_weights else cfg.k_map) if n_vis else 0.0
         k_a = np.full(len(a), cfg.k_anchor)
         k_d = np.full(len(d), cfg.k_direction)
@@ -367,7 +362,8 @@ class VslamObserver(SlamEstimator):
         # Σ k_j a_j × ε_j = −s_a × p̂ − 2 vex(skew(R̂B)), B = Σ k_j b_j a_jᵀ; directions likewise.
         w_delta = 0.5 * k_o * (cross3(s_a, p) + 2.0 * _vex_skew(r @ b_mat))      # ω_Δ (spec §4)
         v_delta = -k_o * (s_a - k_sum * p - r @ kb)
-        if len(cols):
+        has_map = isinstance(cols, slice) or len(cols) > 0
+        if has_map:
             eps_map = s.eta[:, cols] - p[:, None] - r @ y                  # ε_i (spec §3), (3, k)
             v_delta = v_delta - (k_o * k_i) * np.sum(eps_map, axis=1)
         jl = left_jacobian_so3(-h * w_delta)
@@ -375,7 +371,7 @@ class VslamObserver(SlamEstimator):
         s.R = r_c @ r
         s.p = r_c @ p - h * (jl @ v_delta)
         s.eta = r_c @ s.eta
-        if len(cols):
+        if has_map:
             s.eta[:, cols] -= (h * k_o * k_i) * (jl @ eps_map)           # ξ_Δ,i = k_o k_i ε_i
 
     def _geometry(self, key_ids: tuple[int, ...], n_dir: int, a, k_a, d, k_d) -> _AnchorGeometry:
