@@ -441,8 +441,9 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     return 0
 
 
-def _drain(executor, recorder, quiet_s: float = 0.3, max_s: float = 5.0) -> None:
-    """Spin the recorder until nothing has arrived for ``quiet_s``."""
+def _drain(executor, recorder, quiet_s: float = 1.0, max_s: float = 10.0) -> None:
+    """Spin the recorder until nothing has arrived for ``quiet_s`` (long enough for a starved process on a loaded
+    machine to deliver what is still queued)."""
     quiet_since = time.monotonic()
     n_before = sum(recorder.counts.values())
     deadline = time.monotonic() + max_s

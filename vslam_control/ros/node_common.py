@@ -283,8 +283,12 @@ class PipelineNode(Node):
         self._counted.append(pub)
         return pub
 
-    def flush(self, timeout_s: float = 2.0) -> bool:
-        """Wait until every subscriber (the recorder too) has acknowledged what was published."""
+    def flush(self, timeout_s: float = 6.0) -> bool:
+        """Wait until every subscriber (the recorder too) has acknowledged what was published.
+
+        Generous on purpose: on a loaded machine the recorder can be seconds behind, and what is not acknowledged
+        when the node exits is lost. Stays below vslam_run's 8 s wait before SIGTERM.
+        """
         import time
 
         if not self.context.ok():
