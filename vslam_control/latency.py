@@ -15,9 +15,24 @@ covariance the mean is handled exactly and the covariance update is the one at a
 
 from __future__ import annotations
 
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+
+@dataclass
+class Delivery:
+    """What the frames delivered at one control step did (one observer status per delivery step)."""
+
+    report: Any                  # the latest accepted frame's CorrectionReport (None: every frame rejected)
+    stamp_step: int              # that frame's stamp
+    measurements: int            # its number of measurements
+    jumped: bool                 # any frame of the delivery jumped
+    rejected: int                # frames whose result was not finite
+    last_measured_step: int | None   # latest stamp of a frame with measurements
 
 
 class DelayedCorrection:
@@ -35,6 +50,8 @@ class DelayedCorrection:
         self.uncompensated = 0               # late frames applied to the current estimate (off, or too old)
         self.rejected = 0                    # frames whose result was not finite (estimate restored)
         self.last_delay_steps = 0
+        self.correct_seconds = 0.0           # wall time inside the estimator's correct(), for cost reports
+        self.corrections = 0
 
     @property
     def pose(self) -> tuple[np.ndarray, np.ndarray]:
@@ -49,6 +66,22 @@ class DelayedCorrection:
         self.estimator.propagate(z, dt)
         self._record(step)
 
+    def correct_frames(self, frames: Iterable[tuple], dt: float) -> Delivery | None:
+        """Apply the frames delivered at one step, oldest first: (stamp_step, ids, points[, directions])."""
+        out = None
+        for stamp, ids, points, *dirs in frames:
+            rep = self.correct(stamp, stamp * dt, ids, points, dirs[0] if dirs else None)
+            if out is None:
+                out = Delivery(None, stamp, 0, False, 0, None)
+            if rep is None:
+                out.rejected += 1
+                continue
+            out.report, out.stamp_step, out.measurements = rep, stamp, len(ids)
+            out.jumped = out.jumped or rep.jumped
+            if len(ids):
+                out.last_measured_step = stamp
+        return out
+
     def correct(self, stamp_step: int, t_stamp: float, ids: np.ndarray, points: np.ndarray,
                 directions: np.ndarray | None = None):
         """Apply the frame stamped at ``stamp_step``; returns the estimator's report, or None if it was rejected."""
@@ -60,6 +93,7 @@ class DelayedCorrection:
         at_stamp = delay > 0 and self.enabled and self._steps[slot] == stamp_step
         if delay > 0 and not at_stamp:
             self.uncompensated += 1
+        c0 = time.perf_counter()
         if at_stamp:
             r_now, p_now = (a.copy() for a in est.pose)
             r_s, p_s = self._R[slot].copy(), self._p[slot].copy()
@@ -73,6 +107,8 @@ class DelayedCorrection:
             est.set_pose(r_c @ r_now, r_c @ p_now + p_c)
         else:
             report = est.correct(t_stamp, ids, points, directions)
+        self.correct_seconds += time.perf_counter() - c0
+        self.corrections += 1
         if not est.is_finite():
             est.restore(backup)                      # a bad frame never poisons the estimate
             self.rejected += 1

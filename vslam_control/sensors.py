@@ -161,19 +161,20 @@ class MeasurementDelay:
             self._delay[k] = d
         return d
 
+    def _recent_frames(self, k: int) -> range:
+        """Camera steps j ≤ k within max_delay_steps of k: the only frames that can still be in flight at k."""
+        first = max(0, k - self.max_delay_steps)
+        return range(first + (-first) % self.every, k + 1, self.every)
+
     def arrival(self, k: int) -> int:
         """Control step at which the frame stamped at step k (a camera step) is delivered."""
         if not self.active:
             return k
         # In order: frame k waits for every earlier frame; only those within max_delay_steps can be later than k.
-        first = max(0, k - self.max_delay_steps)
-        first += (-first) % self.every
-        return max(j + self.delay_steps(j) for j in range(first, k + 1, self.every))
+        return max(j + self.delay_steps(j) for j in self._recent_frames(k))
 
     def frames_arriving(self, k: int) -> list[int]:
         """Stamps (camera steps) of the frames delivered at control step k, oldest first."""
         if not self.active:
             return [k] if k % self.every == 0 else []
-        first = max(0, k - self.max_delay_steps)
-        first += (-first) % self.every
-        return [j for j in range(first, k + 1, self.every) if self.arrival(j) == k]
+        return [j for j in self._recent_frames(k) if self.arrival(j) == k]

@@ -320,7 +320,6 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
     fusion, delay = loop.fusion, loop.delay
     in_flight: deque = deque()             # camera frames taken, not yet delivered (latency)
     fusion.start(0)
-    correct_s, corrections = 0.0, 0
     wall0 = time.perf_counter()
     for k in range(n):
         t = k * dt
@@ -329,20 +328,16 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         if k % every == 0:
             ids, pts = cam.measure(kin.R, kin.p, t)
             dirs = loop.directions.measure(kin.R) if loop.directions is not None else None
-            in_flight.append((k, delay.arrival(k), ids, pts, dirs))
-        rep, n_meas, jumped = None, 0, False
-        while in_flight and in_flight[0][1] <= k:
-            j, _, ids, pts, dirs = in_flight.popleft()
-            c0 = time.perf_counter()
-            frame_rep = fusion.correct(j, j * dt, ids, pts, dirs)
-            correct_s, corrections = correct_s + time.perf_counter() - c0, corrections + 1
-            if frame_rep is not None:
-                rep, n_meas, jumped = frame_rep, len(ids), jumped or frame_rep.jumped
-        if rep is not None:
+            in_flight.append((delay.arrival(k), (k, ids, pts, dirs)))
+        due = []
+        while in_flight and in_flight[0][0] <= k:
+            due.append(in_flight.popleft()[1])
+        got = fusion.correct_frames(due, dt) if due else None
+        if got is not None and got.report is not None:
             # One report per delivery step, the latest frame's: what the observer node publishes.
-            controller.note_observer_report(rep.potential, n_meas)
-            u_obs[k] = rep.potential
-            if jumped:
+            controller.note_observer_report(got.report.potential, got.measurements)
+            u_obs[k] = got.report.potential
+            if got.jumped:
                 obs_jumps.append(t)
         rh, ph = observer.pose
         out = controller.step(t, sim.q, sim.dq, rh, ph, dt, kin)
@@ -371,7 +366,8 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         hold_release_time=controller.hold_release_time)
     extra = {'nonfinite_torques': controller.nonfinite_count, 'observer_gain_clamps': observer.gain_clamps,
              'late_frames_compensated': fusion.compensated, 'late_frames_uncompensated': fusion.uncompensated,
-             'frames_rejected': fusion.rejected, 'estimator_us_per_update': 1e6 * correct_s / max(corrections, 1),
+             'frames_rejected': fusion.rejected,
+             'estimator_us_per_update': 1e6 * fusion.correct_seconds / max(fusion.corrections, 1),
              'q_final': q_log[-1].tolist() if n else [], 'hold_released': controller.hold_release_time is not None}
     if controller.hold_release_time is not None and controller.hold_release_time > traj.window[0]:
         extra['warning'] = (f'start-up hold released at {controller.hold_release_time:.2f} s, after the square '

@@ -124,7 +124,7 @@ def results_page(study: dict, runs: list[dict], out: Path, page: Path) -> str:
     lines += ['', '## Observer against the invariant EKF, by initial attitude error', '',
               'Fraction of runs whose **estimate** converged (1 mm, 0.05°) by the end, controller `warped`, no noise, '
               'same seeds:', '']
-    ests = [e for e in spec['estimators']]
+    ests = list(spec['estimators'])
     lines.append('| initial attitude error | ' + ' | '.join(ests) + ' |')
     lines.append('|---|' + '---|' * len(ests))
     for lo, hi in ATTITUDE_BINS:

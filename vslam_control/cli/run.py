@@ -41,7 +41,7 @@ def fastdds_profile(own_ip: str | None = None, peers: tuple[str, ...] = ()) -> s
     With ``own_ip`` (``--netns``) the participant talks UDPv4 on that address only, with no shared-memory
     transport (which would bypass the link between the namespaces), and discovers by unicast to ``peers``.
     """
-    transports = link = ''
+    transports = link = peer_list = ''
     if own_ip is not None:
         transports = f"""
   <transport_descriptors>
@@ -51,19 +51,17 @@ def fastdds_profile(own_ip: str | None = None, peers: tuple[str, ...] = ()) -> s
       <interfaceWhiteList><address>{own_ip}</address></interfaceWhiteList>
     </transport_descriptor>
   </transport_descriptors>"""
-        locators = ''.join(f'<locator><udpv4><address>{a}</address></udpv4></locator>' for a in (own_ip, *peers))
         link = """
       <userTransports><transport_id>vslam_link</transport_id></userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>"""
-        locators = f"""
+        locators = ''.join(f'<locator><udpv4><address>{a}</address></udpv4></locator>' for a in (own_ip, *peers))
+        peer_list = f"""
         <initialPeersList>{locators}</initialPeersList>"""
-    else:
-        locators = ''
     return f"""<?xml version="1.0" encoding="UTF-8" ?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">{transports}
   <participant profile_name="vslam_run" is_default_profile="true">
     <rtps>{link}
-      <builtin>{locators}
+      <builtin>{peer_list}
         <discovery_config>
           <initialAnnouncements>
             <count>20</count>

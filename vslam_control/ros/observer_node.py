@@ -133,21 +133,18 @@ class ObserverNode(PipelineNode):
 
     def _correct(self, k: int, frames: list[tuple[int, np.ndarray, np.ndarray]]) -> None:
         """Apply the frames delivered at step k (stamps j ≤ k, oldest first); one status for them, stamped k."""
-        rep, j, n, jumped = None, k, 0, False
-        for stamp, ids, pts in frames:
-            frame_rep = self.fusion.correct(stamp, stamp * self.steps.dt, ids, pts)
-            if frame_rep is None:                        # not finite: the estimate was restored
-                self.gate.drop('/landmarks', 'nonfinite_result')
-                continue
-            rep, j, n, jumped = frame_rep, stamp, len(ids), jumped or frame_rep.jumped
-            if n:
-                self.t_last_measured = stamp * self.steps.dt
+        got = self.fusion.correct_frames(frames, self.steps.dt)
+        for _ in range(got.rejected):                    # not finite: the estimate was restored
+            self.gate.drop('/landmarks', 'nonfinite_result')
+        if got.last_measured_step is not None:
+            self.t_last_measured = got.last_measured_step * self.steps.dt
+        rep, j, n = got.report, got.stamp_step, got.measurements
         if rep is None:
             return
         t = k * self.steps.dt
         staleness = float('nan') if self.t_last_measured is None else t - self.t_last_measured
         vals = {'potential': rep.potential, 'potential_before_jump': rep.potential_before_jump,
-                'jumped': jumped, 'jumps': self.observer.jumps, 'visible_map': rep.visible_map,
+                'jumped': got.jumped, 'jumps': self.observer.jumps, 'visible_map': rep.visible_map,
                 'visible_anchors': rep.visible_anchors, 'measurements': n,
                 'landmarks_in_map': len(self.observer.landmark_ids), 'jump_enabled': rep.jump_enabled,
                 'gain_scale': rep.gain_scale, 'substeps': rep.substeps, 'staleness_s': staleness,
