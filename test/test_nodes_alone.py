@@ -81,12 +81,19 @@ def test_simulator_node_steps_when_answered(probe, idx):
     assert not np.allclose(q1, Q0, atol=0, rtol=0)          # zero torque: the boom starts to fall
 
 
-def _wait(probe, fut, timeout=30.0):
-    t0 = time.monotonic()
-    while not fut.done():
-        assert time.monotonic() - t0 < timeout, 'no answer from the parameter service'
-        assert probe.proc.poll() is None, probe.proc.communicate()[1]
-        probe.spin(0.05)
+def _call(probe, client, request, attempts=3, timeout=10.0):
+    """A service call, sent again if unanswered: wait_for_service only says the request topic matched, and a
+    response sent before the server has discovered the client's response reader is lost (a known DDS race).
+    The parameter requests here are idempotent, so a repeat is harmless."""
+    for _ in range(attempts):
+        fut = client.call_async(request)
+        t0 = time.monotonic()
+        while not fut.done() and time.monotonic() - t0 < timeout:
+            assert probe.proc.poll() is None, probe.proc.communicate()[1]
+            probe.spin(0.05)
+        if fut.done():
+            return fut.result()
+    raise AssertionError(f'no answer from the parameter service after {attempts} requests')
 
 
 def _set_parameter(probe, node, name, value):
@@ -97,14 +104,10 @@ def _set_parameter(probe, node, name, value):
     assert client.wait_for_service(timeout_sec=20.0)
     pv = ParameterValue(type=ParameterType.PARAMETER_DOUBLE_ARRAY, double_array_value=list(value)) \
         if isinstance(value, list) else ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
-    fut = client.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=pv)]))
-    _wait(probe, fut)
-    result = fut.result().results[0]
+    result = _call(probe, client, SetParameters.Request(parameters=[Parameter(name=name, value=pv)])).results[0]
     getter = probe.node.create_client(GetParameters, f'/{node}/get_parameters')
     assert getter.wait_for_service(timeout_sec=20.0)
-    fut = getter.call_async(GetParameters.Request(names=[name]))
-    _wait(probe, fut)
-    v = fut.result().values[0]
+    v = _call(probe, getter, GetParameters.Request(names=[name])).values[0]
     current = list(v.double_array_value) if v.type == ParameterType.PARAMETER_DOUBLE_ARRAY else v.double_value
     return result, current
 
