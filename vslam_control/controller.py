@@ -49,13 +49,25 @@ class ControlOutput:
 def damped_pinv_solve(J: np.ndarray, b: np.ndarray, threshold: float, lambda_max: float) -> tuple[np.ndarray, float]:
     """x = Jᵀ(JJᵀ + λ²I)⁻¹b with λ rising smoothly as σ_min falls below ``threshold`` (Nakamura-Hanafusa).
 
-    Returns x and σ_min. Away from singularities λ = 0 and x = J⁻¹b exactly (the law stays exact).
-    σ_min² is the smallest eigenvalue of JJᵀ (cheaper than an SVD at 1 kHz).
+    Returns x and a lower bound of σ_min that is exact whenever λ > 0. Away from singularities λ = 0 and
+    x = J⁻¹b exactly (the law stays exact). The common case costs one 6×6 inverse: σ_min = 1/‖J⁻¹‖₂ ≥ 1/‖J⁻¹‖_F,
+    so 1/‖J⁻¹‖_F ≥ threshold proves λ = 0. Otherwise σ_min² is the smallest eigenvalue of JJᵀ (cheaper than an SVD).
     """
+    square = J.shape[0] == J.shape[1]
+    if square:
+        try:
+            j_inv = np.linalg.inv(J)
+        except np.linalg.LinAlgError:
+            j_inv = None
+        if j_inv is not None:
+            f = j_inv.ravel()
+            bound_sq = f @ f          # ‖J⁻¹‖_F², so σ_min ≥ 1/sqrt(bound_sq)
+            if bound_sq * threshold * threshold <= 1.0:
+                return j_inv @ b, 1.0 / math.sqrt(bound_sq)
     jjt = J @ J.T
     s2_min = max(float(np.linalg.eigvalsh(jjt)[0]), 0.0)
     s_min = math.sqrt(s2_min)
-    if s_min >= threshold and J.shape[0] == J.shape[1]:
+    if s_min >= threshold and square:
         return np.linalg.solve(J, b), s_min
     lam2 = lambda_max**2 * (1.0 - (s_min / threshold) ** 2) if s_min < threshold else 0.0
     return J.T @ np.linalg.solve(jjt + lam2 * np.eye(J.shape[0]), b), s_min
@@ -135,13 +147,16 @@ class TaskSpaceController:
             tau = self.robot.rnea(q, dq, ddq) + self.friction.torque(dq)   # spec §8
             potential, mode, jumped = out.potential, out.mode, out.jumped
             self.jumps += int(jumped)
-        nonfinite = not bool(np.all(np.isfinite(tau)))
-        if nonfinite:
-            self.nonfinite_count += 1
-            tau = self._fallback(q, dq)
-            if not np.all(np.isfinite(tau)):
-                tau = np.zeros_like(tau)
-        clipped = np.clip(tau, -self.tau_max, self.tau_max)
-        saturated = bool(np.any(clipped != tau))
+        nonfinite = saturated = False
+        if not (np.abs(tau) <= self.tau_max).all():       # fails for NaN too: one test for the common case
+            nonfinite = not np.isfinite(tau).all()
+            if nonfinite:
+                self.nonfinite_count += 1
+                tau = self._fallback(q, dq)
+                if not np.isfinite(tau).all():
+                    tau = np.zeros_like(tau)
+            clipped = np.minimum(np.maximum(tau, -self.tau_max), self.tau_max)
+            saturated = bool((clipped != tau).any())
+            tau = clipped
         self.saturated_steps += saturated
-        return ControlOutput(clipped, saturated, potential, mode, jumped, self.holding, ref.R, ref.p, nonfinite, safe)
+        return ControlOutput(tau, saturated, potential, mode, jumped, self.holding, ref.R, ref.p, nonfinite, safe)

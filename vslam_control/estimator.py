@@ -33,6 +33,10 @@ class SlamEstimator:
         self._columns: dict[int, int] = {}          # landmark id → column of η̂
         self._landmark_ids: list[int] = []
         self._anchor_pos = anchor_pos
+        # The same anchors as sorted arrays, so that a frame is split with one searchsorted (no per-id dict lookups).
+        order = sorted(anchor_pos)
+        self._anchor_sorted_ids = np.asarray(order, dtype=np.int64)
+        self._anchor_sorted_pos = np.asarray([anchor_pos[i] for i in order], dtype=float).reshape(-1, 3)
         self._directions = np.asarray(directions, dtype=float).reshape(-1, 3)
         self._lookup_cache: tuple | None = None     # (list object, sorted ids, their columns)
 
@@ -60,13 +64,17 @@ class SlamEstimator:
     def _split(self, ids: np.ndarray, points: np.ndarray, directions: np.ndarray | None) -> Frame:
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         points = np.asarray(points, dtype=float).reshape(-1, 3)
-        is_anchor = np.fromiter((int(i) in self._anchor_pos for i in ids), dtype=bool, count=len(ids))
-        anchor_ids = ids[is_anchor]
         b_dir = np.zeros((0, 3)) if directions is None else np.asarray(directions, dtype=float).reshape(-1, 3)
-        return Frame(map_ids=ids[~is_anchor], y=points[~is_anchor], anchor_ids=anchor_ids,
-                     a=np.array([self._anchor_pos[int(i)] for i in anchor_ids]).reshape(-1, 3),
-                     b_anchor=points[is_anchor], d=self._directions[: len(b_dir)] if len(b_dir) else np.zeros((0, 3)),
-                     b_dir=b_dir)
+        d = self._directions[: len(b_dir)] if len(b_dir) else np.zeros((0, 3))
+        known = self._anchor_sorted_ids
+        if not len(known):
+            return Frame(map_ids=ids, y=points, anchor_ids=ids[:0], a=np.zeros((0, 3)), b_anchor=points[:0],
+                         d=d, b_dir=b_dir)
+        pos = np.minimum(np.searchsorted(known, ids), len(known) - 1)
+        is_anchor = known[pos] == ids
+        not_anchor = ~is_anchor
+        return Frame(map_ids=ids[not_anchor], y=points[not_anchor], anchor_ids=ids[is_anchor],
+                     a=self._anchor_sorted_pos[pos[is_anchor]], b_anchor=points[is_anchor], d=d, b_dir=b_dir)
 
     def _lookup(self, ids: np.ndarray) -> np.ndarray:
         """State columns of ``ids`` (-1 for ids not in the map), vectorised: a frame of a thousand landmarks costs

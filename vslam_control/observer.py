@@ -365,9 +365,10 @@ class VslamObserver(SlamEstimator):
         has_map = isinstance(cols, slice) or len(cols) > 0
         if has_map:
             eps_map = s.eta[:, cols] - p[:, None] - r @ y                  # ε_i (spec §3), (3, k)
-            v_delta = v_delta - (k_o * k_i) * np.sum(eps_map, axis=1)
-        jl = left_jacobian_so3(-h * w_delta)
-        r_c = exp_so3(-h * w_delta)
+            v_delta = v_delta - (k_o * k_i) * eps_map.sum(axis=1)
+        w_step = -h * w_delta
+        jl = left_jacobian_so3(w_step)
+        r_c = exp_so3(w_step)
         s.R = r_c @ r
         s.p = r_c @ p - h * (jl @ v_delta)
         s.eta = r_c @ s.eta
@@ -391,25 +392,22 @@ class VslamObserver(SlamEstimator):
     def _hybrid_jump(self, u0, geom: _AnchorGeometry, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> bool:
         """Jump to the best rigid rotation of the whole estimated scene about c if it lowers U by δ_o (§6)."""
         s = self.state
-        best_u, best_j = math.inf, -1
-        # Map residuals are invariant under a rigid motion of the whole scene, so only anchors/directions change.
+        # Map residuals are invariant under a rigid motion of the whole scene, so only anchors/directions change;
+        # the three candidates are evaluated together: R̂_j = R_jᵀR̂, p̂_j = R_jᵀ(p̂ − t_j).
+        rct = geom.candidates_R.transpose(0, 2, 1)                          # R_jᵀ, (3,3,3)
+        r_hat = rct @ s.R
+        p_hat = (rct @ (s.p - geom.candidates_t)[:, :, None])[:, :, 0]     # (3,3)
+        e_anc = a - p_hat[:, None, :] - b_anchor @ r_hat.transpose(0, 2, 1)  # (3,m,3)
+        e_dir = d - b_dir @ r_hat.transpose(0, 2, 1)                          # (3,l,3)
+        u_j = 0.5 * ((e_anc * e_anc).sum(axis=2) @ k_a + (e_dir * e_dir).sum(axis=2) @ k_d)
         u_map = 0.5 * k_i * float(np.sum((s.eta[:, cols] - s.p[:, None] - s.R @ y) ** 2))
-        for j in range(3):
-            rj, tj = geom.candidates_R[j], geom.candidates_t[j]
-            r_hat = rj.T @ s.R
-            p_hat = rj.T @ (s.p - tj)
-            e_anc = a - p_hat - b_anchor @ r_hat.T
-            e_dir = d - b_dir @ r_hat.T
-            uj = u_map + 0.5 * float(np.sum(k_a * np.sum(e_anc * e_anc, axis=1))
-                                     + np.sum(k_d * np.sum(e_dir * e_dir, axis=1)))
-            if uj < best_u:
-                best_u, best_j = uj, j
-        if u0 - best_u < geom.delta_o:
+        best_j = int(np.argmin(u_j))
+        if u0 - (u_map + float(u_j[best_j])) < geom.delta_o:
             return False
         rj, tj = geom.candidates_R[best_j], geom.candidates_t[best_j]
         # X̂⁺ = X_j⁻¹ X̂ = Ψ(R_jᵀR̂, R_jᵀ(p̂ − t_j), R_jᵀ(η̂_i − t_j))  (spec §6)
-        s.R = rj.T @ s.R
-        s.p = rj.T @ (s.p - tj)
+        s.R = r_hat[best_j]
+        s.p = p_hat[best_j]
         s.eta = rj.T @ (s.eta - tj[:, None])
         self.jumps += 1
         return True

@@ -19,6 +19,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 
 from .config import SHARED, Scenario, xyz_rows
 from .control_laws import TaskSpaceLaw, law_config_for
@@ -64,36 +65,51 @@ class ArmSimulator:
         return self.step_index * self.dt
 
     def step(self, tau: np.ndarray) -> None:
-        """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side."""
-        tau_in = np.where(np.isfinite(tau), tau, 0.0)          # a non-finite command never reaches the arm
+        """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side.
+
+        Written for the 1 kHz loop: numpy's cost on 6-vectors is the call, not the arithmetic, so the four
+        stages share one fused right-hand side and the limit checks use array methods (no np.any dispatch).
+        """
+        tau = np.asarray(tau, dtype=float)
+        finite = np.isfinite(tau)
+        if not finite.all():
+            tau = np.where(finite, tau, 0.0)                   # a non-finite command never reaches the arm
         limit = self.robot.tau_max
         w = self.torque_fault_window
         if self.torque_limit_scale < 1.0 and (w is None or w[0] <= self.t < w[1]):
             limit = limit * self.torque_limit_scale            # injected actuator fault
-        tau = np.clip(tau_in, -limit, limit)
-        self.torque_clamps += bool(np.any(tau != tau_in))
-        h = self.dt
-        aba, fric = self.robot.aba, self.friction.torque
+        if (np.abs(tau) > limit).any():
+            tau = np.minimum(np.maximum(tau, -limit), limit)
+            self.torque_clamps += 1
+        h, h2 = self.dt, 0.5 * self.dt
+        model, data = self.robot.model, self.robot.data
+        fr = self.friction
+        visc, coul, inv_scale = fr.viscous, fr.coulomb, 1.0 / fr.velocity_scale
+        aba = pin.aba
+
+        def accel(q, dq):
+            # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13); F as in Friction.torque
+            return aba(model, data, q, dq, tau - visc * dq - coul * np.tanh(dq * inv_scale))
+
         q, dq = self.q, self.dq
-        # M q̈ + C q̇ + g + F(q̇) = τ  (paper eq. 13), evaluated four times
-        a1 = aba(q, dq, tau - fric(dq))
-        dq2 = dq + (0.5 * h) * a1
-        a2 = aba(q + (0.5 * h) * dq, dq2, tau - fric(dq2))
-        dq3 = dq + (0.5 * h) * a2
-        a3 = aba(q + (0.5 * h) * dq2, dq3, tau - fric(dq3))
+        a1 = accel(q, dq)
+        dq2 = dq + h2 * a1
+        a2 = accel(q + h2 * dq, dq2)
+        dq3 = dq + h2 * a2
+        a3 = accel(q + h2 * dq2, dq3)
         dq4 = dq + h * a3
-        a4 = aba(q + h * dq3, dq4, tau - fric(dq4))
-        q_new = q + (h / 6.0) * (dq + 2.0 * (dq2 + dq3) + dq4)
-        dq_new = dq + (h / 6.0) * (a1 + 2.0 * (a2 + a3) + a4)
+        a4 = accel(q + h * dq3, dq4)
+        q_new = q + (h / 6.0) * (dq + dq4 + 2.0 * (dq2 + dq3))
+        dq_new = dq + (h / 6.0) * (a1 + a4 + 2.0 * (a2 + a3))
         # Limits of the URDF, as hard stops: the velocity saturates, a joint at its end stop stops there.
         v_max = self.robot.v_max
-        if np.any(np.abs(dq_new) > v_max):
-            dq_new = np.clip(dq_new, -v_max, v_max)
+        if (np.abs(dq_new) > v_max).any():
+            dq_new = np.minimum(np.maximum(dq_new, -v_max), v_max)
             self.velocity_clamps += 1
         lo, hi = self.robot.q_lower, self.robot.q_upper
-        if np.any(q_new < lo) or np.any(q_new > hi):
-            hit = (q_new < lo) | (q_new > hi)
-            q_new = np.clip(q_new, lo, hi)
+        hit = (q_new < lo) | (q_new > hi)
+        if hit.any():
+            q_new = np.minimum(np.maximum(q_new, lo), hi)
             dq_new = np.where(hit, 0.0, dq_new)
             self.limit_hits += 1
         self.q, self.dq = q_new, dq_new
