@@ -8,8 +8,9 @@ Per step the "simulator" publishes /clock, /joint_states, /ee_twist and /ground_
 publishes /effort_command and /controller/desired_pose. A counting subscriber on every topic stands in for the
 recorder. Messages are built once and only restamped, so the rate is what rclpy and DDS cost. Processes are
 separate (as ``vslam_run``) or composed in one executor (``--composed``), on a locked domain id with the profile
-``vslam_run`` uses. Prints steps per wall second (after the first 200 steps); bench/run_all.py compares it with the
-real pipeline.
+``vslam_run`` uses. Composed, the in-process edges go through the same ``LocalBus`` as the composed pipeline (DDS
+only towards the counter), so in both modes the ring moves messages exactly as the pipeline does. Prints steps
+per wall second (after the first 200 steps); bench/run_all.py compares it with the real pipeline.
 """
 
 from __future__ import annotations
@@ -29,16 +30,20 @@ CAMERA_EVERY = 10
 JOINTS = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']
 
 
-def _nodes(steps: int, out_file: str | None):
+def _nodes(steps: int, out_file: str | None, bus=None):
     from rclpy.node import Node
 
     from vslam_control.ros import messages as m
-    from vslam_control.ros.node_common import topic_qos
+    from vslam_control.ros.node_common import CountedPublisher, topic_qos
+
+    counts: dict[str, int] = {}
 
     def pub(node, kind, topic):
-        return node.create_publisher(m.msg_class(kind), topic, topic_qos(topic))
+        return CountedPublisher(node.create_publisher(m.msg_class(kind), topic, topic_qos(topic)), counts, topic, bus)
 
     def sub(node, kind, topic, cb):
+        if bus is not None and bus.carries(topic):
+            return bus.subscribe(topic, cb)
         return node.create_subscription(m.msg_class(kind), topic, cb, topic_qos(topic))
 
     eye, zero = np.eye(3), np.zeros(3)
@@ -167,10 +172,12 @@ def _counter():
     return Counter
 
 
-def _spin(nodes, done=None):
+def _spin(nodes, done=None, bus=None):
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
+
+    from vslam_control.ros.node_common import LocalBus
 
     ex = EventsExecutor()
     for n in nodes:
@@ -179,8 +186,12 @@ def _spin(nodes, done=None):
         def done():
             return any(getattr(n, 'finished', False) for n in nodes)
     try:
-        while rclpy.ok() and not done():
-            ex.spin_once(timeout_sec=0.05)
+        while rclpy.ok() and not done():        # the loop of node_common.spin, with a stop condition
+            if bus is not None and bus.pending:
+                bus.run(LocalBus.BATCH)
+                ex.spin_once(timeout_sec=0.0)
+            else:
+                ex.spin_once(timeout_sec=0.05)
     except (ExternalShutdownException, KeyboardInterrupt):
         pass
     finally:
@@ -245,9 +256,13 @@ def main() -> int:
     if args.composed_child:
         import rclpy
 
+        from vslam_control.ros.node_common import LocalBus
+        from vslam_control.ros.topics import TOPICS
+
         rclpy.init(args=[])
-        classes = _nodes(args.steps, args.out)
-        _spin([classes[n]() for n in ('camera', 'observer', 'controller', 'sim')])
+        bus = LocalBus({t.publisher for t in TOPICS})        # the ring stands in for all four pipeline nodes
+        classes = _nodes(args.steps, args.out, bus)
+        _spin([classes[n]() for n in ('camera', 'observer', 'controller', 'sim')], bus=bus)
         rclpy.try_shutdown()
         return 0
     rate = measure(args.steps, args.composed)

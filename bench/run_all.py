@@ -24,7 +24,10 @@ import observer_cost  # noqa: E402
 
 
 def _realtime(duration: float) -> dict:
-    """Deadline misses and command age of a composed realtime run at 1 kHz, from /simulator/status."""
+    """Deadline misses, command age and tick lateness percentiles of a composed realtime run at 1 kHz (from the
+    final /simulator/status), and CPU use per process (from vslam_run_report.json)."""
+    import json
+
     from rosbags.highlevel import AnyReader
 
     from vslam_control.ros.messages import status_values
@@ -35,10 +38,18 @@ def _realtime(duration: float) -> dict:
         conns = [c for c in reader.connections if c.topic == '/simulator/status']
         for c, _, raw in reader.messages(connections=conns):
             last = status_values(reader.deserialize(raw, c.msgtype), 'vslam_simulator')
-    steps = int(last['step']) + 1
-    return {'steps': steps, 'deadline_misses': int(last['deadline_misses']),
-            'deadline_miss_fraction': int(last['deadline_misses']) / steps,
-            'command_age_max_steps': int(last['command_age_max_steps'])}
+    report = json.loads((bag / 'vslam_run_report.json').read_text())
+    ticks = int(last['ticks'])
+    cpu = {'+'.join(p['nodes']): p['cpu_fraction'] for p in report['cpu_per_process']}
+    cpu['recorder (vslam_run)'] = report['recorder_cpu']['cpu_fraction']
+    return {'ticks': ticks, 'deadline_misses': int(last['deadline_misses']),
+            'deadline_miss_fraction': int(last['deadline_misses']) / max(ticks, 1),
+            'command_age_p50_steps': float(last['command_age_p50_steps']),
+            'command_age_p99_steps': float(last['command_age_p99_steps']),
+            'command_age_max_steps': int(last['command_age_max_steps']),
+            'tick_late_p50_ms': 1e3 * float(last['tick_late_p50_s']),
+            'tick_late_p99_ms': 1e3 * float(last['tick_late_p99_s']),
+            'cpu_fraction_per_process': cpu}
 
 
 TARGETS = {   # issue 6's "done when", for the page
@@ -83,9 +94,14 @@ def benchmarks_page(res: dict, args) -> str:
         lines.append(f"| lockstep, {label} | {p['steps_per_s']:.0f} | {p['ring_steps_per_s']:.0f} | "
                      f"{p['ratio_vs_ring']:.2f} |")
     rt = res['realtime']
-    lines += ['', f"Realtime, composed, 1 kHz: {rt['deadline_misses']} deadline misses in {rt['steps']} steps, "
-              f"command age up to {rt['command_age_max_steps']} steps.", '',
-              'Not measured yet: ' + '; '.join(res['not_measured']) + '.', '']
+    lines += ['', '## Realtime, composed, 1 kHz', '',
+              f"{rt['deadline_misses']} deadline misses (a tick more than one period late) in {rt['ticks']} ticks. "
+              f"Command age p50 / p99 / max: {rt['command_age_p50_steps']:g} / {rt['command_age_p99_steps']:g} / "
+              f"{rt['command_age_max_steps']} steps (0: the torque answering state k was in before tick k). "
+              f"Tick lateness p50 / p99: {rt['tick_late_p50_ms']:.3f} / {rt['tick_late_p99_ms']:.3f} ms.", '',
+              '| process | CPU (share of one core over its lifetime) |', '|---|---|']
+    lines += [f'| {name} | {100 * v:.0f} % |' for name, v in rt['cpu_fraction_per_process'].items()]
+    lines.append('')
     return '\n'.join(lines)
 
 
@@ -125,7 +141,9 @@ def main() -> int:
     res['lockstep'] = pipe
     rt = _realtime(5.0 if q else 20.0)
     res['realtime'] = rt
-    print(f"realtime composed: {rt['deadline_misses']} deadline misses in {rt['steps']} steps")
+    print(f"realtime composed: {rt['deadline_misses']} deadline misses in {rt['ticks']} ticks, command age p50/p99 "
+          f"{rt['command_age_p50_steps']:g}/{rt['command_age_p99_steps']:g} steps, "
+          f"CPU {rt['cpu_fraction_per_process']}")
 
     res.update({
         'observer_speedup_vs_dense_n100': us['dense'][100] / us['structured'][100],
@@ -135,8 +153,6 @@ def main() -> int:
         'lockstep_processes_ratio_vs_ring': pipe['separate']['ratio_vs_ring'],
         'composed_real_time_factor': pipe['composed']['steps_per_s'] / 1000.0,
         'realtime_deadline_miss_fraction': rt['deadline_miss_fraction'],
-        'not_measured': ['realtime command age p50/p99 (the simulator reports only the maximum)',
-                         'CPU use per node'],
         'wall_s': time.monotonic() - t_start,
     })
     Path(args.out).write_text(json.dumps(res, indent=2, default=str) + '\n')

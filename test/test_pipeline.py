@@ -1,5 +1,6 @@
 """The ROS 2 pipeline: lockstep equals the offline loop, realtime runs, recording, supervision, node CLI."""
 
+import json
 import os
 import signal
 import subprocess
@@ -157,7 +158,18 @@ def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
         for c, _, raw in reader.messages(connections=conns):
             last = status_values(reader.deserialize(raw, c.msgtype), 'vslam_simulator')
     assert last['mode'] == 'realtime' and last['done'] == 'true'
-    assert int(last['deadline_misses']) >= 0 and int(last['command_age_max_steps']) >= 1
+    ticks = int(last['ticks'])
+    assert ticks == int(last['step']) and 0 <= int(last['deadline_misses']) <= ticks
+    # composed, the command answering state k can be in before tick k (age 0); percentiles are ordered
+    p50, p99, amax = float(last['command_age_p50_steps']), float(last['command_age_p99_steps']), \
+        int(last['command_age_max_steps'])
+    assert 0 <= p50 <= p99 <= amax
+    assert float(last['tick_late_p50_s']) <= float(last['tick_late_p99_s'])
+    report = json.loads((bag / 'vslam_run_report.json').read_text())
+    (proc_cpu,) = report['cpu_per_process']            # composed: one process for the four nodes
+    assert sorted(proc_cpu['nodes']) == ['controller_node', 'landmark_node', 'observer_node', 'simulator_node']
+    assert 0 < proc_cpu['cpu_s'] and 0 < proc_cpu['cpu_fraction'] < 2.5     # 2 cores (and DDS threads)
+    assert 0 < report['recorder_cpu']['cpu_s']
     log, _ = read_run_log(bag)
     assert np.all(np.isfinite(log.tau)) and len(log.t) > 500
 

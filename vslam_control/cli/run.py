@@ -342,6 +342,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     from ..ros.recorder import BagRecorder
     from ..ros.topics import TOPICS
 
+    t_supervise = time.monotonic()
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     recorder = BagRecorder(bag, TOPICS, {'scenario': scn.name, 'mode': args.mode,
                                          'composed': str(bool(args.composed)).lower(), 'domain_id': str(domain)})
@@ -415,6 +416,9 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
         recorder.destroy_node()
         rclpy.try_shutdown()
     counts = dict(recorder.counts)
+    t = os.times()
+    extra_report['recorder_cpu'] = {'cpu_s': t.user + t.system, 'wall_s': time.monotonic() - t_supervise,
+                                    'cpu_fraction': (t.user + t.system) / max(time.monotonic() - t_supervise, 1e-9)}
     print(f'vslam_run: recorded {sum(counts.values())} messages on {sum(1 for v in counts.values() if v)} topics '
           f'to {bag}', file=sys.stderr)
     if link is not None:
@@ -424,6 +428,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
               f"crossed the veth link", file=sys.stderr)
     completeness, complete = _check_completeness(tmpdir / 'reports', counts, bag, events, extra_report)
     print(f'vslam_run: {completeness}', file=sys.stderr)
+    print('vslam_run: CPU ' + _cpu_line(bag), file=sys.stderr)
     if failure is None and not complete:
         failure = completeness
     if failure is not None:
@@ -452,6 +457,21 @@ def _drain(executor, recorder, quiet_s: float = 1.0, max_s: float = 10.0) -> Non
             n_before, quiet_since = n, time.monotonic()
 
 
+def _cpu_line(bag: Path) -> str:
+    """'simulator_node 35 %, ..., recorder 40 %' from the run report (CPU share of each process's lifetime)."""
+    import json
+
+    try:
+        rep = json.loads((bag / 'vslam_run_report.json').read_text())
+    except (OSError, ValueError):
+        return 'not reported'
+    parts = [f"{'+'.join(p['nodes'])} {100 * p['cpu_fraction']:.0f} %" for p in rep.get('cpu_per_process', [])]
+    rec = rep.get('recorder_cpu')
+    if rec:
+        parts.append(f"recorder {100 * rec['cpu_fraction']:.0f} %")
+    return ', '.join(parts) or 'not reported'
+
+
 def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
                         events: list[str], extra: dict | None = None) -> tuple[str, bool]:
     """Compare what each node says it published with what the bag holds; write both next to the bag's data."""
@@ -459,6 +479,7 @@ def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
 
     published: dict[str, int] = {}
     nodes = []
+    cpu: dict[str, dict] = {}           # per process: its nodes, CPU seconds and CPU share of its lifetime
     for f in sorted(report_dir.glob('*.json')):
         try:
             rep = json.loads(f.read_text())
@@ -466,13 +487,17 @@ def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
             continue
         nodes.append(rep.get('node', f.stem))
         published.update(rep.get('published', {}))
+        if 'cpu_s' in rep:
+            proc = cpu.setdefault(str(rep.get('pid')), {'nodes': [], 'cpu_s': rep['cpu_s'], 'wall_s': rep['wall_s']})
+            proc['nodes'].append(rep.get('node', f.stem))
+            proc['cpu_fraction'] = proc['cpu_s'] / max(proc['wall_s'], 1e-9)
     if not published:
         return 'no node reported its published counts (killed?)', False
     lost = {t: n - recorded.get(t, 0) for t, n in published.items() if recorded.get(t, 0) < n}
     # A node killed with SIGKILL cannot report; its restarted instance reports what it published itself, so
     # recorded ≥ published on its topics and nothing counts as lost.
     report = {'published': published, 'recorded': recorded, 'lost': lost, 'reporting_nodes': nodes,
-              'events': events, **(extra or {})}
+              'cpu_per_process': list(cpu.values()), 'events': events, **(extra or {})}
     (bag / 'vslam_run_report.json').write_text(json.dumps(report, indent=2) + '\n')
     if lost:
         return 'messages missing from the bag: ' + ', '.join(f'{t} {n}' for t, n in lost.items()), False

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..simulation import build_controller, build_measurement_delay, build_robot
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
+from .node_common import PipelineNode, StepClock, declare_scenario, run_node
 from .topics import CONTROLLER_STATUS, OBSERVER_STATUS
 
 
@@ -25,8 +25,10 @@ class ControllerNode(PipelineNode):
     RUNTIME_PARAMETERS = frozenset({'G', 'kd', 'feedforward', 'axis', 'warp_gains', 'delta', 'aux_angles', 'aux_gamma',
                                     'aux_k_theta', 'paper_angles', 'paper_printed_gradient', 'estimate_timeout_s'})
 
+    NODE_NAME = 'controller_node'
+
     def __init__(self, **kwargs):
-        super().__init__('controller_node', **kwargs)
+        super().__init__(**kwargs)
         self.scn, self.mode = declare_scenario(self, 'controller_node')
         self.enable_runtime_parameters('controller_node')
         self.robot = build_robot(self.scn)
@@ -47,11 +49,9 @@ class ControllerNode(PipelineNode):
         self.pub_cmd = self.counted_publisher(m.msg_class('JointState'), '/effort_command')
         self.pub_des = self.counted_publisher(m.msg_class('PoseStamped'), '/controller/desired_pose')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/controller/status')
-        self.create_subscription(m.msg_class('JointState'), '/joint_states', self._on_joints,
-                                 topic_qos('/joint_states'))
-        self.create_subscription(m.msg_class('PoseStamped'), '/vslam/pose', self._on_pose, topic_qos('/vslam/pose'))
-        self.create_subscription(m.msg_class('DiagnosticArray'), '/vslam/status', self._on_status,
-                                 topic_qos('/vslam/status'))
+        self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_joints)
+        self.subscribe(m.msg_class('PoseStamped'), '/vslam/pose', self._on_pose)
+        self.subscribe(m.msg_class('DiagnosticArray'), '/vslam/status', self._on_status)
 
     def apply_scenario(self, scn, changed) -> None:
         """New gains: a new law (validated: SPD G, positive gains, synergy gap), same mode h."""

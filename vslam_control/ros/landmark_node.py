@@ -14,12 +14,14 @@ from collections import deque
 
 from ..simulation import build_landmark_sensor, build_measurement_delay
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
+from .node_common import PipelineNode, StepClock, declare_scenario, run_node
 
 
 class LandmarkNode(PipelineNode):
+    NODE_NAME = 'landmark_node'
+
     def __init__(self, **kwargs):
-        super().__init__('landmark_node', **kwargs)
+        super().__init__(**kwargs)
         self.scn, self.mode = declare_scenario(self, 'landmark_node')
         self.camera = build_landmark_sensor(self.scn)
         self.steps = StepClock(self.scn)
@@ -29,8 +31,7 @@ class LandmarkNode(PipelineNode):
         self.in_flight: deque = deque()      # (stamp step, delivery step, ids, points)
         self.last_k = -1
         self.pub = self.counted_publisher(m.msg_class('PointCloud2'), '/landmarks')
-        self.create_subscription(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose,
-                                 topic_qos('/ground_truth/ee_pose'))
+        self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose)
         # The true world, once, for evaluation (transient-local: a recorder that joins later still gets it).
         self.pub_truth = self.counted_publisher(m.msg_class('PointCloud2'), '/ground_truth/landmarks')
         self.pub_truth.publish(m.make_point_cloud(0, self.scn.sections['/**']['base_frame'], self.camera.ids,

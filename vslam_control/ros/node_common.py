@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from collections import deque
 from collections.abc import Callable
 
 import rclpy
@@ -90,10 +91,11 @@ def run_node(name: str, make: Callable[[], Node], args: list[str] | None = None)
     return run_nodes(name, [make], args)
 
 
-def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | None = None) -> int:
+def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | None = None) -> int:
     """init, build the nodes (ConfigError → one line, exit 2), spin them on one EventsExecutor, clean exit.
 
-    Several makers compose nodes in one process (``vslam_run --composed``).
+    Several makers (node classes) compose nodes in one process (``vslam_run --composed``); their topics are then
+    handed over in-process (:class:`LocalBus`) and still published to DDS for everyone else.
     """
     import signal
 
@@ -109,10 +111,11 @@ def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | Non
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stop.append(signum))
     nodes: list = []
+    bus = LocalBus(make.NODE_NAME for make in makers) if len(makers) > 1 else None
     try:
         try:
             for make in makers:
-                nodes.append(make())
+                nodes.append(make(bus=bus) if bus is not None else make())
         except ConfigError as exc:
             print(f'{name}: error: {exc}', file=sys.stderr)
             return 2
@@ -120,7 +123,7 @@ def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | Non
         for node in nodes:
             executor.add_node(node)
         try:
-            spin(executor, stop=stop)
+            spin(executor, stop=stop, bus=bus)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
@@ -136,15 +139,68 @@ def run_nodes(name: str, makers: list[Callable[[], Node]], args: list[str] | Non
             rclpy.shutdown()
 
 
-def spin(executor, context=None, stop: list | None = None) -> None:
+def spin(executor, context=None, stop: list | None = None, bus: LocalBus | None = None) -> None:
     """Spin until the context shuts down.
 
     EventsExecutor.spin() of rclpy 7.1 (Jazzy wheels) neither fires timers nor returns on SIGINT/SIGTERM, and
-    it keeps a core busy; spin_once with a timeout in a loop does all three right (measured here).
+    it keeps a core busy; spin_once with a timeout in a loop does all three right (measured here). With a bus,
+    its in-process messages are handed over first, and DDS (timers, services, the outside world) is polled
+    without blocking between batches of them, so neither side starves the other.
     """
     ctx = context or rclpy.get_default_context()
     while ctx.ok() and not stop:
-        executor.spin_once(timeout_sec=0.1)
+        if bus is not None and bus.pending:
+            bus.run(LocalBus.BATCH)
+            executor.spin_once(timeout_sec=0.0)
+        else:
+            executor.spin_once(timeout_sec=0.1)
+
+
+class LocalBus:
+    """In-process hand-off between composed nodes, as rclcpp's intra-process communication does it.
+
+    A topic whose publisher node is composed in this process reaches the composed subscribers by reference,
+    through one FIFO that the spin loop drains (never a nested call, so a lockstep loop cannot recurse), and is
+    still published to DDS for everyone else (the recorder, tools). The composed subscribers do not subscribe
+    to it over DDS as well: that delivery (take, deserialise, dispatch) is what the bus saves. So an outside
+    publisher on such a topic is not heard inside the process; a composed process owns its topics. Messages
+    are built fresh for every publish and only read by subscribers, so sharing them is safe.
+    """
+
+    BATCH = 64          # in-process callbacks between two non-blocking DDS polls
+
+    def __init__(self, node_names):
+        self.nodes = frozenset(node_names)
+        self._callbacks: dict[str, list[Callable]] = {}
+        self._queue: deque = deque()
+
+    def carries(self, topic: str) -> bool:
+        t = BY_NAME.get(topic)
+        return t is not None and t.publisher in self.nodes
+
+    def subscribe(self, topic: str, callback: Callable) -> None:
+        self._callbacks.setdefault(topic, []).append(callback)
+
+    def local_subscribers(self, topic: str) -> int:
+        return len(self._callbacks.get(topic, ()))
+
+    def deliver(self, topic: str, msg) -> None:
+        for cb in self._callbacks.get(topic, ()):
+            self._queue.append((cb, msg))
+
+    @property
+    def pending(self) -> bool:
+        return bool(self._queue)
+
+    def run(self, limit: int) -> int:
+        """Call up to ``limit`` queued callbacks (in publish order); returns how many ran."""
+        queue = self._queue
+        n = 0
+        while queue and n < limit:
+            cb, msg = queue.popleft()
+            cb(msg)
+            n += 1
+        return n
 
 
 #: Set by a signal or by a node that has finished its job (the simulator at the end of the run): the spin loop
@@ -159,13 +215,16 @@ def request_stop(reason: str = 'done') -> None:
 class CountedPublisher:
     """A publisher that counts what it sent, so a run can prove the bag holds every published message."""
 
-    def __init__(self, pub, counts: dict[str, int], topic: str):
+    def __init__(self, pub, counts: dict[str, int], topic: str, bus: LocalBus | None = None):
         self._pub, self._counts, self._topic = pub, counts, topic
+        self._bus = bus if bus is not None and bus.carries(topic) else None
         counts[topic] = 0
 
     def publish(self, msg) -> None:
         self._pub.publish(msg)
         self._counts[self._topic] += 1
+        if self._bus is not None:
+            self._bus.deliver(self._topic, msg)
 
     def get_subscription_count(self) -> int:
         return self._pub.get_subscription_count()
@@ -227,8 +286,14 @@ class InputGate:
 class PipelineNode(Node):
     """Base of the four nodes: counted publishers and a shutdown report of what was published."""
 
-    def __init__(self, name: str, **kwargs):
-        super().__init__(name, **kwargs)
+    #: the node's name in the topic table (topics.TOPICS), known before it is built (LocalBus needs it)
+    NODE_NAME = ''
+
+    def __init__(self, bus: LocalBus | None = None, **kwargs):
+        super().__init__(self.NODE_NAME, **kwargs)
+        import time
+        self._t_created = time.monotonic()
+        self.bus = bus
         self.published: dict[str, int] = {}
         self._counted: list[CountedPublisher] = []
         self.gate = InputGate(self)
@@ -279,9 +344,22 @@ class PipelineNode(Node):
         raise ConfigError(f'{self._section}.{changed[0]}', 'cannot be changed while running')
 
     def counted_publisher(self, msg_type, topic: str) -> CountedPublisher:
-        pub = CountedPublisher(self.create_publisher(msg_type, topic, topic_qos(topic)), self.published, topic)
+        pub = CountedPublisher(self.create_publisher(msg_type, topic, topic_qos(topic)), self.published, topic,
+                               self.bus)
         self._counted.append(pub)
         return pub
+
+    def subscribe(self, msg_type, topic: str, callback: Callable) -> None:
+        """Subscribe with the topic's QoS, in-process if its publisher is composed with this node."""
+        if self.bus is not None and self.bus.carries(topic):
+            self.bus.subscribe(topic, callback)
+        else:
+            self.create_subscription(msg_type, topic, callback, topic_qos(topic))
+
+    def subscriber_count(self, topic: str) -> int:
+        """Subscribers over DDS plus the composed ones on the bus."""
+        local = self.bus.local_subscribers(topic) if self.bus is not None else 0
+        return self.count_subscribers(topic) + local
 
     def flush(self, timeout_s: float = 6.0) -> bool:
         """Wait until every subscriber (the recorder too) has acknowledged what was published.
@@ -302,14 +380,19 @@ class PipelineNode(Node):
 
     def on_shutdown(self) -> None:
         import json
+        import os
+        import time
 
         if not self.flush():
             self.get_logger().warning('not every published message was acknowledged before shutdown')
         self.get_logger().info('published ' + ', '.join(f'{t}={n}' for t, n in self.published.items()))
         path = self.get_parameter('report_file').value
         if path:
+            t = os.times()
+            # CPU of the whole process: composed nodes share one (the pid tells them apart from separate ones)
             with open(path, 'w') as fh:
-                json.dump({'node': self.get_name(), 'published': self.published}, fh)
+                json.dump({'node': self.get_name(), 'published': self.published, 'pid': os.getpid(),
+                           'cpu_s': t.user + t.system, 'wall_s': time.monotonic() - self._t_created}, fh)
 
 
 class StepClock:

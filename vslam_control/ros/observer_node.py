@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..simulation import build_delayed_correction, build_measurement_delay, build_observer
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, run_node, topic_qos
+from .node_common import PipelineNode, StepClock, declare_scenario, run_node
 from .topics import OBSERVER_STATUS
 
 # Physically implausible inputs are dropped before they reach the filter state (a 1e300 twist is finite but
@@ -35,8 +35,10 @@ class ObserverNode(PipelineNode):
                                     'max_substeps', 'inekf_twist_noise_angular', 'inekf_twist_noise_linear',
                                     'inekf_landmark_noise_m', 'inekf_anchor_noise_m', 'inekf_direction_noise'})
 
+    NODE_NAME = 'observer_node'
+
     def __init__(self, **kwargs):
-        super().__init__('observer_node', **kwargs)
+        super().__init__(**kwargs)
         self.scn, self.mode = declare_scenario(self, 'observer_node')
         self.enable_runtime_parameters('observer_node')
         if self.scn.sections['/**']['directions']:
@@ -57,9 +59,8 @@ class ObserverNode(PipelineNode):
         self.pub_pose = self.counted_publisher(m.msg_class('PoseStamped'), '/vslam/pose')
         self.pub_map = self.counted_publisher(m.msg_class('PointCloud2'), '/vslam/map')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/vslam/status')
-        self.create_subscription(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist, topic_qos('/ee_twist'))
-        self.create_subscription(m.msg_class('PointCloud2'), '/landmarks', self._on_landmarks,
-                                 topic_qos('/landmarks'))
+        self.subscribe(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist)
+        self.subscribe(m.msg_class('PointCloud2'), '/landmarks', self._on_landmarks)
 
     def apply_scenario(self, scn, changed) -> None:
         """New gains (or InEKF noise levels), checked like at start-up (positive, stability bound, synergy gap)."""

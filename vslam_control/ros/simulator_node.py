@@ -16,13 +16,15 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from ..simulation import build_robot, build_simulator
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, request_stop, run_node, topic_qos
+from .node_common import PipelineNode, StepClock, declare_scenario, request_stop, run_node
 from .topics import SIMULATOR_STATUS, TOPICS
 
 
 class SimulatorNode(PipelineNode):
+    NODE_NAME = 'simulator_node'
+
     def __init__(self, **kwargs):
-        super().__init__('simulator_node', **kwargs)
+        super().__init__(**kwargs)
         self.scn, self.mode = declare_scenario(self, 'simulator_node')
         self.declare_parameter('expected_recorders', 0)
         self.declare_parameter('start_timeout_s', 60.0)
@@ -43,13 +45,16 @@ class SimulatorNode(PipelineNode):
         self.pub_twist = self.counted_publisher(m.msg_class('TwistStamped'), '/ee_twist')
         self.pub_gt = self.counted_publisher(m.msg_class('PoseStamped'), '/ground_truth/ee_pose')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/simulator/status')
-        self.create_subscription(m.msg_class('JointState'), '/effort_command', self._on_command,
-                                 topic_qos('/effort_command'))
+        self.subscribe(m.msg_class('JointState'), '/effort_command', self._on_command)
         # realtime bookkeeping
         self.latest_command: tuple[int, np.ndarray] | None = None
         self.deadline_misses = 0
         self.command_age_max = 0
         self.stale_steps = 0
+        # per tick, for the percentiles of the final status: how late it fired, the age of the command it used
+        self.tick_late_s = np.zeros(self.n_steps)
+        self.tick_age = np.zeros(self.n_steps, dtype=np.int64)
+        self.ticks = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._steady = steady
         self._t_start_wait = time.monotonic()
@@ -66,8 +71,9 @@ class SimulatorNode(PipelineNode):
         missing = []
         for t in TOPICS:
             subs = len(t.subscribers) + extra
-            if self.count_subscribers(t.name) < subs:
-                missing.append(f'{t.name} (subscribers {self.count_subscribers(t.name)}/{subs})')
+            have = self.subscriber_count(t.name)
+            if have < subs:
+                missing.append(f'{t.name} (subscribers {have}/{subs})')
             if t.publisher != 'simulator_node' and self.count_publishers(t.name) < 1:
                 missing.append(f'{t.name} (no publisher)')
         if missing:
@@ -131,17 +137,22 @@ class SimulatorNode(PipelineNode):
         if self.done:
             return
         k = self.sim.step_index
+        # Tick k integrates [t_k, t_k+1] and is due at t_k+1; a tick more than one period late is a deadline miss.
         late = (time.monotonic() - self._t0) - (k + 1) * self.clock_steps.dt
         if late > self.clock_steps.dt:
             self.deadline_misses += 1
         if self.latest_command is None:
             tau = np.zeros(self.robot.nv)
             self.stale_steps += 1
+            age = -1                               # no command yet
         else:
             k_cmd, tau = self.latest_command
-            age = k - k_cmd
+            age = k - k_cmd                        # 0: the answer to state k came before its tick (in-process)
             self.command_age_max = max(self.command_age_max, age)
-            self.stale_steps += age > 1            # one step of delay is inherent: τ_k answers the state of step k
+            self.stale_steps += age > 1
+        if self.ticks < len(self.tick_late_s):
+            self.tick_late_s[self.ticks], self.tick_age[self.ticks] = late, age
+            self.ticks += 1
         self._advance(tau)
         if not self.done:
             self._publish_state()
@@ -155,7 +166,19 @@ class SimulatorNode(PipelineNode):
                 'dropped_messages': self.gate.total, 'drops': self.gate.summary(),
                 'velocity_clamps': self.sim.velocity_clamps, 'joint_limit_hits': self.sim.limit_hits,
                 'torque_clamps': self.sim.torque_clamps}
+        if final and self.mode == 'realtime':
+            vals.update(self._tick_percentiles())
         self.pub_status.publish(m.make_status(self.clock_steps.ns(k), SIMULATOR_STATUS, vals))
+
+    def _tick_percentiles(self) -> dict:
+        """p50/p99 of the command age (steps, ticks that had a command) and of the tick lateness (s)."""
+        late, age = self.tick_late_s[: self.ticks], self.tick_age[: self.ticks]
+        age = age[age >= 0]
+        out = {'ticks': int(self.ticks)}
+        for q in (50, 99):
+            out[f'command_age_p{q}_steps'] = float(np.percentile(age, q)) if len(age) else float('nan')
+            out[f'tick_late_p{q}_s'] = float(np.percentile(late, q)) if len(late) else float('nan')
+        return out
 
     def _finish(self) -> None:
         if self.done:
