@@ -155,8 +155,9 @@ class ControllerNode(PipelineNode):
             else:
                 self.get_logger().info('leaving ' + text)
         ns = self.steps.ns(k)
-        self.pub_cmd.publish(m.make_joint_state(ns, self.names, effort=out.tau))
-        self.pub_des.publish(m.make_pose_stamped(ns, self.base_frame, out.reference_R, out.reference_p))
+        self.pub_cmd.publish(m.make_joint_state(ns, self.names, effort=out.tau, into=self.pub_cmd.message()))
+        self.pub_des.publish(m.make_pose_stamped(ns, self.base_frame, out.reference_R, out.reference_p,
+                                                 into=self.pub_des.message()))
         if (self.steps.is_camera_step(k) or out.jumped or out.holding != self._last_holding
                 or out.safe_mode != self._last_safe_published):
             self._last_holding = out.holding

@@ -11,6 +11,7 @@ Pinocchio's Quaternion.
 
 from __future__ import annotations
 
+import array
 import math
 
 import numpy as np
@@ -45,10 +46,17 @@ def rotation_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
 
 
 def quaternion_to_rotation(x: float, y: float, z: float, w: float) -> np.ndarray:
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if not math.isfinite(n) or n < 1e-9:
+    """R of the unit quaternion (x, y, z, w)/‖·‖, the formula of pin.Quaternion.toRotationMatrix in scalar
+    arithmetic: four floats in, one array out, so it costs one numpy call instead of two Pinocchio objects."""
+    n2 = x * x + y * y + z * z + w * w
+    if not math.isfinite(n2) or n2 < 1e-18:
         raise MessageError('quaternion is zero or not finite')
-    return pin.Quaternion(w / n, x / n, y / n, z / n).toRotationMatrix()
+    s = 2.0 / n2
+    xx, yy, zz = s * x * x, s * y * y, s * z * z
+    xy, xz, yz, wx, wy, wz = s * x * y, s * x * z, s * y * z, s * w * x, s * w * y, s * w * z
+    return np.array(((1.0 - yy - zz, xy - wz, xz + wy),
+                     (xy + wz, 1.0 - xx - zz, yz - wx),
+                     (xz - wy, yz + wx, 1.0 - xx - yy)))
 
 
 def pose_to_arrays(pose) -> tuple[np.ndarray, np.ndarray]:
@@ -66,10 +74,13 @@ def fill_pose(pose, R: np.ndarray, p: np.ndarray) -> None:
      pose.orientation.w) = rotation_to_quaternion(R)
 
 
-def make_pose_stamped(ns: int, frame_id: str, R: np.ndarray, p: np.ndarray):
-    from geometry_msgs.msg import PoseStamped
-
-    msg = PoseStamped()
+def make_pose_stamped(ns: int, frame_id: str, R: np.ndarray, p: np.ndarray, into=None):
+    """A PoseStamped; ``into`` is filled instead of a new one (a publisher's reusable message, see
+    node_common.CountedPublisher.message: building the nested message objects costs more than filling them)."""
+    if into is None:
+        from geometry_msgs.msg import PoseStamped
+        into = PoseStamped()
+    msg = into
     fill_stamp(msg.header.stamp, ns)
     msg.header.frame_id = frame_id
     fill_pose(msg.pose, R, p)
@@ -86,10 +97,11 @@ def twist_to_array(twist) -> np.ndarray:
     return z
 
 
-def make_twist_stamped(ns: int, frame_id: str, z: np.ndarray):
-    from geometry_msgs.msg import TwistStamped
-
-    msg = TwistStamped()
+def make_twist_stamped(ns: int, frame_id: str, z: np.ndarray, into=None):
+    if into is None:
+        from geometry_msgs.msg import TwistStamped
+        into = TwistStamped()
+    msg = into
     fill_stamp(msg.header.stamp, ns)
     msg.header.frame_id = frame_id
     t = msg.twist
@@ -98,16 +110,25 @@ def make_twist_stamped(ns: int, frame_id: str, z: np.ndarray):
 
 
 # --------------------------------------------------------------------------- joint states
-def make_joint_state(ns: int, names: list[str], position=None, velocity=None, effort=None):
-    from sensor_msgs.msg import JointState
-
-    msg = JointState()
+def make_joint_state(ns: int, names: list[str], position=None, velocity=None, effort=None, into=None):
+    if into is None:
+        from sensor_msgs.msg import JointState
+        into = JointState()
+    msg = into
     fill_stamp(msg.header.stamp, ns)
-    msg.name = list(names)
-    msg.position = [] if position is None else [float(v) for v in position]
-    msg.velocity = [] if velocity is None else [float(v) for v in velocity]
-    msg.effort = [] if effort is None else [float(v) for v in effort]
+    msg.name = names
+    msg.position = _doubles(position)
+    msg.velocity = _doubles(velocity)
+    msg.effort = _doubles(effort)
     return msg
+
+
+def _doubles(values) -> array.array:
+    """A float64[] field value: array.array is what rclpy stores, so the setter keeps it without a Python loop."""
+    out = array.array('d')
+    if values is not None:
+        out.frombytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
+    return out
 
 
 def joint_vector(msg, field: str, names: list[str]) -> np.ndarray:

@@ -218,7 +218,18 @@ class CountedPublisher:
     def __init__(self, pub, counts: dict[str, int], topic: str, bus: LocalBus | None = None):
         self._pub, self._counts, self._topic = pub, counts, topic
         self._bus = bus if bus is not None and bus.carries(topic) else None
+        self._scratch = None
         counts[topic] = 0
+
+    def message(self):
+        """A message to fill and publish: one kept by this publisher and refilled each time (publish serialises at
+        once, so DDS keeps no reference to it), or a fresh one while in-process subscribers may still hold the
+        last one (the bus hands over references)."""
+        if self._bus is not None and self._bus.local_subscribers(self._topic):
+            return self._pub.msg_type()
+        if self._scratch is None:
+            self._scratch = self._pub.msg_type()
+        return self._scratch
 
     def publish(self, msg) -> None:
         self._pub.publish(msg)

@@ -164,7 +164,8 @@ class ObserverNode(PipelineNode):
 
     def _publish_pose(self, k: int) -> None:
         R, p = self.observer.pose
-        self.pub_pose.publish(m.make_pose_stamped(self.steps.ns(k), self.base_frame, R, p))
+        self.pub_pose.publish(m.make_pose_stamped(self.steps.ns(k), self.base_frame, R, p,
+                                                  into=self.pub_pose.message()))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -97,12 +97,13 @@ class SimulatorNode(PipelineNode):
         ns = self.clock_steps.ns(k)
         kin = self.robot.kinematics(self.sim.q, self.sim.dq)
         z_meas = self.twist_sensor.measure(kin.z)
-        clk = ClockMsg()
+        clk = self.pub_clock.message()
         m.fill_stamp(clk.clock, ns)
         self.pub_clock.publish(clk)
-        self.pub_gt.publish(m.make_pose_stamped(ns, self.base_frame, kin.R, kin.p))
-        self.pub_twist.publish(m.make_twist_stamped(ns, self.camera_frame, z_meas))
-        self.pub_js.publish(m.make_joint_state(ns, self.names, self.sim.q, self.sim.dq, self.tau_applied))
+        self.pub_gt.publish(m.make_pose_stamped(ns, self.base_frame, kin.R, kin.p, into=self.pub_gt.message()))
+        self.pub_twist.publish(m.make_twist_stamped(ns, self.camera_frame, z_meas, into=self.pub_twist.message()))
+        self.pub_js.publish(m.make_joint_state(ns, self.names, self.sim.q, self.sim.dq, self.tau_applied,
+                                               into=self.pub_js.message()))
 
     def _on_command(self, msg) -> None:
         if self.done:
