@@ -2,15 +2,15 @@
 
     python bench/dds_ring.py [--steps 3000] [--composed]
 
-Per step the "simulator" publishes /clock, /joint_states, /ee_twist and /ground_truth/ee_pose and waits for
-/effort_command; the "camera" answers camera steps with /landmarks (24 points); the "observer" answers with
-/vslam/pose (and /vslam/status on camera steps); the "controller" waits for joint state, pose (and status) and
-publishes /effort_command and /controller/desired_pose. A counting subscriber on every topic stands in for the
-recorder. Messages are built once and only restamped, so the rate is what rclpy and DDS cost. Processes are
-separate (as ``vslam_run``) or composed in one executor (``--composed``), on a locked domain id with the profile
-``vslam_run`` uses. Composed, the in-process edges go through the same ``LocalBus`` as the composed pipeline (DDS
-only towards the counter), so in both modes the ring moves messages exactly as the pipeline does. Prints steps
-per wall second (after the first 200 steps); bench/run_all.py compares it with the real pipeline.
+Nodes run with use_sim_time, as the pipeline's do. Per step the "simulator" publishes /clock, /joint_states,
+/ee_twist and /ground_truth/ee_pose and waits for /effort_command; the "camera" answers camera steps with /landmarks
+(24 points); the "observer" answers with /vslam/pose (and /vslam/status on camera steps); the "controller" waits for
+joint state, pose (and status) and publishes /effort_command and /controller/desired_pose. A counting subscriber on
+every topic stands in for the recorder. Messages are built once and only restamped, so the rate is what rclpy and
+DDS cost. Processes are separate (as ``vslam_run``) or composed in one executor (``--composed``), on a locked domain
+id with the profile ``vslam_run`` uses. Composed, the in-process edges go through the same ``LocalBus`` as the
+composed pipeline (DDS only towards the counter), so in both modes the ring moves messages exactly as the pipeline
+does. Prints steps per wall second (after the first 200 steps); bench/run_all.py compares it with the real pipeline.
 """
 
 from __future__ import annotations
@@ -31,12 +31,17 @@ JOINTS = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']
 
 
 def _nodes(steps: int, out_file: str | None, bus=None):
+    from rclpy.clock import Clock, ClockType
     from rclpy.node import Node
+    from rclpy.parameter import Parameter
 
     from vslam_control.ros import messages as m
     from vslam_control.ros.node_common import CountedPublisher, topic_qos
 
     counts: dict[str, int] = {}
+    # The pipeline's nodes run with use_sim_time (the ROS convention for a simulation), so each subscribes to
+    # /clock through its time source: part of the same graph, and of what rclpy and DDS cost per step.
+    SIM_TIME = [Parameter('use_sim_time', value=True)]
 
     def pub(node, kind, topic):
         return CountedPublisher(node.create_publisher(m.msg_class(kind), topic, topic_qos(topic)), counts, topic, bus)
@@ -50,7 +55,7 @@ def _nodes(steps: int, out_file: str | None, bus=None):
 
     class Sim(Node):
         def __init__(self):
-            super().__init__('ring_sim')
+            super().__init__('ring_sim', parameter_overrides=SIM_TIME)
             self.k, self.t0, self.finished = 0, None, False
             self.clock = m.msg_class('Clock')()
             self.js = m.make_joint_state(0, JOINTS, position=np.zeros(6), velocity=np.zeros(6), effort=np.zeros(6))
@@ -60,7 +65,7 @@ def _nodes(steps: int, out_file: str | None, bus=None):
                       pub(self, 'TwistStamped', '/ee_twist'), pub(self, 'PoseStamped', '/ground_truth/ee_pose')]
             sub(self, 'JointState', '/effort_command', self._on_cmd)
             self.ready_at = time.monotonic() + 2.0          # let discovery finish before stepping
-            self.timer = self.create_timer(0.05, self._start)
+            self.timer = self.create_timer(0.05, self._start, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
         def _start(self):
             if time.monotonic() >= self.ready_at and self.k == 0:
@@ -91,7 +96,7 @@ def _nodes(steps: int, out_file: str | None, bus=None):
 
     class Camera(Node):
         def __init__(self):
-            super().__init__('ring_camera')
+            super().__init__('ring_camera', parameter_overrides=SIM_TIME)
             self.cloud = m.make_point_cloud(0, 'camera', np.arange(24), np.ones((24, 3)))
             self.p = pub(self, 'PointCloud2', '/landmarks')
             sub(self, 'PoseStamped', '/ground_truth/ee_pose', self._on_pose)
@@ -104,7 +109,7 @@ def _nodes(steps: int, out_file: str | None, bus=None):
 
     class Observer(Node):
         def __init__(self):
-            super().__init__('ring_observer')
+            super().__init__('ring_observer', parameter_overrides=SIM_TIME)
             self.pose = m.make_pose_stamped(0, 'base_link', eye, zero)
             self.status = m.make_status(0, 'vslam_observer', {'potential': 0.0, 'measurements': 24})
             self.p_pose, self.p_status = pub(self, 'PoseStamped', '/vslam/pose'), pub(self, 'DiagnosticArray',
@@ -128,7 +133,7 @@ def _nodes(steps: int, out_file: str | None, bus=None):
 
     class Controller(Node):
         def __init__(self):
-            super().__init__('ring_controller')
+            super().__init__('ring_controller', parameter_overrides=SIM_TIME)
             self.cmd = m.make_joint_state(0, JOINTS, effort=np.zeros(6))
             self.des = m.make_pose_stamped(0, 'base_link', eye, zero)
             self.p_cmd, self.p_des = pub(self, 'JointState', '/effort_command'), pub(self, 'PoseStamped',

@@ -111,7 +111,8 @@ class ObserverNode(PipelineNode):
         k = self.steps.step(ns)
         if self.mode == 'realtime':
             step_now = k if self.fusion.step is None else max(self.fusion.step, k)
-            self._correct(step_now, [(k, ids, pts)])
+            if self._correct(step_now, [(k, ids, pts)]):
+                self._publish_map(step_now)
             return
         if self.delay.arrival(k) < self.k_next:
             return
@@ -126,14 +127,17 @@ class ObserverNode(PipelineNode):
             due = self.delay.frames_arriving(k)
             if any(j not in self.frames for j in due):
                 return
-            if due:
-                self._correct(k, [(j, *self.frames.pop(j)) for j in due])
+            corrected = bool(due) and self._correct(k, [(j, *self.frames.pop(j)) for j in due])
             self._publish_pose(k)
+            if corrected:
+                self._publish_map(k)               # after the pose: no step waits for the map
             self.fusion.propagate(self.twists.pop(k), self.steps.dt, k + 1)
             self.k_next = k + 1
 
-    def _correct(self, k: int, frames: list[tuple[int, np.ndarray, np.ndarray]]) -> None:
-        """Apply the frames delivered at step k (stamps j ≤ k, oldest first); one status for them, stamped k."""
+    def _correct(self, k: int, frames: list[tuple[int, np.ndarray, np.ndarray]]) -> bool:
+        """Apply the frames delivered at step k (stamps j ≤ k, oldest first); one status for them, stamped k.
+
+        True if a frame was applied (the map may have changed)."""
         got = self.fusion.correct_frames(frames, self.steps.dt)
         for _ in range(got.rejected):                    # not finite: the estimate was restored
             self.gate.drop('/landmarks', 'nonfinite_result')
@@ -141,7 +145,7 @@ class ObserverNode(PipelineNode):
             self.t_last_measured = got.last_measured_step * self.steps.dt
         rep, j, n = got.report, got.stamp_step, got.measurements
         if rep is None:
-            return
+            return False
         t = k * self.steps.dt
         staleness = float('nan') if self.t_last_measured is None else t - self.t_last_measured
         vals = {'potential': rep.potential, 'potential_before_jump': rep.potential_before_jump,
@@ -158,8 +162,12 @@ class ObserverNode(PipelineNode):
         self.pub_status.publish(m.make_status(ns, OBSERVER_STATUS, vals, level=0 if n else 1,
                                               message='' if n else 'no landmarks visible: velocity only'))
         self.frames_done += 1
+        return True
+
+    def _publish_map(self, k: int) -> None:
         if self.frames_done % MAP_EVERY_FRAMES == 0 and self.observer.landmark_ids:
-            self.pub_map.publish(m.make_point_cloud(ns, self.base_frame, np.array(self.observer.landmark_ids),
+            self.pub_map.publish(m.make_point_cloud(self.steps.ns(k), self.base_frame,
+                                                    np.array(self.observer.landmark_ids),
                                                     self.observer.map_positions()))
 
     def _publish_pose(self, k: int) -> None:

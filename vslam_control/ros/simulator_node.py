@@ -97,13 +97,15 @@ class SimulatorNode(PipelineNode):
         ns = self.clock_steps.ns(k)
         kin = self.robot.kinematics(self.sim.q, self.sim.dq)
         z_meas = self.twist_sensor.measure(kin.z)
+        # Lockstep's critical path first: twist → observer → pose → controller, the truth → camera → frame (camera
+        # steps), the joint state; /clock, which no step waits for, last.
+        self.pub_twist.publish(m.make_twist_stamped(ns, self.camera_frame, z_meas, into=self.pub_twist.message()))
+        self.pub_gt.publish(m.make_pose_stamped(ns, self.base_frame, kin.R, kin.p, into=self.pub_gt.message()))
+        self.pub_js.publish(m.make_joint_state(ns, self.names, self.sim.q, self.sim.dq, self.tau_applied,
+                                               into=self.pub_js.message()))
         clk = self.pub_clock.message()
         m.fill_stamp(clk.clock, ns)
         self.pub_clock.publish(clk)
-        self.pub_gt.publish(m.make_pose_stamped(ns, self.base_frame, kin.R, kin.p, into=self.pub_gt.message()))
-        self.pub_twist.publish(m.make_twist_stamped(ns, self.camera_frame, z_meas, into=self.pub_twist.message()))
-        self.pub_js.publish(m.make_joint_state(ns, self.names, self.sim.q, self.sim.dq, self.tau_applied,
-                                               into=self.pub_js.message()))
 
     def _on_command(self, msg) -> None:
         if self.done:
@@ -123,16 +125,17 @@ class SimulatorNode(PipelineNode):
         if k_cmd != self.sim.step_index:
             return                                  # an old or future command: not the one this step waits for
         self._advance(tau)
-        if not self.done:
-            self._publish_state()
 
     def _advance(self, tau: np.ndarray) -> None:
+        """Integrate one step with τ, publish the new state, then (camera steps) the status nobody waits for."""
         self.tau_applied = np.clip(tau, -self.robot.tau_max, self.robot.tau_max)
         self.sim.step(self.tau_applied)
-        if self.sim.step_index % self.clock_steps.every == 0:
-            self._publish_status()
         if self.sim.step_index >= self.n_steps:
             self._finish()
+            return
+        self._publish_state()
+        if self.sim.step_index % self.clock_steps.every == 0:
+            self._publish_status()
 
     def _on_tick(self) -> None:
         if self.done:
@@ -155,8 +158,6 @@ class SimulatorNode(PipelineNode):
             self.tick_late_s[self.ticks], self.tick_age[self.ticks] = late, age
             self.ticks += 1
         self._advance(tau)
-        if not self.done:
-            self._publish_state()
 
     def _publish_status(self, final: bool = False) -> None:
         k = self.sim.step_index
