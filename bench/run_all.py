@@ -39,11 +39,11 @@ def _realtime(duration: float) -> dict:
         for c, _, raw in reader.messages(connections=conns):
             last = status_values(reader.deserialize(raw, c.msgtype), 'vslam_simulator')
     report = json.loads((bag / 'vslam_run_report.json').read_text())
-    ticks = int(last['ticks'])
+    ticks, steps = int(last['ticks']), int(last['step'])
     cpu = {'+'.join(p['nodes']): p['cpu_fraction'] for p in report['cpu_per_process']}
     cpu['recorder (vslam_run)'] = report['recorder_cpu']['cpu_fraction']
-    return {'ticks': ticks, 'deadline_misses': int(last['deadline_misses']),
-            'deadline_miss_fraction': int(last['deadline_misses']) / max(ticks, 1),
+    return {'steps': steps, 'ticks': ticks, 'deadline_misses': int(last['deadline_misses']),
+            'deadline_miss_fraction': int(last['deadline_misses']) / max(steps, 1),
             'command_age_p50_steps': float(last['command_age_p50_steps']),
             'command_age_p99_steps': float(last['command_age_p99_steps']),
             'command_age_max_steps': int(last['command_age_max_steps']),
@@ -95,7 +95,8 @@ def benchmarks_page(res: dict, args) -> str:
                      f"{p['ratio_vs_ring']:.2f} |")
     rt = res['realtime']
     lines += ['', '## Realtime, composed, 1 kHz', '',
-              f"{rt['deadline_misses']} deadline misses (a tick more than one period late) in {rt['ticks']} ticks. "
+              f"{rt['deadline_misses']} deadline misses in {rt['steps']} periods (a period that passed without its own "
+              f"tick: the loop overran and the arm was integrated through it at the next tick). "
               f"Command age p50 / p99 / max: {rt['command_age_p50_steps']:g} / {rt['command_age_p99_steps']:g} / "
               f"{rt['command_age_max_steps']} steps (0: the torque answering state k was in before tick k). "
               f"Tick lateness p50 / p99: {rt['tick_late_p50_ms']:.3f} / {rt['tick_late_p99_ms']:.3f} ms.", '',
@@ -141,7 +142,7 @@ def main() -> int:
     res['lockstep'] = pipe
     rt = _realtime(5.0 if q else 20.0)
     res['realtime'] = rt
-    print(f"realtime composed: {rt['deadline_misses']} deadline misses in {rt['ticks']} ticks, command age p50/p99 "
+    print(f"realtime composed: {rt['deadline_misses']} deadline misses in {rt['steps']} periods, command age p50/p99 "
           f"{rt['command_age_p50_steps']:g}/{rt['command_age_p99_steps']:g} steps, "
           f"CPU {rt['cpu_fraction_per_process']}")
 

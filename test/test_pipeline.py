@@ -158,8 +158,9 @@ def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
         for c, _, raw in reader.messages(connections=conns):
             last = status_values(reader.deserialize(raw, c.msgtype), 'vslam_simulator')
     assert last['mode'] == 'realtime' and last['done'] == 'true'
-    ticks = int(last['ticks'])
-    assert ticks == int(last['step']) and 0 <= int(last['deadline_misses']) <= ticks
+    ticks, steps, misses = int(last['ticks']), int(last['step']), int(last['deadline_misses'])
+    # every period of the wall clock is a step: its own tick's, or a missed one integrated at the next tick
+    assert steps == 1000 and ticks <= steps <= ticks + misses
     # composed, the command answering state k can be in before tick k (age 0); percentiles are ordered
     p50, p99, amax = float(last['command_age_p50_steps']), float(last['command_age_p99_steps']), \
         int(last['command_age_max_steps'])

@@ -37,7 +37,7 @@ class ControllerNode(PipelineNode):
         self.delay = build_measurement_delay(self.scn)     # the steps at which the observer reports a frame
         self.base_frame = self.scn.sections['/**']['base_frame']
         self.controller = None            # built at the first joint state: the reference starts at that pose
-        self.states: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.states: dict[int, tuple] = {}             # k → (q, q̇, camera kinematics)
         self.poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.reports: dict[int, tuple[float, int]] = {}
         self.latest_pose: tuple[np.ndarray, np.ndarray] | None = None
@@ -86,7 +86,8 @@ class ControllerNode(PipelineNode):
             if self.latest_pose is not None:
                 self._answer(k, q, dq, self.latest_pose)
             return
-        self.states[k] = (q, dq)
+        # The camera kinematics at (q, q̇) now, while the observer is still working on step k: off the critical path.
+        self.states[k] = (q, dq, self.robot.kinematics(q, dq))
         self._advance()
 
     def _on_pose(self, msg) -> None:
@@ -132,21 +133,21 @@ class ControllerNode(PipelineNode):
             k = self.k_next
             if k not in self.poses or (self.delay.frames_arriving(k) and k not in self.reports):
                 return
-            q, dq = self.states.pop(k)
-            self._answer(k, q, dq, self.poses.pop(k), self.reports.pop(k, None))
+            q, dq, kin = self.states.pop(k)
+            self._answer(k, q, dq, self.poses.pop(k), self.reports.pop(k, None), kin)
             self.k_next = k + 1
 
-    def _answer(self, k: int, q, dq, pose, report=None) -> None:
+    def _answer(self, k: int, q, dq, pose, report=None, kin=None) -> None:
         if self.controller is None:
             self.controller = build_controller(self.scn, self.robot, q)
         if report is not None:
             self.controller.note_observer_report(*report)
-        self._compute(k, q, dq, pose)
+        self._compute(k, q, dq, pose, kin)
 
-    def _compute(self, k: int, q, dq, pose) -> None:
+    def _compute(self, k: int, q, dq, pose, kin=None) -> None:
         ctl = self.controller
         age = (k - self.latest_pose_k) * self.steps.dt if self.mode == 'realtime' else 0.0
-        out = ctl.step(k * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt, estimate_age_s=age)
+        out = ctl.step(k * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt, kin, estimate_age_s=age)
         if out.safe_mode != self._last_safe:
             self._last_safe = out.safe_mode
             text = f'safe mode at t = {k * self.steps.dt:.3f} s (estimate age {age:.3f} s)'

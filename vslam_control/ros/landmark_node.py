@@ -39,11 +39,6 @@ class LandmarkNode(PipelineNode):
 
     def _on_pose(self, msg) -> None:
         topic = '/ground_truth/ee_pose'
-        try:
-            R, p = m.pose_to_arrays(msg.pose)
-        except m.MessageError as exc:
-            self.gate.drop(topic, 'malformed', str(exc))
-            return
         ns = self.gate.header(topic, msg.header, self.base_frame)
         if ns is None:
             return
@@ -52,6 +47,12 @@ class LandmarkNode(PipelineNode):
             return
         self.last_k = k
         if self.steps.is_camera_step(k):
+            # The pose is read only on camera steps (one in camera_every): the others only pace the delivery.
+            try:
+                R, p = m.pose_to_arrays(msg.pose)
+            except m.MessageError as exc:
+                self.gate.drop(topic, 'malformed', str(exc))
+                return
             ids, pts = self.camera.measure(R, p, k * self.steps.dt)
             self.in_flight.append((k, self.delay.arrival(k), ids, pts))
         while self.in_flight and self.in_flight[0][1] <= k:

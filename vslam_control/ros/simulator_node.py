@@ -126,37 +126,46 @@ class SimulatorNode(PipelineNode):
             return                                  # an old or future command: not the one this step waits for
         self._advance(tau)
 
-    def _advance(self, tau: np.ndarray) -> None:
+    def _advance(self, tau: np.ndarray, publish: bool = True) -> None:
         """Integrate one step with τ, publish the new state, then (camera steps) the status nobody waits for."""
         self.tau_applied = np.clip(tau, -self.robot.tau_max, self.robot.tau_max)
         self.sim.step(self.tau_applied)
         if self.sim.step_index >= self.n_steps:
             self._finish()
             return
-        self._publish_state()
-        if self.sim.step_index % self.clock_steps.every == 0:
-            self._publish_status()
+        if publish:
+            self._publish_state()
+            if self.sim.step_index % self.clock_steps.every == 0:
+                self._publish_status()
 
     def _on_tick(self) -> None:
+        """realtime: the arm follows the wall clock. The tick for step k integrates [t_k, t_k+1] and is due at
+        t_k+1; when the loop overran and whole periods passed without a tick, the arm still moved through them
+        (with the torque it had): each such period is a deadline miss, integrated now, only the last published."""
         if self.done:
             return
+        dt = self.clock_steps.dt
+        now = time.monotonic() - self._t0
         k = self.sim.step_index
-        # Tick k integrates [t_k, t_k+1] and is due at t_k+1; a tick more than one period late is a deadline miss.
-        late = (time.monotonic() - self._t0) - (k + 1) * self.clock_steps.dt
-        if late > self.clock_steps.dt:
-            self.deadline_misses += 1
+        n = max(int(now / dt) - k, 1)              # steps the wall clock has made since the last tick
+        self.deadline_misses += n - 1
+        late = now - (k + n) * dt                  # how far into its period the tick came
         if self.latest_command is None:
             tau = np.zeros(self.robot.nv)
-            self.stale_steps += 1
+            self.stale_steps += n
             age = -1                               # no command yet
         else:
             k_cmd, tau = self.latest_command
             age = k - k_cmd                        # 0: the answer to state k came before its tick (in-process)
-            self.command_age_max = max(self.command_age_max, age)
-            self.stale_steps += age > 1
+            self.command_age_max = max(self.command_age_max, age + n - 1)
+            self.stale_steps += (age > 1) + n - 1
         if self.ticks < len(self.tick_late_s):
             self.tick_late_s[self.ticks], self.tick_age[self.ticks] = late, age
             self.ticks += 1
+        for _ in range(n - 1):
+            self._advance(tau, publish=False)
+            if self.done:
+                return
         self._advance(tau)
 
     def _publish_status(self, final: bool = False) -> None:
