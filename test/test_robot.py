@@ -166,6 +166,18 @@ def test_long_arm_jacobian_and_bias(arm: RobotModel, rng):
     check_jacobian_and_bias(arm, rng)
 
 
+def test_camera_state_equals_the_full_kinematics(arm: RobotModel, rng):
+    # The simulator's cheaper pass (no Jacobian) must publish the same pose and body twist z = J q̇.
+    for _ in range(20):
+        q = rng.uniform(arm.q_lower, arm.q_upper)
+        dq = rng.normal(size=arm.nv)
+        kin = arm.kinematics(q, dq)
+        R, p, z = arm.camera_state(q, dq)
+        np.testing.assert_allclose(R, kin.R, atol=1e-14)
+        np.testing.assert_allclose(p, kin.p, atol=1e-14)
+        np.testing.assert_allclose(z, kin.J @ dq, atol=1e-11)
+
+
 def test_long_arm_dynamics(arm: RobotModel, rng):
     check_dynamics(arm, rng)
 

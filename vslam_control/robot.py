@@ -144,6 +144,15 @@ class RobotModel:
             z=j @ dq,
         )
 
+    def camera_state(self, q: FloatArray, dq: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(R, p, z) of the camera at (q, q̇): what the simulator publishes (spec §8). One forward-kinematics pass
+        with velocities and no Jacobian: z is the LOCAL frame velocity, equal to J q̇ of :meth:`kinematics`."""
+        model, data, fid = self.model, self.data, self.camera_fid
+        pin.forwardKinematics(model, data, q, dq)
+        x = pin.updateFramePlacement(model, data, fid)
+        v = pin.getFrameVelocity(model, data, fid, pin.LOCAL)
+        return np.array(x.rotation), np.array(x.translation), lie.swap_twist(v.vector)
+
     # ------------------------------------------------------------------ dynamics
     def rnea(self, q: FloatArray, dq: FloatArray, ddq: FloatArray) -> FloatArray:
         """Inverse dynamics M(q)q̈ + C(q,q̇)q̇ + g(q), without friction (spec §8)."""

@@ -95,12 +95,12 @@ class SimulatorNode(PipelineNode):
     def _publish_state(self) -> None:
         k = self.sim.step_index
         ns = self.clock_steps.ns(k)
-        kin = self.robot.kinematics(self.sim.q, self.sim.dq)
-        z_meas = self.twist_sensor.measure(kin.z)
+        R, p, z = self.robot.camera_state(self.sim.q, self.sim.dq)
+        z_meas = self.twist_sensor.measure(z)
         # Lockstep's critical path first: twist → observer → pose → controller, the truth → camera → frame (camera
         # steps), the joint state; /clock, which no step waits for, last.
         self.pub_twist.publish(m.make_twist_stamped(ns, self.camera_frame, z_meas, into=self.pub_twist.message()))
-        self.pub_gt.publish(m.make_pose_stamped(ns, self.base_frame, kin.R, kin.p, into=self.pub_gt.message()))
+        self.pub_gt.publish(m.make_pose_stamped(ns, self.base_frame, R, p, into=self.pub_gt.message()))
         self.pub_js.publish(m.make_joint_state(ns, self.names, self.sim.q, self.sim.dq, self.tau_applied,
                                                into=self.pub_js.message()))
         clk = self.pub_clock.message()
