@@ -2,8 +2,9 @@
 
     python bench/run_all.py [--quick] [--out bench/results.json]
 
-``--quick`` (under 3 minutes) uses shorter runs and gives the same keys. Benchmarks print numbers; none of them is
-a test. Keys not measured yet are listed under ``not_measured`` instead of being given a value.
+``--quick`` (under 3 minutes) uses shorter runs, one of each, and gives the same keys. Otherwise the loops run three
+times (pipeline and bare ring interleaved) and the medians are compared. Benchmarks print numbers; none of them is
+a test.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -93,6 +95,16 @@ def benchmarks_page(res: dict, args) -> str:
         p = res['lockstep'][label]
         lines.append(f"| lockstep, {label} | {p['steps_per_s']:.0f} | {p['ring_steps_per_s']:.0f} | "
                      f"{p['ratio_vs_ring']:.2f} |")
+    runs = res['lockstep']['composed']
+    lines += ['', 'Medians of the runs; each run: ' + '; '.join(
+        f"{label} {', '.join(f'{v:.0f}' for v in res['lockstep'][label]['runs_steps_per_s'])} "
+        f"(ring {', '.join(f'{v:.0f}' for v in res['lockstep'][label]['runs_ring_steps_per_s'])})"
+        for label in ('separate', 'composed')) + '. Offline real-time factors: '
+        + ', '.join(f"{res['offline']['duration_s'] / w:.2f}" for w in res['offline']['wall_s']) + '.', '',
+        f"What 3× real time leaves: at 3000 steps/s a step has {1e6 / 3000:.0f} µs; the composed bare ring alone "
+        f"(no computation, messages prebuilt) takes {1e6 / runs['ring_steps_per_s']:.0f} µs per step, so "
+        f"{1e6 / 3000 - 1e6 / runs['ring_steps_per_s']:.0f} µs would be left for the simulator, observer and "
+        f"controller; the offline loop alone needs {1e6 / (1000 * res['offline']['real_time_factor']):.0f} µs."]
     rt = res['realtime']
     lines += ['', '## Realtime, composed, 1 kHz', '',
               f"{rt['deadline_misses']} deadline misses in {rt['steps']} periods (a period that passed without its own "
@@ -128,16 +140,25 @@ def main() -> int:
     from vslam_control.config import load_scenario
     from vslam_control.simulation import run_closed_loop
 
+    # This machine's speed drifts by tens of percent over minutes (a shared VM): every loop is measured several
+    # times, pipeline and ring interleaved, and the medians are compared.
+    repeats = 1 if q else 3
     dur = 5.0 if q else 20.0
-    off = run_closed_loop(load_scenario('paper.yaml', [f'simulator.duration_s={dur}']))
-    res['offline'] = {'duration_s': dur, 'wall_s': off.wall_time_s, 'real_time_factor': dur / off.wall_time_s}
-    print(f"offline loop: real-time factor {res['offline']['real_time_factor']:.2f}")
+    walls = [run_closed_loop(load_scenario('paper.yaml', [f'simulator.duration_s={dur}'])).wall_time_s
+             for _ in range(repeats)]
+    res['offline'] = {'duration_s': dur, 'wall_s': walls, 'real_time_factor': dur / statistics.median(walls)}
+    print(f"offline loop: real-time factor {res['offline']['real_time_factor']:.2f} (runs: "
+          f"{', '.join(f'{dur / w:.2f}' for w in walls)})")
 
     pipe = {}
     for label, composed in (('separate', False), ('composed', True)):
-        rate, n, wall, _bag = lockstep_throughput.pipeline_rate(3.0 if q else 10.0, composed)
-        ring = dds_ring.measure(2000 if q else 6000, composed)
-        pipe[label] = {'steps_per_s': rate, 'ring_steps_per_s': ring, 'ratio_vs_ring': rate / ring}
+        rates, rings = [], []
+        for _ in range(repeats):
+            rates.append(lockstep_throughput.pipeline_rate(3.0 if q else 8.0, composed)[0])
+            rings.append(dds_ring.measure(2000 if q else 5000, composed))
+        rate, ring = statistics.median(rates), statistics.median(rings)
+        pipe[label] = {'steps_per_s': rate, 'ring_steps_per_s': ring, 'ratio_vs_ring': rate / ring,
+                       'runs_steps_per_s': rates, 'runs_ring_steps_per_s': rings}
         print(f'lockstep {label}: {rate:.0f} steps/s, bare ring {ring:.0f} steps/s, ratio {rate / ring:.2f}')
     res['lockstep'] = pipe
     rt = _realtime(5.0 if q else 20.0)
