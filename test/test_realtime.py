@@ -1,0 +1,57 @@
+"""realtime mode of the simulator node: the arm follows the wall clock, overruns are integrated and counted."""
+
+import numpy as np
+import pytest
+from conftest import PARAMS
+
+from vslam_control.config import load_scenario
+from vslam_control.simulation import build_robot, build_simulator
+
+
+@pytest.fixture
+def realtime_simulator(monkeypatch):
+    import rclpy
+    from rclpy.context import Context
+
+    from vslam_control.ros import simulator_node as sn
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=231)
+    node = sn.SimulatorNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'mode:=realtime',
+                                                   '-p', 'use_sim_time:=false'])
+    wall = [1000.0]
+    monkeypatch.setattr(sn.time, 'monotonic', lambda: wall[0])
+    node._t0 = wall[0]                   # as when the graph is connected and the timer starts
+    try:
+        yield node, wall
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
+def test_overrun_periods_are_integrated_counted_and_not_published(realtime_simulator):
+    node, wall = realtime_simulator
+    dt = node.clock_steps.dt
+    tau = np.linspace(-50.0, 50.0, node.robot.nv)
+    node.latest_command = (0, tau)
+    sent = node.published['/joint_states']
+
+    wall[0] += 1.2 * dt                  # the first tick, on time
+    node._on_tick()
+    assert node.sim.step_index == 1 and node.deadline_misses == 0
+    wall[0] += 3.0 * dt                  # the loop overran: two periods passed without a tick
+    node._on_tick()
+    assert node.sim.step_index == 4 and node.deadline_misses == 2
+    assert node.published['/joint_states'] - sent == 2           # one state per tick, the latest
+    assert node.command_age_max == 3      # the last command (state 0) was used through step 3
+
+    # the arm moved through the missed periods with the held torque: four plain steps of the same plant
+    ref, _ = build_simulator(load_scenario(PARAMS), build_robot(load_scenario(PARAMS)))
+    for _ in range(4):
+        ref.step(np.clip(tau, -ref.robot.tau_max, ref.robot.tau_max))
+    np.testing.assert_array_equal(node.sim.q, ref.q)
+    np.testing.assert_array_equal(node.sim.dq, ref.dq)
+
+    stats = node._tick_percentiles()
+    assert stats['ticks'] == 2 and stats['command_age_p50_steps'] >= 0
+    assert 0.0 <= stats['tick_late_p50_s'] <= stats['tick_late_p99_s'] < dt
