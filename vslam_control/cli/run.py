@@ -369,7 +369,11 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
           f'{where}, recording to {bag}', file=sys.stderr)
     try:
         while True:
-            executor.spin_once(timeout_sec=0.02)
+            # Record for 20 ms, then supervise once: one round of checks (four waitpid calls among them) per
+            # message would cost the recorder more than the recording on a busy 2-core machine.
+            t_check = time.monotonic() + 0.02
+            while (left := t_check - time.monotonic()) > 0 and not stop_signal:
+                executor.spin_once(timeout_sec=left)
             if stop_signal:
                 failure = f'stopped by {signal.Signals(stop_signal[0]).name}'
                 break
