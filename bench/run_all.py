@@ -25,16 +25,16 @@ import lockstep_throughput  # noqa: E402
 import observer_cost  # noqa: E402
 
 
-def _realtime(duration: float) -> dict:
-    """Deadline misses, command age and tick lateness percentiles of a composed realtime run at 1 kHz (from the
-    final /simulator/status), and CPU use per process (from vslam_run_report.json)."""
+def _realtime(duration: float, composed: bool = True) -> dict:
+    """Deadline misses, command age and tick lateness percentiles of a realtime run at 1 kHz (from the final
+    /simulator/status), and CPU use per process (from vslam_run_report.json)."""
     import json
 
     from rosbags.highlevel import AnyReader
 
     from vslam_control.ros.messages import status_values
 
-    _rate, _n, _wall, bag = lockstep_throughput.pipeline_rate(duration, True, ('--mode', 'realtime'))
+    _rate, _n, _wall, bag = lockstep_throughput.pipeline_rate(duration, composed, ('--mode', 'realtime'))
     last = None
     with AnyReader([bag]) as reader:
         conns = [c for c in reader.connections if c.topic == '/simulator/status']
@@ -114,7 +114,12 @@ def benchmarks_page(res: dict, args) -> str:
               f"Tick lateness p50 / p99: {rt['tick_late_p50_ms']:.3f} / {rt['tick_late_p99_ms']:.3f} ms.", '',
               '| process | CPU (share of one core over its lifetime) |', '|---|---|']
     lines += [f'| {name} | {100 * v:.0f} % |' for name, v in rt['cpu_fraction_per_process'].items()]
-    lines.append('')
+    sp = res['realtime_separate']
+    lines += ['', f"For comparison, separate processes (nodes in parallel on the two cores): {sp['deadline_misses']} "
+              f"deadline misses in {sp['steps']} periods, command age p50 / p99 / max "
+              f"{sp['command_age_p50_steps']:g} / {sp['command_age_p99_steps']:g} / {sp['command_age_max_steps']} "
+              'steps, '
+              'CPU ' + ', '.join(f'{n} {100 * v:.0f} %' for n, v in sp['cpu_fraction_per_process'].items()) + '.', '']
     return '\n'.join(lines)
 
 
@@ -163,6 +168,7 @@ def main() -> int:
     res['lockstep'] = pipe
     rt = _realtime(5.0 if q else 20.0)
     res['realtime'] = rt
+    res['realtime_separate'] = _realtime(5.0 if q else 20.0, composed=False)     # not a target: for comparison
     print(f"realtime composed: {rt['deadline_misses']} deadline misses in {rt['steps']} periods, command age p50/p99 "
           f"{rt['command_age_p50_steps']:g}/{rt['command_age_p99_steps']:g} steps, "
           f"CPU {rt['cpu_fraction_per_process']}")

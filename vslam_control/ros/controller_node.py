@@ -49,7 +49,7 @@ class ControllerNode(PipelineNode):
         self.pub_cmd = self.counted_publisher(m.msg_class('JointState'), '/effort_command')
         self.pub_des = self.counted_publisher(m.msg_class('PoseStamped'), '/controller/desired_pose')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/controller/status')
-        self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_joints)
+        self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_joints, latest_only=self.mode == 'realtime')
         self.subscribe(m.msg_class('PoseStamped'), '/vslam/pose', self._on_pose)
         self.subscribe(m.msg_class('DiagnosticArray'), '/vslam/status', self._on_status)
 

@@ -360,12 +360,20 @@ class PipelineNode(Node):
         self._counted.append(pub)
         return pub
 
-    def subscribe(self, msg_type, topic: str, callback: Callable) -> None:
-        """Subscribe with the topic's QoS, in-process if its publisher is composed with this node."""
+    def subscribe(self, msg_type, topic: str, callback: Callable, latest_only: bool = False) -> None:
+        """Subscribe with the topic's QoS, in-process if its publisher is composed with this node.
+
+        ``latest_only``: keep only the newest unread message (depth 1, RELIABLE, volatile; compatible with the
+        topic's publisher), for realtime inputs where an older sample behind a newer one is worthless.
+        """
         if self.bus is not None and self.bus.carries(topic):
             self.bus.subscribe(topic, callback)
-        else:
-            self.create_subscription(msg_type, topic, callback, topic_qos(topic))
+            return
+        qos = topic_qos(topic)
+        if latest_only:
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=qos.reliability,
+                             durability=DurabilityPolicy.VOLATILE)
+        self.create_subscription(msg_type, topic, callback, qos)
 
     def subscriber_count(self, topic: str) -> int:
         """Subscribers over DDS plus the composed ones on the bus."""

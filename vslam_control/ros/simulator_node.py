@@ -45,7 +45,8 @@ class SimulatorNode(PipelineNode):
         self.pub_twist = self.counted_publisher(m.msg_class('TwistStamped'), '/ee_twist')
         self.pub_gt = self.counted_publisher(m.msg_class('PoseStamped'), '/ground_truth/ee_pose')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/simulator/status')
-        self.subscribe(m.msg_class('JointState'), '/effort_command', self._on_command)
+        self.subscribe(m.msg_class('JointState'), '/effort_command', self._on_command,
+                       latest_only=self.mode == 'realtime')
         # realtime bookkeeping
         self.latest_command: tuple[int, np.ndarray] | None = None
         self.deadline_misses = 0
