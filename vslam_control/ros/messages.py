@@ -116,7 +116,7 @@ def make_joint_state(ns: int, names: list[str], position=None, velocity=None, ef
         into = JointState()
     msg = into
     fill_stamp(msg.header.stamp, ns)
-    msg.name = names
+    msg.name = list(names)
     msg.position = _doubles(position)
     msg.velocity = _doubles(velocity)
     msg.effort = _doubles(effort)

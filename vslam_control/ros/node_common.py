@@ -163,8 +163,9 @@ class LocalBus:
     through one FIFO that the spin loop drains (never a nested call, so a lockstep loop cannot recurse), and is
     still published to DDS for everyone else (the recorder, tools). The composed subscribers do not subscribe
     to it over DDS as well: that delivery (take, deserialise, dispatch) is what the bus saves. So an outside
-    publisher on such a topic is not heard inside the process; a composed process owns its topics. Messages
-    are built fresh for every publish and only read by subscribers, so sharing them is safe.
+    publisher on such a topic is not heard inside the process; a composed process owns its topics. Subscribers
+    only read the messages, and a publisher refills a message of its own only on topics no composed node
+    subscribes to (:meth:`CountedPublisher.message`), so sharing them is safe.
     """
 
     BATCH = 64          # in-process callbacks between two non-blocking DDS polls

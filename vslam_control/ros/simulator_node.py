@@ -1,8 +1,9 @@
 """simulator_node: the arm's dynamics and its encoders and velocity sensor; owns /clock.
 
 lockstep: publishes step k, waits for the torque stamped t_k, integrates, publishes step k+1.
-realtime: a wall-clock timer advances the arm every period with the latest torque; deadline misses and the age
-of the command in use are counted and published on /simulator/status.
+realtime: a wall-clock timer advances the arm every period with the latest torque (read latest-only); periods the
+loop overran are integrated at the next tick and counted as deadline misses. Misses, the age of the command in use
+and, in the final status, the p50/p99 of command age and tick lateness are published on /simulator/status.
 """
 
 from __future__ import annotations
