@@ -30,7 +30,7 @@ class Topic:
 # Lockstep needs every message delivered: RELIABLE everywhere, deep enough queues for the bag recorder to
 # absorb bursts. Transient-local on the step-by-step topics means a subscriber that matches a little late
 # still receives the first steps (discovery is asynchronous).
-DATA = Qos('reliable', 'transient_local', 200)
+DATA = Qos('reliable', 'transient_local', 1000)
 CLOCK = Qos('reliable', 'transient_local', 1000)   # late joiners still get the first second
 
 TOPICS: tuple[Topic, ...] = (
