@@ -358,3 +358,18 @@ def test_reset_restores_the_initial_hybrid_state():
     assert law.mode == 0 and law.theta == 0.0
     paper = TaskSpaceLaw(law_config_for('paper'))
     assert paper.cfg.paper_angles[paper.mode] == pytest.approx(0.0)
+
+
+def test_scalar_warped_gradient_equals_the_array_formula(rng):
+    # The block-diagonal fast path of _warped_gradient against ψ(T) + k_h(ψ(T)·Ad_{X_e⁻¹}[u;0])[ψ_R(R_e); 0].
+    from vslam_control.control_laws import _g_matrix, _RotatedPhi, _warped_gradient
+    from vslam_control.lie import random_rotation
+
+    ev = _RotatedPhi(_g_matrix((40.0, 50.0, 60.0, 100.0)), np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0))
+    assert not ev.coupled
+    for _ in range(50):
+        st = ev.load(random_rotation(rng), rng.normal(size=3))
+        k_h, th = rng.normal() * 0.01, rng.uniform(-np.pi, np.pi)
+        psi_t = ev.psi(st, np.sin(th), np.cos(th))
+        expected = psi_t + k_h * float(psi_t @ ev.u_body(st)) * np.r_[st.b0, np.zeros(3)]
+        np.testing.assert_allclose(_warped_gradient(ev, st, k_h, th), expected, rtol=1e-13, atol=1e-12)

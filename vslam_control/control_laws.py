@@ -42,13 +42,18 @@ _INV_SQRT3 = 1.0 / math.sqrt(3.0)
 
 # --------------------------------------------------------------------------- hot-path helpers
 def _adjoint_inverse_apply_pair(r: FloatArray, p: FloatArray, z1: FloatArray, z2: FloatArray) -> FloatArray:
-    """Rows Ad_{X⁻¹}z1 and Ad_{X⁻¹}z2 (a 2×6 array) from one matrix product (spec §1)."""
-    a = np.empty((3, 4))
-    a[:, 0] = z1[0:3]
-    a[:, 1] = z1[3:6] - cross3(p, z1[0:3])
-    a[:, 2] = z2[0:3]
-    a[:, 3] = z2[3:6] - cross3(p, z2[0:3])
-    return (r.T @ a).T.reshape(2, 6)  # rows [Rᵀω₁, Rᵀ(v₁−p×ω₁)], [Rᵀω₂, Rᵀ(v₂−p×ω₂)]
+    """Rows Ad_{X⁻¹}z1 and Ad_{X⁻¹}z2 (a 2×6 array) from one matrix product (spec §1).
+
+    The columns ω₁, v₁ − p×ω₁, ω₂, v₂ − p×ω₂ are formed in scalar arithmetic: on 3-vectors one numpy call costs
+    more than the dozen flops it would do.
+    """
+    w0, w1, w2, v0, v1, v2 = z1.tolist()
+    a0, a1, a2, b0, b1, b2 = z2.tolist()
+    p0, p1, p2 = p.tolist()
+    m = np.array(((w0, v0 - (p1 * w2 - p2 * w1), a0, b0 - (p1 * a2 - p2 * a1)),
+                  (w1, v1 - (p2 * w0 - p0 * w2), a1, b1 - (p2 * a0 - p0 * a2)),
+                  (w2, v2 - (p0 * w1 - p1 * w0), a2, b2 - (p0 * a1 - p1 * a0))))
+    return (r.T @ m).T.reshape(2, 6)  # rows [Rᵀω₁, Rᵀ(v₁−p×ω₁)], [Rᵀω₂, Rᵀ(v₂−p×ω₂)]
 
 
 # --------------------------------------------------------------------------- configuration
@@ -139,7 +144,7 @@ def axis_in_world(g1: FloatArray, axis: FloatArray) -> FloatArray:
 class _Loaded:
     """Per-step quantities of X_e = (R_e, p_e) from which every Φ(X_θX_e), ψ(X_θX_e) follows (see _RotatedPhi)."""
 
-    __slots__ = ('b0', 'b1', 'b2', 'c0', 'c1', 'c2', 'q', 'rtu', 'rtg', 'd0', 'd1', 'd2', 'pp')
+    __slots__ = ('b0', 'b1', 'b2', 'y9', 'c0', 'c1', 'c2', 'q', 'ql', 'rtu', 'rtul', 'rtg', 'd0', 'd1', 'd2', 'pp')
 
 
 class _RotatedPhi:
@@ -186,11 +191,15 @@ class _RotatedPhi:
         st = _Loaded()
         y = self._lin @ r.ravel()
         st.b0, st.b1, st.b2 = y[0:3], y[3:6], y[6:9]
-        st.c0, st.c1, st.c2 = y[9:12].tolist()
+        yl = y.tolist()
+        st.y9 = yl[0:9]                 # b0, b1, b2 as floats, for the scalar paths
+        st.c0, st.c1, st.c2 = yl[9:12]
         rt = r.T
         st.q = rt @ p  # R_Zᵀp_Z = R_eᵀp_e for every θ
+        st.ql = st.q.tolist()
         rw = rt @ self._w
         st.rtu = rw[:, 0]
+        st.rtul = st.rtu.tolist()
         st.rtg = rw[:, 1:4]
         if self.coupled:
             pg = (p @ self._w[:, 1:4]).tolist()  # p·g, p·ûg, p·û²g
@@ -270,6 +279,19 @@ def _warped_gradient(ev: _RotatedPhi, st: _Loaded, k_h: float, th: float) -> Flo
     # spec §7.3, general G: ∇U_h = ψ(T) + k_h (ψ(T)·Ad_{X_e⁻¹}[u;0]) [ψ_R(R_e); 0], since
     # T⁻¹Ṫ = z_e + θ̇_h Ad_{X_e⁻¹}[u;0] and θ̇_h = k_h ψ_R(R_e)·ω_e. For block-diagonal G this is the
     # printed [ψ_R(R_T) + k_h(ψ_R(R_T)·R_Tᵀu)ψ_R(R_e); g₄R_eᵀp_e] (the v-part of Ad_{X_e⁻¹}[u;0] ⊥ R_eᵀp_e).
+    if not ev.coupled:
+        # The same for block-diagonal G (the default) in scalar arithmetic: ψ(T) = [b0 + s b1 + (1−c) b2; g₄q]
+        # and Ad_{X_e⁻¹}[u;0] = [w; w×q], w = R_eᵀu, as in _RotatedPhi.psi and .u_body.
+        s, omc = math.sin(th), 1.0 - math.cos(th)
+        b00, b01, b02, b10, b11, b12, b20, b21, b22 = st.y9
+        q0, q1, q2 = st.ql
+        u0, u1, u2 = st.rtul
+        g4 = ev.g4
+        t0, t1, t2 = b00 + s * b10 + omc * b20, b01 + s * b11 + omc * b21, b02 + s * b12 + omc * b22
+        t3, t4, t5 = g4 * q0, g4 * q1, g4 * q2
+        coef = k_h * (t0 * u0 + t1 * u1 + t2 * u2
+                      + t3 * (u1 * q2 - u2 * q1) + t4 * (u2 * q0 - u0 * q2) + t5 * (u0 * q1 - u1 * q0))
+        return np.array((t0 + coef * b00, t1 + coef * b01, t2 + coef * b02, t3, t4, t5))
     psi_t = ev.psi(st, math.sin(th), math.cos(th))
     coef = k_h * float(psi_t @ ev.u_body(st))
     psi_t[0:3] += coef * st.b0  # b0 = ψ_R(R_e)
