@@ -178,11 +178,10 @@ def _counter():
 
 
 def _spin(nodes, done=None, bus=None):
-    import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
 
-    from vslam_control.ros.node_common import LocalBus
+    from vslam_control.ros.node_common import spin
 
     ex = EventsExecutor()
     for n in nodes:
@@ -191,12 +190,7 @@ def _spin(nodes, done=None, bus=None):
         def done():
             return any(getattr(n, 'finished', False) for n in nodes)
     try:
-        while rclpy.ok() and not done():        # the loop of node_common.spin, with a stop condition
-            if bus is not None and bus.pending:
-                bus.run(LocalBus.BATCH)
-                ex.spin_once(timeout_sec=0.0)
-            else:
-                ex.spin_once(timeout_sec=0.05)
+        spin(ex, bus=bus, until=done)               # the pipeline's own spin loop
     except (ExternalShutdownException, KeyboardInterrupt):
         pass
     finally:

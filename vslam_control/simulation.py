@@ -19,7 +19,6 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
 
 from .config import SHARED, Scenario, xyz_rows
 from .control_laws import TaskSpaceLaw, law_config_for
@@ -67,8 +66,8 @@ class ArmSimulator:
     def step(self, tau: np.ndarray) -> None:
         """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side.
 
-        Written for the 1 kHz loop: numpy's cost on 6-vectors is the call, not the arithmetic, so the four
-        stages share one fused right-hand side and the limit checks use array methods (no np.any dispatch).
+        Written for the 1 kHz loop: numpy's cost on 6-vectors is the call, not the arithmetic, so the limit
+        checks use array methods (no np.any dispatch) and clip only when a limit is exceeded.
         """
         tau = np.asarray(tau, dtype=float)
         finite = np.isfinite(tau)
@@ -82,14 +81,10 @@ class ArmSimulator:
             tau = np.minimum(np.maximum(tau, -limit), limit)
             self.torque_clamps += 1
         h, h2 = self.dt, 0.5 * self.dt
-        model, data = self.robot.model, self.robot.data
-        fr = self.friction
-        visc, coul, inv_scale = fr.viscous, fr.coulomb, 1.0 / fr.velocity_scale
-        aba = pin.aba
+        aba, friction = self.robot.aba, self.friction.torque
 
         def accel(q, dq):
-            # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13); F as in Friction.torque
-            return aba(model, data, q, dq, tau - visc * dq - coul * np.tanh(dq * inv_scale))
+            return aba(q, dq, tau - friction(dq))        # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13)
 
         q, dq = self.q, self.dq
         a1 = accel(q, dq)

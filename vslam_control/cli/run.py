@@ -430,9 +430,9 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                                 **link.counters()}
         print(f"vslam_run: {extra_report['link']['rx_packets'] + extra_report['link']['tx_packets']} packets "
               f"crossed the veth link", file=sys.stderr)
-    completeness, complete = _check_completeness(tmpdir / 'reports', counts, bag, events, extra_report)
+    completeness, complete, report = _check_completeness(tmpdir / 'reports', counts, bag, events, extra_report)
     print(f'vslam_run: {completeness}', file=sys.stderr)
-    print('vslam_run: CPU ' + _cpu_line(bag), file=sys.stderr)
+    print('vslam_run: CPU ' + _cpu_line(report), file=sys.stderr)
     if failure is None and not complete:
         failure = completeness
     if failure is not None:
@@ -461,24 +461,20 @@ def _drain(executor, recorder, quiet_s: float = 1.0, max_s: float = 10.0) -> Non
             n_before, quiet_since = n, time.monotonic()
 
 
-def _cpu_line(bag: Path) -> str:
+def _cpu_line(report: dict) -> str:
     """'simulator_node 35 %, ..., recorder 40 %' from the run report (CPU share of each process's lifetime)."""
-    import json
-
-    try:
-        rep = json.loads((bag / 'vslam_run_report.json').read_text())
-    except (OSError, ValueError):
-        return 'not reported'
-    parts = [f"{'+'.join(p['nodes'])} {100 * p['cpu_fraction']:.0f} %" for p in rep.get('cpu_per_process', [])]
-    rec = rep.get('recorder_cpu')
+    parts = [f"{'+'.join(p['nodes'])} {100 * p['cpu_fraction']:.0f} %" for p in report.get('cpu_per_process', [])]
+    rec = report.get('recorder_cpu')
     if rec:
         parts.append(f"recorder {100 * rec['cpu_fraction']:.0f} %")
     return ', '.join(parts) or 'not reported'
 
 
 def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
-                        events: list[str], extra: dict | None = None) -> tuple[str, bool]:
-    """Compare what each node says it published with what the bag holds; write both next to the bag's data."""
+                        events: list[str], extra: dict | None = None) -> tuple[str, bool, dict]:
+    """Compare what each node says it published with what the bag holds; write both next to the bag's data.
+
+    Returns the verdict, whether the bag is complete, and the report written."""
     import json
 
     published: dict[str, int] = {}
@@ -496,7 +492,7 @@ def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
             proc['nodes'].append(rep.get('node', f.stem))
             proc['cpu_fraction'] = proc['cpu_s'] / max(proc['wall_s'], 1e-9)
     if not published:
-        return 'no node reported its published counts (killed?)', False
+        return 'no node reported its published counts (killed?)', False, {}
     lost = {t: n - recorded.get(t, 0) for t, n in published.items() if recorded.get(t, 0) < n}
     # A node killed with SIGKILL cannot report; its restarted instance reports what it published itself, so
     # recorded ≥ published on its topics and nothing counts as lost.
@@ -504,9 +500,9 @@ def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
               'cpu_per_process': list(cpu.values()), 'events': events, **(extra or {})}
     (bag / 'vslam_run_report.json').write_text(json.dumps(report, indent=2) + '\n')
     if lost:
-        return 'messages missing from the bag: ' + ', '.join(f'{t} {n}' for t, n in lost.items()), False
+        return 'messages missing from the bag: ' + ', '.join(f'{t} {n}' for t, n in lost.items()), False, report
     return (f'bag complete: all {sum(published.values())} published messages recorded ({len(nodes)} nodes '
-            'reported)', True)
+            'reported)', True, report)
 
 
 if __name__ == '__main__':

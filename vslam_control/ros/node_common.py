@@ -139,8 +139,9 @@ def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | No
             rclpy.shutdown()
 
 
-def spin(executor, context=None, stop: list | None = None, bus: LocalBus | None = None) -> None:
-    """Spin until the context shuts down.
+def spin(executor, context=None, stop: list | None = None, bus: LocalBus | None = None,
+         until: Callable[[], bool] | None = None) -> None:
+    """Spin until the context shuts down, ``stop`` is non-empty or ``until()`` is true.
 
     EventsExecutor.spin() of rclpy 7.1 (Jazzy wheels) neither fires timers nor returns on SIGINT/SIGTERM, and
     it keeps a core busy; spin_once with a timeout in a loop does all three right (measured here). With a bus,
@@ -148,7 +149,7 @@ def spin(executor, context=None, stop: list | None = None, bus: LocalBus | None 
     without blocking between batches of them, so neither side starves the other.
     """
     ctx = context or rclpy.get_default_context()
-    while ctx.ok() and not stop:
+    while ctx.ok() and not stop and not (until is not None and until()):
         if bus is not None and bus.pending:
             bus.run(LocalBus.BATCH)
             executor.spin_once(timeout_sec=0.0)

@@ -54,8 +54,9 @@ class SimulatorNode(PipelineNode):
         self.command_age_max = 0
         self.stale_steps = 0
         # per tick, for the percentiles of the final status: how late it fired, the age of the command it used
-        self.tick_late_s = np.zeros(self.n_steps)
-        self.tick_age = np.zeros(self.n_steps, dtype=np.int64)
+        n_ticks = self.n_steps if self.mode == 'realtime' else 0
+        self.tick_late_s = np.zeros(n_ticks)
+        self.tick_age = np.zeros(n_ticks, dtype=np.int64)
         self.ticks = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._steady = steady
