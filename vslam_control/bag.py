@@ -94,13 +94,18 @@ class BagWriter:
     by Ctrl-C is then still a readable bag with everything received so far.
     """
 
-    def __init__(self, path: str | Path, topics: Iterable[tp.Topic], custom_data: Mapping[str, str] | None = None):
-        from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
+    def __init__(self, path: str | Path, topics: Iterable[tp.Topic], custom_data: Mapping[str, str] | None = None,
+                 compress: bool = False):
+        """``compress``: zstd-compressed MCAP chunks (rosbags' storage compression; readers decompress them
+        transparently). Worth it for images: a rendered frame compresses about 10x."""
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer, WriterError
 
         self.path = Path(path)
         if self.path.exists():
             raise ConfigError('--bag', f'{self.path} exists already; not overwriting a bag (choose a new path)')
         writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        if compress:
+            writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         for key, value in (custom_data or {}).items():
             writer.set_custom_data(str(key), str(value))
         try:
@@ -348,7 +353,7 @@ def read_mcap_prefix(mcap_path: Path) -> tuple[dict[int, tuple[str, str]], list[
 def rebuild_bag(mcap_path: Path, dst: Path, custom_data: Mapping[str, str] | None = None) -> dict:
     """Write the readable prefix of ``mcap_path`` as a complete new bag ``dst`` (metadata.yaml + .mcap)."""
     channels, messages, complete = read_mcap_prefix(mcap_path)
-    known = {t.name: t for t in tp.TOPICS}
+    known = dict(tp.BY_NAME)
     topics = [known.get(topic) or tp.Topic(topic, msgtype, '', (), tp.Qos(), 'recovered')
               for topic, msgtype in dict(channels.values()).items()]
     with BagWriter(dst, topics, custom_data) as writer:

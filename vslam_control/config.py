@@ -25,9 +25,15 @@ import yaml
 from .errors import ConfigError
 
 SHARED = '/**'
-NODES = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node')
+NODES = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node', 'camera_node',
+         'marker_detector_node')
 ALIASES = {'shared': SHARED, 'simulator': 'simulator_node', 'landmarks': 'landmark_node',
-           'landmark': 'landmark_node', 'observer': 'observer_node', 'controller': 'controller_node'}
+           'landmark': 'landmark_node', 'observer': 'observer_node', 'controller': 'controller_node',
+           'camera': 'camera_node', 'detector': 'marker_detector_node'}
+SENSORS = ('ideal', 'camera')
+#: marker families (perception/markers.py maps them to OpenCV dictionaries)
+MARKER_FAMILIES = ('apriltag_36h11', 'apriltag_25h9', 'apriltag_16h5', 'aruco_4x4_1000', 'aruco_5x5_1000',
+                   'aruco_6x6_1000', 'aruco_original')
 
 
 @dataclass(frozen=True)
@@ -76,6 +82,22 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('latency_jitter_s', 'float', 0.0, 'fault injection: extra latency, uniform in [0, jitter], per frame; '
            'frames stay in order [s]', min=0.0, max=0.5),
         _p('latency_seed', 'int', 3, 'seed of the latency jitter', min=0, max=2**31 - 1),
+        # The camera path (issue 11): shared because the simulated camera, the detector and the observer (anchor
+        # corners) all need the markers' family, sizes and layout rule.
+        _p('sensor', 'str', 'ideal', 'ideal: landmark_node measures the true points; camera: camera_node renders '
+           'images and marker_detector_node measures the markers in them', choices=SENSORS),
+        _p('marker_family', 'str', 'apriltag_36h11', 'fiducial family of every landmark and anchor',
+           choices=MARKER_FAMILIES),
+        _p('marker_size_m', 'float', 0.3, 'side of the black square of each map-landmark marker [m]',
+           min=1e-3, max=10.0),
+        _p('anchor_marker_size_m', 'float', 0.3, 'side of the black square of each anchor marker [m]',
+           min=1e-3, max=10.0),
+        _p('landmarks_per_marker', 'str', 'centre', 'what a marker contributes as landmarks: its centre, or its '
+           'four corners (ids 4·id + c)', choices=('centre', 'corners')),
+        _p('marker_facing_point', 'float[]', [0.0, 0.0, 1.0], 'markers face this base-frame point unless '
+           'marker_normals is given (a board hung to face the robot) [m]', length=3),
+        _p('marker_normals', 'float[]', [], 'face normal of each marker, x y z per marker, map landmarks first, '
+           'then anchors (empty: face marker_facing_point)', multiple_of=3),
     ),
     'simulator_node': (
         _p('q0', 'float[]', [0.0, -0.9, 1.2, 0.0, -0.3, 0.0], 'initial joint positions [rad]'),
@@ -121,6 +143,33 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('occlusion_windows', 'float[]', [], 'time windows [t0 t1 ...] in which every landmark is hidden [s]',
            multiple_of=2),
         _p('seed', 'int', 2, 'seed of the measurement noise and dropouts', min=0, max=2**31 - 1),
+    ),
+    'camera_node': (
+        _p('image_width', 'int', 640, 'image width [px]', min=8, max=16384),
+        _p('image_height', 'int', 480, 'image height [px]', min=8, max=16384),
+        _p('fx', 'float', 400.0, 'focal length along x [px]', min=1.0, max=1e5),
+        _p('fy', 'float', 400.0, 'focal length along y [px]', min=1.0, max=1e5),
+        _p('cx', 'float', -1.0, 'principal point x [px] (negative: the image centre)', min=-1.0, max=16384.0),
+        _p('cy', 'float', -1.0, 'principal point y [px] (negative: the image centre)', min=-1.0, max=16384.0),
+        _p('distortion', 'float[]', [], 'plumb_bob distortion k1 k2 p1 p2 k3 (empty: none)', length=(0, 5)),
+        _p('pixel_noise_std', 'float', 0.0, 'white noise on every pixel, std [grey levels]', min=0.0, max=100.0),
+        _p('noise_seed', 'int', 4, 'seed of the pixel noise (with the frame step)', min=0, max=2**31 - 1),
+        _p('exposure_s', 'float', 0.0, 'exposure time before the stamp: motion blur (0: none) [s]', min=0.0,
+           max=0.1),
+        _p('blur_samples', 'int', 5, 'poses averaged over the exposure', min=1, max=50),
+        _p('background_level', 'float', 110.0, 'grey level of the wall around the markers', min=0.0, max=255.0),
+    ),
+    'marker_detector_node': (
+        _p('max_reprojection_px', 'float', 1.0, 'drop a marker whose pose reprojects worse than this [px]',
+           min=0.0, max=1e3),
+        _p('border_margin_px', 'float', 2.0, 'drop a marker with a corner this close to the image border [px]',
+           min=0.0, max=1e3),
+        _p('max_view_angle_deg', 'float', 75.0, 'drop a marker seen at a grazing angle beyond this [deg]',
+           min=0.0, max=90.0),
+        _p('debug_image_every', 'int', 0, 'publish /camera/detections every this many frames (0: never)', min=0,
+           max=100000),
+        _p('input_reliability', 'str', 'reliable', 'QoS reliability of the image subscriptions: best_effort '
+           'matches any driver (sensor-data QoS); lockstep needs reliable', choices=('reliable', 'best_effort')),
     ),
     'observer_node': (
         _p('variant', 'str', 'hybrid', 'hybrid (spec §6), continuous (no jumps), paper (eq. 20 as printed) or '
@@ -211,6 +260,15 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('side_duration_s', 'float', 2.5, 'time per side; quintic time law, zero velocity at corners [s]',
            min=1e-3, max=1e6),
     ),
+}
+
+
+#: parameters a node declares from another node's section, under the same names (vslam_run copies them into the
+#: node's own section of the parameter file): the simulated camera renders the landmarks of the world, the
+#: detector is told which marker ids exist (not where they are).
+BORROWED: dict[str, dict[str, tuple[str, ...]]] = {
+    'camera_node': {'landmark_node': ('landmark_ids', 'landmark_positions', 'occlusion_windows')},
+    'marker_detector_node': {'landmark_node': ('landmark_ids',)},
 }
 
 
@@ -417,7 +475,8 @@ def _cross_checks(scn: Scenario) -> None:
         raise ConfigError(f'{SHARED}.anchor_positions',
                           f"needs 3 values per anchor id ({len(shared['anchor_ids'])} ids)")
     lm = scn.sections['landmark_node']
-    if len(lm['landmark_positions']) != 3 * len(lm['landmark_ids']):
+    # Empty positions with ids: a node that knows which markers exist, not where (marker_detector_node).
+    if lm['landmark_positions'] and len(lm['landmark_positions']) != 3 * len(lm['landmark_ids']):
         raise ConfigError('landmark_node.landmark_positions',
                           f"needs 3 values per landmark id ({len(lm['landmark_ids'])} ids)")
     all_ids = list(lm['landmark_ids']) + list(shared['anchor_ids'])
@@ -434,6 +493,13 @@ def _cross_checks(scn: Scenario) -> None:
     if obs['latency_compensation'] and late > obs['latency_horizon_s']:
         raise ConfigError('observer_node.latency_horizon_s', f'{obs["latency_horizon_s"]} s does not cover '
                           f'latency_s + latency_jitter_s = {late} s')
+    n_markers = len(lm['landmark_ids']) + len(shared['anchor_ids'])
+    normals = shared['marker_normals']
+    if normals and len(normals) != 3 * n_markers:
+        raise ConfigError(f'{SHARED}.marker_normals', f'needs 3 values per marker ({n_markers} markers: landmarks, '
+                          f'then anchors; got {len(normals)} values)')
+    if np.any(np.linalg.norm(xyz_rows(normals), axis=1) == 0):
+        raise ConfigError(f'{SHARED}.marker_normals', 'normals must be non-zero vectors')
     if np.linalg.norm(scn.sections['controller_node']['axis']) == 0:
         raise ConfigError('controller_node.axis', 'must be a non-zero vector')
 

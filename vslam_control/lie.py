@@ -13,6 +13,7 @@ for tests and documentation only.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,6 +99,35 @@ def random_rotation(rng: np.random.Generator) -> FloatArray:
 def rpy_matrix(rpy: FloatArray) -> FloatArray:
     """Rotation from URDF-style fixed-axis roll, pitch, yaw (R = Rz(y) Ry(p) Rx(r))."""
     return pin.rpy.rpyToMatrix(np.asarray(rpy, dtype=float))
+
+
+# --------------------------------------------------------------------------- quaternions (the wire format)
+def quaternion_from_matrix(r: FloatArray) -> tuple[float, float, float, float]:
+    """Unit quaternion (x, y, z, w) of a rotation matrix, through Pinocchio (geometry_msgs order)."""
+    q = pin.Quaternion(np.asarray(r, dtype=float))
+    q.normalize()
+    return float(q.x), float(q.y), float(q.z), float(q.w)
+
+
+def matrix_from_quaternion(x: float, y: float, z: float, w: float) -> FloatArray:
+    """R of the quaternion (x, y, z, w)/‖·‖, the formula of pin.Quaternion.toRotationMatrix in scalar
+    arithmetic: four floats in, one array out (one numpy call instead of two Pinocchio objects).
+    Raises ValueError for a zero or non-finite quaternion."""
+    n2 = x * x + y * y + z * z + w * w
+    if not math.isfinite(n2) or n2 < 1e-18:
+        raise ValueError('quaternion is zero or not finite')
+    s = 2.0 / n2
+    xx, yy, zz = s * x * x, s * y * y, s * z * z
+    xy, xz, yz, wx, wy, wz = s * x * y, s * x * z, s * y * z, s * w * x, s * w * y, s * w * z
+    return np.array(((1.0 - yy - zz, xy - wz, xz + wy),
+                     (xy + wz, 1.0 - xx - zz, yz - wx),
+                     (xz - wy, yz + wx, 1.0 - xx - yy)))
+
+
+def rotation_as_sent(r: FloatArray) -> FloatArray:
+    """The rotation a node receives when ``r`` is published as a quaternion: what the offline loop must use
+    wherever the result is not continuous in the pose (image rendering), so that it equals the lockstep run."""
+    return matrix_from_quaternion(*quaternion_from_matrix(r))
 
 
 # --------------------------------------------------------------------------- SE(3), [ω; v] ordering

@@ -158,11 +158,14 @@ def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator, Twi
     return sim, sensor
 
 
-def build_landmark_sensor(scn: Scenario) -> LandmarkSensor:
+def build_landmark_sensor(scn: Scenario):
+    """The landmark sensor of ``/**.sensor``: the ideal one (true points) or the camera (render + detect)."""
+    if scn.value(SHARED, 'sensor') == 'camera':
+        return build_camera_sensor(scn)
     v = scn.sections['landmark_node']
     s = scn.sections[SHARED]
     ids = np.r_[np.asarray(v['landmark_ids'], dtype=np.int64), np.asarray(s['anchor_ids'], dtype=np.int64)]
-    pos = np.vstack((xyz_rows(v['landmark_positions']), xyz_rows(s['anchor_positions'])))
+    pos = np.vstack((world_landmarks(scn), xyz_rows(s['anchor_positions'])))
     if np.linalg.norm(v['occluder_direction']) == 0:
         raise ConfigError('landmark_node.occluder_direction', 'must be a non-zero vector')
     cfg = LandmarkSensorConfig(
@@ -173,6 +176,105 @@ def build_landmark_sensor(scn: Scenario) -> LandmarkSensor:
         occluder_direction=tuple(v['occluder_direction']), occluder_half_angle_deg=v['occluder_half_angle_deg'],
         occlusion_windows=tuple(v['occlusion_windows']), seed=v['seed'])
     return LandmarkSensor(cfg, ids, pos)
+
+
+def world_landmarks(scn: Scenario) -> np.ndarray:
+    """The true map-landmark positions (n,3), for the nodes that simulate the world."""
+    v = scn.sections['landmark_node']
+    if len(v['landmark_positions']) != 3 * len(v['landmark_ids']):
+        raise ConfigError('landmark_node.landmark_positions',
+                          f"needs 3 values per landmark id ({len(v['landmark_ids'])} ids)")
+    return xyz_rows(v['landmark_positions'])
+
+
+# --------------------------------------------------------------------------- the camera path (perception/)
+def build_marker_layout(scn: Scenario):
+    """Every map landmark and anchor as a square marker: centre = its position, facing marker_facing_point
+    (or along marker_normals); map landmarks first, then anchors."""
+    from .perception.markers import MarkerLayout, family_size
+
+    s, v = scn.sections[SHARED], scn.sections['landmark_node']
+    ids = np.r_[np.asarray(v['landmark_ids'], dtype=np.int64), np.asarray(s['anchor_ids'], dtype=np.int64)]
+    n_family = family_size(s['marker_family'])
+    bad = [int(i) for i in ids if not 0 <= i < n_family]
+    if bad:
+        raise ConfigError('landmark_node.landmark_ids', f"ids {bad} are not in {s['marker_family']} "
+                          f'(0..{n_family - 1}): every landmark is a marker on the camera path')
+    centres = np.vstack((world_landmarks(scn), xyz_rows(s['anchor_positions'])))
+    sizes = np.r_[np.full(len(v['landmark_ids']), s['marker_size_m']),
+                  np.full(len(s['anchor_ids']), s['anchor_marker_size_m'])]
+    normals = xyz_rows(s['marker_normals']) if s['marker_normals'] else None
+    try:
+        return MarkerLayout.facing(s['marker_family'], ids, centres, sizes, normals, s['marker_facing_point'])
+    except ValueError as exc:
+        raise ConfigError(f'{SHARED}.marker_facing_point', str(exc)) from None
+
+
+def marker_sizes(scn: Scenario) -> dict[int, float]:
+    """Marker id → printed side: what the detector is told (not where the markers are)."""
+    s, v = scn.sections[SHARED], scn.sections['landmark_node']
+    sizes = {int(i): float(s['marker_size_m']) for i in v['landmark_ids']}
+    sizes.update({int(i): float(s['anchor_marker_size_m']) for i in s['anchor_ids']})
+    return sizes
+
+
+def anchor_landmarks(scn: Scenario) -> tuple[tuple[int, ...], np.ndarray]:
+    """The observer's anchors: the calibrated anchor points, or, with landmarks_per_marker = corners on the
+    camera path, the four corners of each anchor marker (ids 4·id + c), computed from the calibrated pose."""
+    s = scn.sections[SHARED]
+    if s['sensor'] == 'camera' and s['landmarks_per_marker'] == 'corners':
+        layout = build_marker_layout(scn)
+        n_map = len(scn.value('landmark_node', 'landmark_ids'))
+        from .perception.markers import corner_ids
+
+        anchors = slice(n_map, None)
+        return (tuple(int(i) for i in corner_ids(layout.ids[anchors]).reshape(-1)),
+                layout.corners()[anchors].reshape(-1, 3))
+    return tuple(s['anchor_ids']), xyz_rows(s['anchor_positions'])
+
+
+def build_intrinsics(scn: Scenario):
+    from .perception.camera_model import CameraIntrinsics, CameraModelError
+
+    c = scn.sections['camera_node']
+    w, h = c['image_width'], c['image_height']
+    cx = c['cx'] if c['cx'] >= 0 else (w - 1) / 2.0
+    cy = c['cy'] if c['cy'] >= 0 else (h - 1) / 2.0
+    try:
+        return CameraIntrinsics(w, h, c['fx'], c['fy'], cx, cy, tuple(c['distortion']))
+    except CameraModelError as exc:
+        raise ConfigError('camera_node.fx', str(exc)) from None
+
+
+def build_simulated_camera(scn: Scenario):
+    """The rendering camera (reads the true marker layout): camera_node and the offline loop."""
+    from .perception.render import MarkerRenderer, SimulatedCamera
+
+    c = scn.sections['camera_node']
+    renderer = MarkerRenderer(build_marker_layout(scn), build_intrinsics(scn), c['background_level'],
+                              c['pixel_noise_std'], c['noise_seed'])
+    exposure_steps = int(round(c['exposure_s'] / scn.control_dt))
+    return SimulatedCamera(renderer, scn.control_dt, exposure_steps, c['blur_samples'],
+                           tuple(scn.value('landmark_node', 'occlusion_windows')))
+
+
+def build_marker_detector(scn: Scenario):
+    """The front end (marker_detector_node and the offline loop): ids and sizes, never positions."""
+    from .perception.detector import DetectorConfig, MarkerDetector
+
+    d, s = scn.sections['marker_detector_node'], scn.sections[SHARED]
+    return MarkerDetector(DetectorConfig(
+        family=s['marker_family'], marker_sizes=marker_sizes(scn), landmarks_per_marker=s['landmarks_per_marker'],
+        max_reprojection_px=d['max_reprojection_px'], border_margin_px=d['border_margin_px'],
+        max_view_angle_deg=d['max_view_angle_deg']))
+
+
+def build_camera_sensor(scn: Scenario):
+    from .perception.camera_sensor import CameraLandmarkSensor
+
+    camera = build_simulated_camera(scn)
+    ids, pts = camera.renderer.layout.landmark_points(scn.value(SHARED, 'landmarks_per_marker'))
+    return CameraLandmarkSensor(camera, build_marker_detector(scn), camera.renderer.cam, ids, pts)
 
 
 def build_measurement_delay(scn: Scenario) -> MeasurementDelay:
@@ -196,10 +298,11 @@ def build_direction_sensor(scn: Scenario) -> DirectionSensor | None:
 def observer_config(scn: Scenario) -> ObserverConfig:
     v = scn.sections['observer_node']
     s = scn.sections[SHARED]
+    anchor_ids, anchor_positions = anchor_landmarks(scn)
     return ObserverConfig(
         variant=v['variant'], k_o=v['k_o'], k_map=v['k_map'], normalise_map_weights=v['normalise_map_weights'],
-        k_anchor=v['k_anchor'], k_direction=v['k_direction'], anchor_ids=tuple(s['anchor_ids']),
-        anchor_positions=xyz_rows(s['anchor_positions']), directions=_unit_rows(xyz_rows(s['directions'])),
+        k_anchor=v['k_anchor'], k_direction=v['k_direction'], anchor_ids=anchor_ids,
+        anchor_positions=anchor_positions, directions=_unit_rows(xyz_rows(s['directions'])),
         theta_o=v['theta_o'], delta_fraction=v['delta_fraction'], stability_margin=v['stability_margin'],
         flow_step_target=v['flow_step_target'], max_substeps=v['max_substeps'], frame_origin=v['frame_origin'],
         camera_period=1.0 / s['camera_rate_hz'], paper_jump_angle=v['paper_jump_angle'],
@@ -210,8 +313,9 @@ def observer_config(scn: Scenario) -> ObserverConfig:
 def inekf_config(scn: Scenario) -> InekfConfig:
     v = scn.sections['observer_node']
     s = scn.sections[SHARED]
+    anchor_ids, anchor_positions = anchor_landmarks(scn)
     return InekfConfig(
-        anchor_ids=tuple(s['anchor_ids']), anchor_positions=xyz_rows(s['anchor_positions']),
+        anchor_ids=anchor_ids, anchor_positions=anchor_positions,
         directions=_unit_rows(xyz_rows(s['directions'])), twist_noise_angular=v['inekf_twist_noise_angular'],
         twist_noise_linear=v['inekf_twist_noise_linear'], landmark_noise_m=v['inekf_landmark_noise_m'],
         anchor_noise_m=v['inekf_anchor_noise_m'], direction_noise=v['inekf_direction_noise'],
@@ -330,12 +434,15 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
     obs_jumps, ctl_jumps = [], []
     fusion, delay = loop.fusion, loop.delay
     in_flight: deque = deque()             # camera frames taken, not yet delivered (latency)
+    every_pose = getattr(cam, 'needs_every_pose', False)
     fusion.start(0)
     wall0 = time.perf_counter()
     for k in range(n):
         t = k * dt
         kin = robot.kinematics(sim.q, sim.dq)
         z_meas = twist_sensor.measure(kin.z)
+        if every_pose:
+            cam.observe(k, kin.R, kin.p)
         if k % every == 0:
             ids, pts = cam.measure(kin.R, kin.p, t)
             dirs = loop.directions.measure(kin.R) if loop.directions is not None else None
@@ -380,6 +487,8 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
              'frames_rejected': fusion.rejected,
              'estimator_us_per_update': 1e6 * fusion.correct_seconds / max(fusion.corrections, 1),
              'q_final': q_log[-1].tolist() if n else [], 'hold_released': controller.hold_release_time is not None}
+    if hasattr(cam, 'drops'):
+        extra['camera'] = {'frames': cam.frames, 'detector_drops': dict(sorted(cam.drops.items()))}
     if controller.hold_release_time is not None and controller.hold_release_time > traj.window[0]:
         extra['warning'] = (f'start-up hold released at {controller.hold_release_time:.2f} s, after the square '
                             f'started at {traj.window[0]:.2f} s')

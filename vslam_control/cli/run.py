@@ -21,16 +21,19 @@ from pathlib import Path
 
 import yaml
 
-from ..config import SHARED, load_scenario
+from ..config import BORROWED, SHARED, load_scenario
 from ..errors import ConfigError
 from .common import run_tool
 
 NODE_MODULES = {
     'simulator_node': 'vslam_control.ros.simulator_node',
     'landmark_node': 'vslam_control.ros.landmark_node',
+    'camera_node': 'vslam_control.ros.camera_node',
+    'marker_detector_node': 'vslam_control.ros.marker_detector_node',
     'observer_node': 'vslam_control.ros.observer_node',
     'controller_node': 'vslam_control.ros.controller_node',
 }
+IMAGE_TOPICS = ('/camera/image_raw', '/camera/detections')
 COMPOSED_MODULE = 'vslam_control.ros.composed'
 REMOTE_NODES = ('observer_node', 'controller_node')     # the compute host of --netns
 DOMAIN_LOCK_DIR = Path(tempfile.gettempdir()) / 'vslam_control_domains'
@@ -92,7 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--bag', default=None, help='bag directory to record into (default: bags/<scenario>_<time>)')
     ap.add_argument('--duration', type=float, default=None, help='simulated seconds (default: the scenario)')
     ap.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep')
-    ap.add_argument('--composed', action='store_true', help='run the four nodes in one process on one executor')
+    ap.add_argument('--composed', action='store_true', help='run the nodes in one process on one executor')
+    ap.add_argument('--sensor', choices=('ideal', 'camera'), default=None,
+                    help='landmark sensor (default: the scenario\'s /**.sensor): ideal (landmark_node) or camera '
+                         '(camera_node renders images, marker_detector_node measures the markers)')
+    ap.add_argument('--image-every', type=int, default=1, metavar='K',
+                    help='record every K-th image of /camera/image_raw and /camera/detections (default: all)')
     ap.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
                     help='override a parameter (repeatable), as for vslam_sim')
     ap.add_argument('--stall-timeout', type=float, default=60.0,
@@ -110,7 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _parse_faults(args) -> tuple[list[tuple[str, float]], set[str], dict[str, list[str]]]:
+def _parse_faults(args, nodes: tuple[str, ...]) -> tuple[list[tuple[str, float]], set[str], dict[str, list[str]]]:
     kills = []
     for text in args.kill:
         name, _, t = text.partition('@')
@@ -118,7 +126,7 @@ def _parse_faults(args) -> tuple[list[tuple[str, float]], set[str], dict[str, li
             kills.append((name, float(t)))
         except ValueError:
             raise ConfigError('--kill', f"expected NODE@SECONDS (got '{text}')") from None
-    nodes = set(NODE_MODULES)
+    nodes = set(nodes)
     for name in [k for k, _ in kills] + list(args.restart):
         if name not in nodes:
             raise ConfigError('--kill/--restart', f"unknown node '{name}' (known: {', '.join(sorted(nodes))})")
@@ -170,6 +178,9 @@ class DomainLock:
 def write_params(scn, mode: str, path: Path, report_dir: Path) -> None:
     """The validated scenario as a ROS 2 parameter file: absolute robot path, mode, reports, no empty lists."""
     params = scn.to_ros_params()
+    for node, sources in BORROWED.items():
+        for section, keys in sources.items():
+            params[node]['ros__parameters'].update({k: _copy(scn.sections[section][k]) for k in keys})
     shared = params[SHARED]['ros__parameters']
     shared['robot_file'] = str(scn.resolve(shared['robot_file']).resolve())
     for section, body in params.items():
@@ -181,6 +192,11 @@ def write_params(scn, mode: str, path: Path, report_dir: Path) -> None:
             values['report_file'] = str(report_dir / f'{section}.json')
     params['simulator_node']['ros__parameters']['expected_recorders'] = 1
     path.write_text(yaml.safe_dump(params, sort_keys=False))
+
+
+def _copy(value):
+    """A list copied, so that yaml writes it out instead of an alias (rcl's parser refuses YAML aliases)."""
+    return list(value) if isinstance(value, list) else value
 
 
 class Supervisor:
@@ -277,14 +293,20 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args) -> int:
+    from ..ros.topics import pipeline_nodes
     from ..simulation import ClosedLoop
 
     overrides = list(args.overrides)
     if args.duration is not None:
         overrides.append(f'simulator_node.duration_s={args.duration}')
+    if args.sensor is not None:
+        overrides.append(f'/**.sensor={args.sensor}')
+    if args.image_every < 1:
+        raise ConfigError('--image-every', f'must be a positive integer (got {args.image_every})')
     scn = load_scenario(args.config, overrides)
     ClosedLoop(scn)                                      # validate every section before anything starts
-    faults = _parse_faults(args)
+    nodes = pipeline_nodes(scn.value(SHARED, 'sensor'))
+    faults = _parse_faults(args, nodes)
     bag = Path(args.bag) if args.bag else Path('bags') / f"{scn.name}_{_dt.datetime.now():%Y%m%d_%H%M%S}"
     if bag.exists():
         raise ConfigError('--bag', f'{bag} exists already; not overwriting a recording')
@@ -324,7 +346,7 @@ def _run(args) -> int:
             if link is not None:
                 node_envs = {n: {**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': str(remote_profile)} for n in REMOTE_NODES}
             return _supervise(args, scn, bag, params, env, tmpdir, duration, stop_signal, lock.domain, faults,
-                              link, node_envs)
+                              link, node_envs, nodes)
         finally:
             if link is not None:
                 link.close()
@@ -334,26 +356,33 @@ def _run(args) -> int:
 
 
 def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, duration: float,
-               stop_signal: list[int], domain: int, faults, link=None, node_envs=None) -> int:
+               stop_signal: list[int], domain: int, faults, link=None, node_envs=None,
+               nodes: tuple[str, ...] = ()) -> int:
     import rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
     from ..ros.recorder import BagRecorder
-    from ..ros.topics import TOPICS
+    from ..ros.topics import topics_for
 
     t_supervise = time.monotonic()
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
-    recorder = BagRecorder(bag, TOPICS, {'scenario': scn.name, 'mode': args.mode,
-                                         'composed': str(bool(args.composed)).lower(), 'domain_id': str(domain)})
+    sensor = scn.value(SHARED, 'sensor')
+    every = {t: args.image_every for t in IMAGE_TOPICS} if args.image_every > 1 else {}
+    recorder = BagRecorder(bag, topics_for(sensor), {'scenario': scn.name, 'mode': args.mode, 'sensor': sensor,
+                                                     'composed': str(bool(args.composed)).lower(),
+                                                     'domain_id': str(domain), 'image_every': str(args.image_every)},
+                           every=every, compress=sensor == 'camera')
+    # The parameter file the nodes ran with, beside the data: any node of the run can be started again from it.
+    (bag / 'params.yaml').write_text(params.read_text())
     executor = EventsExecutor()
     executor.add_node(recorder)
     ros_args = ['--ros-args', '--params-file', str(params)]
     if args.composed:
-        cmds = [('composed', [sys.executable, '-m', COMPOSED_MODULE, *ros_args])]
+        cmds = [('composed', [sys.executable, '-m', COMPOSED_MODULE, '--sensor', sensor, *ros_args])]
     else:
         cmds = [(name, [*(link.prefix() if link is not None and name in REMOTE_NODES else []), sys.executable,
-                        '-m', mod, *ros_args]) for name, mod in NODE_MODULES.items()]
+                        '-m', NODE_MODULES[name], *ros_args]) for name in nodes]
     log_dir = tmpdir / 'logs'
     log_dir.mkdir()
     sup = Supervisor(cmds, env, log_dir, node_envs)
@@ -430,7 +459,12 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                                 **link.counters()}
         print(f"vslam_run: {extra_report['link']['rx_packets'] + extra_report['link']['tx_packets']} packets "
               f"crossed the veth link", file=sys.stderr)
-    completeness, complete, report = _check_completeness(tmpdir / 'reports', counts, bag, events, extra_report)
+    extra_report['bag_bytes'] = sum(f.stat().st_size for f in bag.iterdir() if f.is_file())
+    if every:
+        extra_report['recorded_every'] = every
+    print(f"vslam_run: bag size {extra_report['bag_bytes'] / 1e6:.1f} MB", file=sys.stderr)
+    completeness, complete, report = _check_completeness(tmpdir / 'reports', counts, bag, events, extra_report,
+                                                         every)
     print(f'vslam_run: {completeness}', file=sys.stderr)
     print('vslam_run: CPU ' + _cpu_line(report), file=sys.stderr)
     if failure is None and not complete:
@@ -471,7 +505,8 @@ def _cpu_line(report: dict) -> str:
 
 
 def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
-                        events: list[str], extra: dict | None = None) -> tuple[str, bool, dict]:
+                        events: list[str], extra: dict | None = None,
+                        every: dict[str, int] | None = None) -> tuple[str, bool, dict]:
     """Compare what each node says it published with what the bag holds; write both next to the bag's data.
 
     Returns the verdict, whether the bag is complete, and the report written."""
@@ -493,7 +528,9 @@ def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
             proc['cpu_fraction'] = proc['cpu_s'] / max(proc['wall_s'], 1e-9)
     if not published:
         return 'no node reported its published counts (killed?)', False, {}
-    lost = {t: n - recorded.get(t, 0) for t, n in published.items() if recorded.get(t, 0) < n}
+    # A topic recorded every k-th message holds ceil(n / k) of the n published.
+    expected = {t: -(-n // (every or {}).get(t, 1)) for t, n in published.items()}
+    lost = {t: n - recorded.get(t, 0) for t, n in expected.items() if recorded.get(t, 0) < n}
     # A node killed with SIGKILL cannot report; its restarted instance reports what it published itself, so
     # recorded ≥ published on its topics and nothing counts as lost.
     report = {'published': published, 'recorded': recorded, 'lost': lost, 'reporting_nodes': nodes,

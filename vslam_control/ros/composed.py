@@ -1,21 +1,38 @@
-"""The four pipeline nodes composed in one process on one EventsExecutor (``vslam_run --composed``).
+"""The pipeline nodes composed in one process on one EventsExecutor (``vslam_run --composed``).
 
 Same nodes, same parameters, no inter-process hops: the fastest way to run a lockstep loop.
+``--sensor ideal|camera`` (before ``--ros-args``) picks the landmark sensor: landmark_node, or camera_node +
+marker_detector_node.
 """
 
 from __future__ import annotations
 
 import sys
 
+from .camera_node import CameraNode
 from .controller_node import ControllerNode
 from .landmark_node import LandmarkNode
+from .marker_detector_node import MarkerDetectorNode
 from .node_common import run_nodes
 from .observer_node import ObserverNode
 from .simulator_node import SimulatorNode
+from .topics import topics_for
+
+SENSOR_NODES = {'ideal': [LandmarkNode], 'camera': [CameraNode, MarkerDetectorNode]}
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_nodes('vslam_composed', [ObserverNode, ControllerNode, LandmarkNode, SimulatorNode], args)
+    argv = list(sys.argv if args is None else args)
+    sensor = 'ideal'
+    if '--sensor' in argv:
+        i = argv.index('--sensor')
+        if i + 1 >= len(argv) or argv[i + 1] not in SENSOR_NODES:
+            print(f"vslam_composed: error: --sensor needs one of {', '.join(SENSOR_NODES)}", file=sys.stderr)
+            return 2
+        sensor = argv[i + 1]
+        del argv[i:i + 2]
+    makers = [ObserverNode, ControllerNode, *SENSOR_NODES[sensor], SimulatorNode]
+    return run_nodes('vslam_composed', makers, argv, topics_for(sensor))
 
 
 if __name__ == '__main__':

@@ -15,7 +15,8 @@ import array
 import math
 
 import numpy as np
-import pinocchio as pin
+
+from ..lie import matrix_from_quaternion, quaternion_from_matrix
 
 # PointCloud2 layout of /landmarks and /vslam/map: float64 x, y, z (so lockstep stays exact) and int32 id.
 FLOAT64 = 8
@@ -26,7 +27,11 @@ POINT_FIELDS = (('x', 0, FLOAT64), ('y', 8, FLOAT64), ('z', 16, FLOAT64), ('id',
 
 
 class MessageError(ValueError):
-    """A message that cannot be converted (malformed or inconsistent)."""
+    """A message that cannot be converted (malformed or inconsistent); ``reason`` is the drop counter's key."""
+
+    def __init__(self, text: str, reason: str = 'malformed'):
+        super().__init__(text)
+        self.reason = reason
 
 
 # --------------------------------------------------------------------------- time
@@ -40,23 +45,14 @@ def fill_stamp(stamp, ns: int) -> None:
 
 # --------------------------------------------------------------------------- poses
 def rotation_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
-    q = pin.Quaternion(np.asarray(R, dtype=float))
-    q.normalize()
-    return float(q.x), float(q.y), float(q.z), float(q.w)
+    return quaternion_from_matrix(R)
 
 
 def quaternion_to_rotation(x: float, y: float, z: float, w: float) -> np.ndarray:
-    """R of the unit quaternion (x, y, z, w)/‖·‖, the formula of pin.Quaternion.toRotationMatrix in scalar
-    arithmetic: four floats in, one array out, so it costs one numpy call instead of two Pinocchio objects."""
-    n2 = x * x + y * y + z * z + w * w
-    if not math.isfinite(n2) or n2 < 1e-18:
-        raise MessageError('quaternion is zero or not finite')
-    s = 2.0 / n2
-    xx, yy, zz = s * x * x, s * y * y, s * z * z
-    xy, xz, yz, wx, wy, wz = s * x * y, s * x * z, s * y * z, s * w * x, s * w * y, s * w * z
-    return np.array(((1.0 - yy - zz, xy - wz, xz + wy),
-                     (xy + wz, 1.0 - xx - zz, yz - wx),
-                     (xz - wy, yz + wx, 1.0 - xx - yy)))
+    try:
+        return matrix_from_quaternion(x, y, z, w)
+    except ValueError as exc:
+        raise MessageError(str(exc)) from None
 
 
 def pose_to_arrays(pose) -> tuple[np.ndarray, np.ndarray]:
@@ -218,6 +214,92 @@ def point_cloud_to_arrays(msg) -> tuple[np.ndarray, np.ndarray]:
     return ids, pts
 
 
+# --------------------------------------------------------------------------- images and camera info
+#: encodings the detector accepts (it works on grey levels; colour is converted)
+IMAGE_ENCODINGS = {'mono8': 1, '8UC1': 1, 'bgr8': 3, 'rgb8': 3, 'bgra8': 4, 'rgba8': 4}
+
+
+def make_image(ns: int, frame_id: str, image: np.ndarray, encoding: str = 'mono8', into=None):
+    """sensor_msgs/Image of a uint8 (h, w) mono8 or (h, w, 3) bgr8 array."""
+    if into is None:
+        from sensor_msgs.msg import Image
+        into = Image()
+    msg = into
+    img = np.ascontiguousarray(image, dtype=np.uint8)
+    fill_stamp(msg.header.stamp, ns)
+    msg.header.frame_id = frame_id
+    msg.height, msg.width = int(img.shape[0]), int(img.shape[1])
+    msg.encoding = encoding
+    msg.is_bigendian = 0
+    msg.step = int(img.strides[0])
+    msg.data = img.tobytes()
+    return msg
+
+
+def image_to_array(msg) -> np.ndarray:
+    """sensor_msgs/Image → uint8 (h, w) grey image (a view of the message's bytes for mono8).
+
+    Raises MessageError (reasons: bad_encoding, bad_size, truncated) for an encoding other than 8-bit mono or
+    colour, a zero size, a step shorter than a row, or fewer bytes than step × height.
+    """
+    channels = IMAGE_ENCODINGS.get(msg.encoding)
+    if channels is None:
+        raise MessageError(f"image encoding '{msg.encoding}' is not one of {', '.join(IMAGE_ENCODINGS)}",
+                           'bad_encoding')
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    if h <= 0 or w <= 0 or h > 16384 or w > 16384:
+        raise MessageError(f'image size {w}x{h} is not 1..16384 per side', 'bad_size')
+    if step < w * channels:
+        raise MessageError(f'image step {step} is shorter than a row ({w} px x {channels} bytes)', 'bad_size')
+    data = msg.data
+    buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1)
+    if buf.size < step * h:
+        raise MessageError(f'image data has {buf.size} bytes, step x height needs {step * h}', 'truncated')
+    img = buf[: step * h].reshape(h, step)[:, : w * channels]
+    if channels == 1:
+        return img
+    import cv2
+
+    img = img.reshape(h, w, channels)
+    code = {('bgr8', 3): cv2.COLOR_BGR2GRAY, ('rgb8', 3): cv2.COLOR_RGB2GRAY, ('bgra8', 4): cv2.COLOR_BGRA2GRAY,
+            ('rgba8', 4): cv2.COLOR_RGBA2GRAY}[(msg.encoding, channels)]
+    return cv2.cvtColor(np.ascontiguousarray(img), code)
+
+
+def make_camera_info(ns: int, frame_id: str, cam):
+    """sensor_msgs/CameraInfo of a perception.camera_model.CameraIntrinsics (plumb_bob, no rectification)."""
+    from sensor_msgs.msg import CameraInfo
+
+    msg = CameraInfo()
+    fill_stamp(msg.header.stamp, ns)
+    msg.header.frame_id = frame_id
+    msg.height, msg.width = int(cam.height), int(cam.width)
+    msg.distortion_model = 'plumb_bob'
+    msg.d = [float(v) for v in cam.D]
+    msg.k = [float(v) for v in cam.K.reshape(-1)]
+    msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    msg.p = [float(cam.fx), 0.0, float(cam.cx), 0.0, 0.0, float(cam.fy), float(cam.cy), 0.0, 0.0, 0.0, 1.0, 0.0]
+    return msg
+
+
+def camera_info_to_intrinsics(msg):
+    """sensor_msgs/CameraInfo → CameraIntrinsics; MessageError (reason bad_camera_info) for a distortion model
+    other than plumb_bob / rational_polynomial, a zero or non-finite focal length, or inconsistent sizes."""
+    from ..perception.camera_model import CameraIntrinsics, CameraModelError
+
+    model = msg.distortion_model
+    d = np.asarray(msg.d, dtype=float)
+    if model not in ('plumb_bob', 'rational_polynomial', ''):
+        raise MessageError(f"distortion model '{model}' is not plumb_bob or rational_polynomial",
+                           'bad_camera_info')
+    if model == '' and d.size:
+        raise MessageError('camera_info has distortion coefficients but no distortion model', 'bad_camera_info')
+    try:
+        return CameraIntrinsics.from_matrix(int(msg.width), int(msg.height), np.asarray(msg.k, dtype=float), d)
+    except CameraModelError as exc:
+        raise MessageError(f'camera_info: {exc}', 'bad_camera_info') from None
+
+
 # --------------------------------------------------------------------------- diagnostics
 def make_status(ns: int, name: str, values: dict, level: int = 0, message: str = ''):
     """A DiagnosticArray with one DiagnosticStatus; floats are written with repr (exact round trip)."""
@@ -268,6 +350,7 @@ def msg_class(name: str):
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseStamped, TwistStamped
     from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import JointState, PointCloud2
+    from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
     return {'JointState': JointState, 'TwistStamped': TwistStamped, 'PoseStamped': PoseStamped,
-            'DiagnosticArray': DiagnosticArray, 'PointCloud2': PointCloud2, 'Clock': Clock}[name]
+            'DiagnosticArray': DiagnosticArray, 'PointCloud2': PointCloud2, 'Clock': Clock, 'Image': Image,
+            'CameraInfo': CameraInfo}[name]

@@ -11,9 +11,9 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..config import SCHEMA, SHARED, Param, Scenario, build_scenario
+from ..config import BORROWED, SCHEMA, SHARED, Param, Scenario, build_scenario
 from ..errors import ConfigError
-from .topics import BY_NAME, Qos
+from .topics import BY_NAME, TOPICS, Qos, Topic
 
 _TYPES = {'float': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
           'bool': ParameterType.PARAMETER_BOOL, 'str': ParameterType.PARAMETER_STRING,
@@ -58,14 +58,16 @@ EXTRA = (Param('mode', 'str', 'lockstep', 'lockstep (deterministic, waits for in
 def declare_scenario(node: Node, section: str) -> tuple[Scenario, str]:
     """Declare the shared and ``section`` parameters of the schema and return the validated scenario and mode.
 
-    Sections of other nodes keep their defaults; the scenario is validated exactly as the offline tools do.
+    Sections of other nodes keep their defaults, except the parameters this node borrows from them
+    (config.BORROWED, declared under the same names); the scenario is validated exactly as the offline tools do.
     """
     values: dict[str, dict] = {s: {} for s in SCHEMA}
     mode = 'lockstep'
-    for sec in (SHARED, section):
+    borrowed = BORROWED.get(section, {})
+    for sec in (SHARED, section, *borrowed):
         for p in SCHEMA[sec]:
-            if p.name == 'use_sim_time':
-                continue                      # rclpy declares it itself
+            if p.name == 'use_sim_time' or (sec in borrowed and p.name not in borrowed[sec]):
+                continue                      # rclpy declares use_sim_time itself
             default = None if isinstance(p.default, list) and not p.default else p.default
             try:
                 node.declare_parameter(p.name, default, _descriptor(p))
@@ -91,7 +93,8 @@ def run_node(name: str, make: Callable[[], Node], args: list[str] | None = None)
     return run_nodes(name, [make], args)
 
 
-def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | None = None) -> int:
+def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | None = None,
+              topics: tuple[Topic, ...] = TOPICS) -> int:
     """init, build the nodes (ConfigError → one line, exit 2), spin them on one EventsExecutor, clean exit.
 
     Several makers (node classes) compose nodes in one process (``vslam_run --composed``); their topics are then
@@ -111,7 +114,7 @@ def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | No
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stop.append(signum))
     nodes: list = []
-    bus = LocalBus(make.NODE_NAME for make in makers) if len(makers) > 1 else None
+    bus = LocalBus((make.NODE_NAME for make in makers), topics) if len(makers) > 1 else None
     try:
         try:
             for make in makers:
@@ -171,14 +174,14 @@ class LocalBus:
 
     BATCH = 64          # in-process callbacks between two non-blocking DDS polls
 
-    def __init__(self, node_names):
+    def __init__(self, node_names, topics: tuple[Topic, ...] = TOPICS):
         self.nodes = frozenset(node_names)
+        self._publisher = {t.name: t.publisher for t in topics}
         self._callbacks: dict[str, list[Callable]] = {}
         self._queue: deque = deque()
 
     def carries(self, topic: str) -> bool:
-        t = BY_NAME.get(topic)
-        return t is not None and t.publisher in self.nodes
+        return self._publisher.get(topic) in self.nodes
 
     def subscribe(self, topic: str, callback: Callable) -> None:
         self._callbacks.setdefault(topic, []).append(callback)

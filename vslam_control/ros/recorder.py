@@ -20,11 +20,13 @@ from .topics import Topic
 
 class BagRecorder(Node):
     def __init__(self, bag_path: Path, topics: Iterable[Topic], custom_data: dict[str, str] | None = None,
-                 **kwargs):
+                 every: dict[str, int] | None = None, compress: bool = False, **kwargs):
+        """``every``: record only every k-th message of these topics (images); ``compress``: zstd MCAP chunks."""
         super().__init__('vslam_recorder', **kwargs)
         self.topics = list(topics)
-        self.writer = BagWriter(bag_path, self.topics, custom_data)
+        self.writer = BagWriter(bag_path, self.topics, custom_data, compress=compress)
         self.counts = {t.name: 0 for t in self.topics}
+        self.every = dict(every or {})
         self.sim_time_ns = 0
         for t in self.topics:
             cls = m.msg_class(t.msgtype.rsplit('/', 1)[-1])
@@ -34,6 +36,16 @@ class BagRecorder(Node):
         write = self.writer.write
         counts = self.counts
         is_clock = name == '/clock'
+        k = self.every.get(name, 1)
+        if k > 1:
+            received = [0]
+
+            def decimated(raw: bytes) -> None:
+                if received[0] % k == 0:
+                    write(name, time.time_ns(), raw)
+                    counts[name] += 1
+                received[0] += 1
+            return decimated
 
         def callback(raw: bytes) -> None:
             now = time.time_ns()

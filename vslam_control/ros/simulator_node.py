@@ -18,7 +18,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from ..simulation import build_robot, build_simulator
 from . import messages as m
 from .node_common import PipelineNode, StepClock, declare_scenario, request_stop, run_node
-from .topics import SIMULATOR_STATUS, TOPICS
+from .topics import SIMULATOR_STATUS, topics_for
 
 
 class SimulatorNode(PipelineNode):
@@ -72,7 +72,7 @@ class SimulatorNode(PipelineNode):
         """Start only when every pipeline topic has its publisher and its subscribers (and the recorders)."""
         extra = int(self.get_parameter('expected_recorders').value)
         missing = []
-        for t in TOPICS:
+        for t in topics_for(self.scn.value('/**', 'sensor')):
             subs = len(t.subscribers) + extra
             have = self.subscriber_count(t.name)
             if have < subs:

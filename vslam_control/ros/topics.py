@@ -61,7 +61,46 @@ TOPICS: tuple[Topic, ...] = (
           'mode, step, deadline misses and command age (realtime)'),
 )
 
-BY_NAME = {t.name: t for t in TOPICS}
+# The camera path (/**.sensor: camera): camera_node replaces landmark_node as the simulated sensor, and
+# marker_detector_node, the front end, publishes /landmarks from the images. Images are large (300 kB at
+# 640x480): volatile (the simulator starts only once every subscriber has matched, so nobody joins late) and a
+# shorter history (2 s at 50 Hz) than the step topics, which bounds what a slow recorder costs in memory.
+IMAGES = Qos('reliable', 'volatile', 100)
+CAMERA_TOPICS: tuple[Topic, ...] = (
+    Topic('/camera/image_raw', 'sensor_msgs/msg/Image', 'camera_node', ('marker_detector_node',), IMAGES,
+          'mono8 image of the end-effector camera, stamped with its exposure'),
+    Topic('/camera/camera_info', 'sensor_msgs/msg/CameraInfo', 'camera_node', ('marker_detector_node',), IMAGES,
+          'calibration of each image (K, plumb_bob D), same stamp'),
+    Topic('/ground_truth/landmarks', 'sensor_msgs/msg/PointCloud2', 'camera_node', (), Qos('reliable',
+          'transient_local', 1), 'true base-frame landmark points (marker centres or corners) with ids, once'),
+    Topic('/landmarks', 'sensor_msgs/msg/PointCloud2', 'marker_detector_node', ('observer_node',), DATA,
+          'camera-frame landmark points measured in the images (float64 x, y, z) and int32 id'),
+    Topic('/camera/detections', 'sensor_msgs/msg/Image', 'marker_detector_node', (), IMAGES,
+          'debug image: detected corners and ids (bgr8, every debug_image_every frames)'),
+    Topic('/detector/status', 'diagnostic_msgs/msg/DiagnosticArray', 'marker_detector_node', (), DATA,
+          'detections per frame, drops by reason, time per frame (every frame)'),
+)
+SENSOR_NODES = {'ideal': ('landmark_node',), 'camera': ('camera_node', 'marker_detector_node')}
+
+
+def topics_for(sensor: str) -> tuple[Topic, ...]:
+    """The topic table of a pipeline whose landmark sensor is ``sensor`` (ideal or camera)."""
+    if sensor == 'ideal':
+        return TOPICS
+    if sensor == 'camera':
+        replaced = {t.name for t in CAMERA_TOPICS}
+        return tuple(t for t in TOPICS if t.name not in replaced) + CAMERA_TOPICS
+    raise ValueError(f"unknown sensor '{sensor}' (ideal or camera)")
+
+
+def pipeline_nodes(sensor: str) -> tuple[str, ...]:
+    """The nodes of the pipeline, in the order vslam_run starts them."""
+    return ('simulator_node', *SENSOR_NODES[sensor], 'observer_node', 'controller_node')
+
+
+#: every topic either pipeline has (QoS lookup, bag repair); a name has the same type and QoS in both
+BY_NAME = {t.name: t for t in TOPICS + CAMERA_TOPICS}
+DETECTOR_STATUS = 'vslam_marker_detector'
 
 # DiagnosticStatus names and KeyValue keys written by the nodes and read by the replay.
 OBSERVER_STATUS = 'vslam_observer'
