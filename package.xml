@@ -18,6 +18,7 @@
   <depend>pinocchio</depend>
   <depend>python3-matplotlib</depend>
   <depend>python3-yaml</depend>
+  <depend>python3-opencv</depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>ament_flake8</test_depend>

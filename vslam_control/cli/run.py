@@ -373,8 +373,13 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                                                      'composed': str(bool(args.composed)).lower(),
                                                      'domain_id': str(domain), 'image_every': str(args.image_every)},
                            every=every, compress=sensor == 'camera')
-    # The parameter file the nodes ran with, beside the data: any node of the run can be started again from it.
-    (bag / 'params.yaml').write_text(params.read_text())
+    # The parameter file the nodes ran with, beside the data: any node of the run can be started again from it
+    # (without the run's own bookkeeping: its report files live in a temporary folder).
+    kept = yaml.safe_load(params.read_text())
+    for body in kept.values():
+        for key in ('report_file', 'expected_recorders'):
+            body['ros__parameters'].pop(key, None)
+    (bag / 'params.yaml').write_text(yaml.safe_dump(kept, sort_keys=False))
     executor = EventsExecutor()
     executor.add_node(recorder)
     ros_args = ['--ros-args', '--params-file', str(params)]

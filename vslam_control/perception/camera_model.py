@@ -36,7 +36,7 @@ class CameraIntrinsics:
                 or not (8 <= self.width <= 16384 and 8 <= self.height <= 16384):
             raise CameraModelError(f'image size {self.width}x{self.height} is not 8..16384 pixels per side')
         vals = (self.fx, self.fy, self.cx, self.cy, *self.distortion)
-        if not all(isinstance(v, (int, float, np.floating)) and math.isfinite(v) for v in vals):
+        if not all(isinstance(v, (int, float, np.floating, np.integer)) and math.isfinite(v) for v in vals):
             raise CameraModelError('intrinsics or distortion not finite')
         if self.fx <= 0 or self.fy <= 0:
             raise CameraModelError(f'focal length must be positive (fx={self.fx}, fy={self.fy})')
@@ -84,8 +84,9 @@ class CameraIntrinsics:
         x = pts[:, 0] / pts[:, 2]
         y = pts[:, 1] / pts[:, 2]
         k1, k2, p1, p2, k3 = self.D[:5]
+        k4, k5, k6 = self.D[5:8] if len(self.D) >= 8 else (0.0, 0.0, 0.0)
         r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
         xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
         yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
         return np.column_stack((self.fx * xd + self.cx, self.fy * yd + self.cy))

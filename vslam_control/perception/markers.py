@@ -11,6 +11,8 @@ With ``landmarks_per_marker = corners`` corner c of marker ``id`` is the landmar
 
 from __future__ import annotations
 
+import functools
+import operator
 from dataclasses import dataclass
 
 import cv2
@@ -37,6 +39,7 @@ WHITE = 220.0
 BLACK = 30.0
 
 
+@functools.cache
 def dictionary(family: str) -> cv2.aruco.Dictionary:
     if family not in FAMILIES:
         raise ValueError(f"unknown marker family '{family}' (known: {', '.join(FAMILIES)})")
@@ -57,7 +60,11 @@ def marker_pattern(family: str, marker_id: int, pixels_per_cell: int, quiet_zone
     """The marker as a uint8 image (0 black, 255 white), ``pixels_per_cell`` pixels per cell, with a white quiet
     zone of one cell on every side unless ``quiet_zone`` is false."""
     d = dictionary(family)
-    n = cells(family)
+    n = int(d.markerSize) + 2
+    marker_id = operator.index(marker_id)           # an int, never a float silently truncated
+    pixels_per_cell = operator.index(pixels_per_cell)
+    if pixels_per_cell < 1:
+        raise ValueError(f'pixels_per_cell must be >= 1 (got {pixels_per_cell})')
     if not 0 <= marker_id < d.bytesList.shape[0]:
         raise ValueError(f'id {marker_id} is not in {family} (0..{d.bytesList.shape[0] - 1})')
     img = cv2.aruco.generateImageMarker(d, int(marker_id), n * pixels_per_cell, borderBits=1)

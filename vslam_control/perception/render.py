@@ -3,11 +3,11 @@
 Each marker is drawn by one perspective warp of its printed pattern into its bounding box only, farthest first
 so that nearer markers occlude farther ones (painter's order; markers do not intersect). Markers with a corner
 behind the near plane, or showing the camera their back, are not drawn. The pattern is taken at the resolution
-closest above its size in the image (a mip level), so small markers are drawn with area-averaged, anti-aliased
-edges instead of aliased ones. Distortion is applied by one remap of an ideal (undistorted) canvas large enough
-to hold the distorted field of view. Pixel noise is drawn from a generator seeded by (seed, frame step), so an
-image is a pure function of the poses, the scene and the step: a restarted node or the offline loop renders it
-bit for bit the same (lockstep stays exact).
+just below its size in the image (a mip level), so that it is only ever magnified: bilinear sampling then
+draws smooth edges where they project, instead of aliased ones. Distortion is applied by one remap of an ideal
+(undistorted) canvas large enough to hold the distorted field of view. Pixel noise is drawn from a generator
+seeded by (seed, frame step), so an image is a pure function of the poses, the scene and the step: a restarted
+node or the offline loop renders it bit for bit the same (lockstep stays exact).
 """
 
 from __future__ import annotations
@@ -108,8 +108,10 @@ class MarkerRenderer:
         y0, y1 = max(int(math.floor(v.min())), 0), min(int(math.ceil(v.max())) + 1, h)
         if x1 <= x0 or y1 <= y0:
             return
-        side_px = max(math.hypot(u[i] - u[i - 1], v[i] - v[i - 1]) for i in range(4))
-        ppc = next((c for c in MIP_LEVELS if c * self._n_cells >= side_px), MIP_LEVELS[-1])
+        # The largest level no bigger than the shortest side on screen: the pattern is magnified, never
+        # minified, so bilinear sampling cannot alias its edges (minified 1-2x, they moved by up to 0.34 px).
+        side_px = min(math.hypot(u[i] - u[i - 1], v[i] - v[i - 1]) for i in range(4))
+        ppc = next((c for c in reversed(MIP_LEVELS) if c * self._n_cells <= side_px), MIP_LEVELS[0])
         tex = self._mip(index, ppc)
         n = tex.shape[0]
         # Pixel centres are at integer coordinates: the pattern's outer edges are at -0.5 and n - 0.5.

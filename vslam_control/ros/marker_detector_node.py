@@ -52,6 +52,7 @@ class MarkerDetectorNode(PipelineNode):
         self.seconds_total = 0.0
         self.last = {'markers': 0, 'candidates': 0, 'ms': 0.0}
         self.marker_drops: dict[str, int] = {}        # detections dropped inside usable images, by reason
+        self.received = {'images': 0, 'camera_info': 0}  # every message that reached a callback
         self.pub_landmarks = self.counted_publisher(m.msg_class('PointCloud2'), '/landmarks')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/detector/status')
         self.pub_debug = self.counted_publisher(m.msg_class('Image'), '/camera/detections')
@@ -69,6 +70,11 @@ class MarkerDetectorNode(PipelineNode):
 
     # ------------------------------------------------------------------ inputs
     def _on_info(self, msg) -> None:
+        self.received['camera_info'] += 1
+        self._take_info(msg)
+        self._publish_status(m.ns_from_stamp(msg.header.stamp))
+
+    def _take_info(self, msg) -> None:
         topic = '/camera/camera_info'
         if not self.gate.frame(topic, msg.header.frame_id, self.camera_frame):
             return
@@ -89,6 +95,7 @@ class MarkerDetectorNode(PipelineNode):
 
     def _on_image(self, msg) -> None:
         topic = '/camera/image_raw'
+        self.received['images'] += 1
         ns = self.gate.header(topic, msg.header, self.camera_frame)
         if ns is None:
             return
@@ -97,6 +104,7 @@ class MarkerDetectorNode(PipelineNode):
             if len(self.held) > HELD_IMAGES:
                 self.held.popleft()
                 self.gate.drop(topic, 'no_camera_info', 'no valid camera_info yet')
+            self._publish_status(ns)
             return
         self._process(ns, msg)
 
@@ -129,7 +137,8 @@ class MarkerDetectorNode(PipelineNode):
         self._publish_status(ns)
 
     def _publish_status(self, ns: int) -> None:
-        vals = {'frames': self.frames, 'markers': self.last['markers'], 'candidates': self.last['candidates'],
+        vals = {'images_received': self.received['images'], 'camera_info_received': self.received['camera_info'],
+                'frames': self.frames, 'markers': self.last['markers'], 'candidates': self.last['candidates'],
                 'markers_per_frame_mean': self.detections_total / max(self.frames, 1),
                 'frame_ms': self.last['ms'], 'frame_ms_mean': 1e3 * self.seconds_total / max(self.frames, 1),
                 'edge_fit_fallbacks': self.detector.edge_fallbacks, 'calibrated': self.intrinsics is not None,
