@@ -1,21 +1,25 @@
 # The paper's experiment (config/paper.yaml) seen through a camera: every landmark and anchor is a printed
-# AprilTag 36h11 marker; camera_node renders 640x480 mono8 images at 50 Hz, marker_detector_node finds the markers
+# AprilTag 36h11 marker; camera_node renders 1280x960 mono8 images at 50 Hz, marker_detector_node finds the markers
 # and measures them (solvePnP, IPPE square), and the observer and controller run unchanged on those detections.
 # Run offline:   vslam_sim --config config/camera.yaml --out out/camera
 # Full loop:     vslam_run --config config/camera.yaml
 #
 # Why these numbers (landmarks 1.6-3.4 m from the camera, spread over +-38 deg horizontally and +-29 deg
 # vertically from the start pose, and the camera moving 0.5 m while it draws the square):
-# - a wide-angle lens, f = 300 px on 640x480 (94 x 77 deg field of view), so that the four anchors stay in view
-#   over the whole square: a narrower lens loses anchors at the corners, and with them the absolute frame;
+# - a wide-angle lens, 94 x 77 deg field of view, so that the four anchors stay in view over the whole square:
+#   a narrower lens loses anchors at the corners, and with them the absolute frame;
 # - such a lens distorts: plumb_bob k1 = -0.12, k2 = 0.03 (typical of a 3.5 mm lens on a 1/3" sensor), which the
 #   detector removes with the calibrated D;
-# - 0.30 m markers (printed on A2, black square 300 mm): 25-50 px in the image at 1.8-3.4 m, i.e. 3-6 px per
-#   cell, above the ~2.5 px per cell where 36h11 decoding becomes unreliable; larger markers would overlap
-#   their neighbours (most are 0.43-0.7 m apart);
-# - 50 Hz, a machine-vision camera's rate at VGA that divides the 1 kHz control rate; pixel noise of 2 grey levels
-#   (a well-lit industrial sensor); no motion blur by default (the arm moves at most 0.2 m/s, 0.5 px in a 1 ms
-#   exposure): camera_node.exposure_s turns it on.
+# - 1280x960 (a 1.2 MP global-shutter machine-vision camera at 50 fps), f = 600 px: the 0.30 m markers are
+#   50-100 px wide at 1.8-3.4 m (6-12 px per cell). With the same lens at 640x480 (f = 300 px) they are
+#   25-50 px (3-6 px per cell): detection still works, but a tenth of a pixel of corner error is then 0.3-0.5 %
+#   of depth per marker, and the loop tracks the square several times less accurately (docs/camera.md;
+#   python bench/camera_loop.py measures both);
+# - 0.30 m markers (black square 300 mm, printed on A2): larger ones would overlap their neighbours (most are
+#   0.43-0.7 m apart);
+# - 50 Hz, a rate such a camera reaches and that divides the 1 kHz control rate; pixel noise of 2 grey levels
+#   (a well-lit industrial sensor); no motion blur by default (the camera moves at most 0.2 m/s: under 0.5 px
+#   in a 1 ms exposure): camera_node.exposure_s turns it on.
 /**:
   ros__parameters:
     use_sim_time: true
@@ -82,12 +86,12 @@ landmark_node:
 
 camera_node:
   ros__parameters:
-    image_width: 640
-    image_height: 480
-    fx: 300.0
-    fy: 300.0
-    cx: 319.5
-    cy: 239.5
+    image_width: 1280
+    image_height: 960
+    fx: 600.0
+    fy: 600.0
+    cx: 639.5
+    cy: 479.5
     distortion: [-0.12, 0.03, 0.0, 0.0, 0.0]
     pixel_noise_std: 2.0
     noise_seed: 4

@@ -78,8 +78,8 @@ def test_lockstep_camera_run_reproduces_the_offline_camera_loop(camera_bag, offl
     assert np.linalg.norm(log.p_hat[-1] - log.p_true[-1]) < 0.1 < np.linalg.norm(log.p_hat[0] - log.p_true[0])
     report = json.loads((bag / 'vslam_run_report.json').read_text())
     assert report['lost'] == {} and 'bag complete' in proc.stderr
-    # zstd chunks: smaller than the raw images alone (60 x 640 x 480 bytes)
-    assert 0 < report['bag_bytes'] < 60 * 640 * 480
+    # zstd chunks: smaller than the raw images alone (60 x 1280 x 960 bytes)
+    assert 0 < report['bag_bytes'] < 60 * 1280 * 960
     assert yaml.safe_load((bag / 'params.yaml').read_text())['marker_detector_node']['ros__parameters'][
         'landmark_ids'] == list(range(20))
 
@@ -270,7 +270,9 @@ def test_detector_survives_1000_corrupted_images_and_camera_infos(tmp_path):
     from vslam_control.cli.run import write_params
     from vslam_control.ros import messages as m
 
-    scn = load_scenario(CAMERA)
+    # VGA frames keep the 1,000 messages light (the detector's checks do not depend on the size)
+    scn = load_scenario(CAMERA, ['camera.image_width=640', 'camera.image_height=480', 'camera.fx=300',
+                                 'camera.fy=300', 'camera.cx=319.5', 'camera.cy=239.5'])
     (tmp_path / 'reports').mkdir()
     params = tmp_path / 'params.yaml'
     write_params(scn, 'lockstep', params, tmp_path / 'reports')
