@@ -72,6 +72,14 @@ def test_lockstep_camera_run_reproduces_the_offline_camera_loop(camera_bag, offl
         diff = float(np.max(np.abs(getattr(log, f) - getattr(off, f))))
         assert diff <= 1e-9, f'{f} differs by {diff}'
     assert np.array_equal(log.observer_jump_times, off.observer_jump_times)
+    # The replay's metrics are the offline loop's metrics.
+    from vslam_control.metrics import compute_metrics
+
+    mine, theirs = compute_metrics(log), compute_metrics(off)
+    for group in ('tracking', 'estimation'):
+        for key, value in theirs[group].items():
+            if isinstance(value, float):
+                assert abs(mine[group][key] - value) <= 1e-9, (group, key)
     counts = info['message_counts']
     assert counts['/camera/image_raw'] == counts['/camera/camera_info'] == counts['/landmarks'] == 60
     # The observer converged from the paper's 120 deg start through the images.
@@ -186,6 +194,26 @@ def test_detector_fed_the_bags_images_publishes_the_recorded_landmarks(camera_ba
         ids1, pts1 = cloud(again)
         np.testing.assert_array_equal(ids0, ids1)
         np.testing.assert_array_equal(pts0, pts1)
+
+
+def test_detector_alone_on_the_scenario_file_knows_the_map_marker_ids():
+    """`marker_detector_node --ros-args --params-file config/camera.yaml`: the ids listed under landmark_node reach
+    the detector (it borrows them), so a frame of the start pose yields map markers as well as anchors."""
+    from vslam_control.ros import messages as m
+    from vslam_control.simulation import build_robot
+
+    scn = load_scenario(CAMERA)
+    sensor = build_camera_sensor(scn)
+    R, p = build_robot(scn).camera_pose(np.array(scn.value('simulator_node', 'q0')))
+    sensor.observe(0, R, p)
+    expected, _ = sensor.measure(R, p, 0.0)
+    with detector_alone(Path(CAMERA)) as (pubs, got, spin_until, _):
+        pubs['/camera/camera_info'].publish(m.make_camera_info(0, 'camera', sensor.intrinsics))
+        pubs['/camera/image_raw'].publish(m.make_image(0, 'camera', sensor.camera.image(0)))
+        spin_until(lambda: got['/landmarks'])
+    ids, _ = cloud(got['/landmarks'][0])
+    np.testing.assert_array_equal(ids, expected)
+    assert np.sum(ids < 100) >= 10 and np.sum(ids >= 100) == 4
 
 
 def test_separate_processes_record_every_kth_image(tmp_path):

@@ -74,6 +74,8 @@ def declare_scenario(node: Node, section: str) -> tuple[Scenario, str]:
             except Exception as exc:          # rclpy raises several types for a bad override
                 raise ConfigError(f'{section}.{p.name}', f'{type(exc).__name__}: {exc}') from None
             v = node.get_parameter(p.name).value
+            if v is None and sec in borrowed:
+                v = _from_params_files(sec, p.name)
             if v is not None:
                 values[sec][p.name] = list(v) if isinstance(v, (list, tuple)) or hasattr(v, 'tolist') else v
     for p in EXTRA:
@@ -86,6 +88,34 @@ def declare_scenario(node: Node, section: str) -> tuple[Scenario, str]:
         raise ConfigError(f'{section}.mode', f"unknown mode '{mode}' (choose one of {', '.join(MODES)})")
     raw = {s: {'ros__parameters': v} for s, v in values.items() if v}
     return build_scenario(raw, node.get_name()), mode
+
+
+#: the arguments rclpy was initialised with (run_nodes): where a node finds its parameter files
+INIT_ARGS: list[str] = []
+
+
+def _from_params_files(section: str, key: str):
+    """A borrowed parameter the node was not given itself, from ``section`` of the parameter files the process
+    was started with (--params-file), so that `marker_detector_node --ros-args --params-file config/camera.yaml`
+    knows the marker ids the scenario lists under landmark_node. The last file that sets it wins, as in rcl."""
+    from pathlib import Path
+
+    import yaml
+
+    found = None
+    args = INIT_ARGS
+    for i, a in enumerate(args[:-1]):
+        if a != '--params-file':
+            continue
+        try:
+            raw = yaml.safe_load(Path(args[i + 1]).read_text()) or {}
+        except (OSError, yaml.YAMLError):
+            continue                     # rcl itself reports an unreadable parameter file
+        body = raw.get(section, {}) if isinstance(raw, dict) else {}
+        params = body.get('ros__parameters', {}) if isinstance(body, dict) else {}
+        if isinstance(params, dict) and key in params:
+            found = params[key]
+    return found
 
 
 def run_node(name: str, make: Callable[[], Node], args: list[str] | None = None) -> int:
@@ -108,7 +138,8 @@ def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | No
 
     # Our own SIGINT/SIGTERM handling: rclpy's would invalidate the context at once, before the nodes could
     # flush what they published (the recorder must get every message) and report their counts.
-    rclpy.init(args=args if args is not None else sys.argv, signal_handler_options=SignalHandlerOptions.NO)
+    INIT_ARGS[:] = list(args if args is not None else sys.argv)
+    rclpy.init(args=INIT_ARGS, signal_handler_options=SignalHandlerOptions.NO)
     stop = STOP_REQUESTS
     stop.clear()
     for sig in (signal.SIGINT, signal.SIGTERM):
