@@ -10,14 +10,13 @@ landmark_node does. The true landmark points go out once on /ground_truth/landma
 from __future__ import annotations
 
 import sys
-from collections import deque
 
-from ..simulation import build_measurement_delay, build_simulated_camera
+from ..simulation import build_simulated_camera
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, run_node
+from .node_common import FrameSensorNode, declare_scenario, run_node
 
 
-class CameraNode(PipelineNode):
+class CameraNode(FrameSensorNode):
     NODE_NAME = 'camera_node'
 
     def __init__(self, **kwargs):
@@ -25,44 +24,28 @@ class CameraNode(PipelineNode):
         self.scn, self.mode = declare_scenario(self, 'camera_node')
         self.camera = build_simulated_camera(self.scn)
         self.intrinsics = self.camera.renderer.cam
-        self.steps = StepClock(self.scn)
         shared = self.scn.sections['/**']
-        self.camera_frame, self.base_frame = shared['camera_frame'], shared['base_frame']
-        self.delay = build_measurement_delay(self.scn)
-        self.in_flight: deque = deque()      # (stamp step, delivery step, image)
-        self.last_k = -1
         self.every_pose = self.camera.exposure_steps > 0
         self.pub_info = self.counted_publisher(m.msg_class('CameraInfo'), '/camera/camera_info')
         self.pub_image = self.counted_publisher(m.msg_class('Image'), '/camera/image_raw')
-        self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose)
         truth = self.camera.renderer.layout.landmark_points(shared['landmarks_per_marker'])
         self.pub_truth = self.counted_publisher(m.msg_class('PointCloud2'), '/ground_truth/landmarks')
-        self.pub_truth.publish(m.make_point_cloud(0, self.base_frame, *truth))
+        self.pub_truth.publish(m.make_point_cloud(0, shared['base_frame'], *truth))
+        self.start_frames()
 
-    def _on_pose(self, msg) -> None:
-        topic = '/ground_truth/ee_pose'
-        ns = self.gate.header(topic, msg.header, self.base_frame)
-        if ns is None:
-            return
-        k = self.steps.step(ns)
-        if k <= self.last_k:
-            return
-        self.last_k = k
-        camera_step = self.steps.is_camera_step(k)
-        if camera_step or self.every_pose:
-            try:
-                R, p = m.pose_to_arrays(msg.pose)
-            except m.MessageError as exc:
-                self.gate.drop(topic, 'malformed', str(exc))
-                return
-            self.camera.observe(k, R, p)
-        if camera_step:
-            self.in_flight.append((k, self.delay.arrival(k), self.camera.image(k)))
-        while self.in_flight and self.in_flight[0][1] <= k:
-            j, _, image = self.in_flight.popleft()
-            ns_j = self.steps.ns(j)
-            self.pub_info.publish(m.make_camera_info(ns_j, self.camera_frame, self.intrinsics))
-            self.pub_image.publish(m.make_image(ns_j, self.camera_frame, image, into=self.pub_image.message()))
+    def needs_pose(self, k: int) -> bool:
+        return self.every_pose or self.steps.is_camera_step(k)
+
+    def observe(self, k: int, R, p) -> None:
+        self.camera.observe(k, R, p)
+
+    def take_frame(self, k: int, R, p):
+        return self.camera.image(k)
+
+    def publish_frame(self, k: int, image) -> None:
+        ns = self.steps.ns(k)
+        self.pub_info.publish(m.make_camera_info(ns, self.camera_frame, self.intrinsics))
+        self.pub_image.publish(m.make_image(ns, self.camera_frame, image, into=self.pub_image.message()))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -10,54 +10,33 @@ empty, so that a lockstep observer knows the frame happened. With injected laten
 from __future__ import annotations
 
 import sys
-from collections import deque
 
-from ..simulation import build_landmark_sensor, build_measurement_delay
+from ..simulation import build_landmark_sensor
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, run_node
+from .node_common import FrameSensorNode, declare_scenario, run_node
 
 
-class LandmarkNode(PipelineNode):
+class LandmarkNode(FrameSensorNode):
     NODE_NAME = 'landmark_node'
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self.scn, self.mode = declare_scenario(self, 'landmark_node')
         self.camera = build_landmark_sensor(self.scn)
-        self.steps = StepClock(self.scn)
-        self.camera_frame = self.scn.sections['/**']['camera_frame']
-        self.base_frame = self.scn.sections['/**']['base_frame']
-        self.delay = build_measurement_delay(self.scn)
-        self.in_flight: deque = deque()      # (stamp step, delivery step, ids, points)
-        self.last_k = -1
         self.pub = self.counted_publisher(m.msg_class('PointCloud2'), '/landmarks')
-        self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose)
         # The true world, once, for evaluation (transient-local: a recorder that joins later still gets it).
         self.pub_truth = self.counted_publisher(m.msg_class('PointCloud2'), '/ground_truth/landmarks')
         self.pub_truth.publish(m.make_point_cloud(0, self.scn.sections['/**']['base_frame'], self.camera.ids,
                                                   self.camera.positions))
+        self.start_frames()
 
-    def _on_pose(self, msg) -> None:
-        topic = '/ground_truth/ee_pose'
-        ns = self.gate.header(topic, msg.header, self.base_frame)
-        if ns is None:
-            return
-        k = self.steps.step(ns)
-        if k <= self.last_k:
-            return
-        self.last_k = k
-        if self.steps.is_camera_step(k):
-            # The pose is read only on camera steps (one in camera_every): the others only pace the delivery.
-            try:
-                R, p = m.pose_to_arrays(msg.pose)
-            except m.MessageError as exc:
-                self.gate.drop(topic, 'malformed', str(exc))
-                return
-            ids, pts = self.camera.measure(R, p, k * self.steps.dt)
-            self.in_flight.append((k, self.delay.arrival(k), ids, pts))
-        while self.in_flight and self.in_flight[0][1] <= k:
-            j, _, ids, pts = self.in_flight.popleft()
-            self.pub.publish(m.make_point_cloud(self.steps.ns(j), self.camera_frame, ids, pts))
+    # The pose is read only on camera steps (one in camera_every): the others only pace the delivery.
+    def take_frame(self, k: int, R, p):
+        return self.camera.measure(R, p, k * self.steps.dt)
+
+    def publish_frame(self, k: int, frame) -> None:
+        ids, pts = frame
+        self.pub.publish(m.make_point_cloud(self.steps.ns(k), self.camera_frame, ids, pts))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -466,3 +466,61 @@ class StepClock:
 
     def is_camera_step(self, k: int) -> bool:
         return k % self.every == 0
+
+
+class FrameSensorNode(PipelineNode):
+    """Base of the nodes that turn the true camera pose into camera frames (landmark_node, camera_node).
+
+    On every /ground_truth/ee_pose (one per control step) the pose is read where the subclass needs it
+    (:meth:`needs_pose`: camera steps, or every step for an exposure), a frame is taken on camera steps
+    (:meth:`take_frame`), and the frames whose delivery step (sensors.MeasurementDelay: injected latency, in
+    order) has come are published with their own stamp (:meth:`publish_frame`).
+    """
+
+    def start_frames(self) -> None:
+        """Call at the end of the subclass's __init__ (needs ``self.scn``)."""
+        from ..simulation import build_measurement_delay
+        from . import messages as m
+
+        self.steps = StepClock(self.scn)
+        shared = self.scn.sections[SHARED]
+        self.base_frame, self.camera_frame = shared['base_frame'], shared['camera_frame']
+        self.delay = build_measurement_delay(self.scn)
+        self.in_flight: deque = deque()      # (stamp step, delivery step, frame)
+        self.last_k = -1
+        self._pose_to_arrays, self._message_error = m.pose_to_arrays, m.MessageError
+        self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose)
+
+    def needs_pose(self, k: int) -> bool:
+        return self.steps.is_camera_step(k)
+
+    def observe(self, k: int, R, p) -> None:
+        """Every pose that was read (before the frame of a camera step is taken)."""
+
+    def take_frame(self, k: int, R, p):
+        raise NotImplementedError
+
+    def publish_frame(self, k: int, frame) -> None:
+        raise NotImplementedError
+
+    def _on_pose(self, msg) -> None:
+        topic = '/ground_truth/ee_pose'
+        ns = self.gate.header(topic, msg.header, self.base_frame)
+        if ns is None:
+            return
+        k = self.steps.step(ns)
+        if k <= self.last_k:
+            return
+        self.last_k = k
+        if self.needs_pose(k):
+            try:
+                R, p = self._pose_to_arrays(msg.pose)
+            except self._message_error as exc:
+                self.gate.drop(topic, 'malformed', str(exc))
+                return
+            self.observe(k, R, p)
+            if self.steps.is_camera_step(k):
+                self.in_flight.append((k, self.delay.arrival(k), self.take_frame(k, R, p)))
+        while self.in_flight and self.in_flight[0][1] <= k:
+            j, _, frame = self.in_flight.popleft()
+            self.publish_frame(j, frame)
