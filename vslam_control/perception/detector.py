@@ -62,9 +62,13 @@ class Detections:
     seconds: float = 0.0
 
 
-def refine_corners(image: np.ndarray, corners: np.ndarray, cam: CameraIntrinsics,
-                   samples: int = 12) -> np.ndarray | None:
-    """Corners of one marker from straight-line fits to its four outer edges, in ideal (undistorted) pixels.
+PROFILE_SAMPLES = 25        # samples across an edge (0.25 px apart at the widest profile)
+EDGE_SAMPLES = 12           # profiles along each side
+
+
+def refine_corners_batch(image: np.ndarray, corners: np.ndarray, cam: CameraIntrinsics
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of m markers from straight-line fits to their outer edges, in ideal (undistorted) pixels.
 
     The corner detector of cv2.aruco (contour + cornerSubPix) leaves the corners of small markers biased
     inwards by 0.1-0.2 px (measured on rendered markers of 40-70 px), which scales every marker's depth by
@@ -72,57 +76,70 @@ def refine_corners(image: np.ndarray, corners: np.ndarray, cam: CameraIntrinsics
     the white quiet zone (unbiased for any symmetric blur), sampled along each side away from the corners,
     undistorted, fitted with a line; adjacent lines intersect at the corners. The profile stays within 0.45 of
     a cell of the edge, so it never reaches the data bits inside or the background outside the quiet zone.
-    Returns (4,2) ideal pixel coordinates, or None when an edge has too few clean crossings.
+    Vectorised over markers, sides and samples: one remap and one undistortion per frame.
+
+    ``image`` float32 (h,w), ``corners`` (m,4,2) in cv2.aruco order. Returns (m,4,2) ideal pixel corners and a
+    (m,) mask of the markers whose four edges had enough clean crossings (the others are left as they came,
+    undistorted).
     """
-    c = corners.astype(np.float64)
-    side = np.roll(c, -1, axis=0) - c                                  # (4,2) side i from corner i to i+1
-    length = np.linalg.norm(side, axis=1)
-    if np.any(length < 8.0):
-        return None
-    t = side / length[:, None]
-    nrm = np.column_stack((t[:, 1], -t[:, 0]))
-    outward = np.sign(np.einsum('ij,ij->i', nrm, c - c.mean(axis=0)))
-    nrm *= np.where(outward == 0, 1.0, outward)[:, None]
-    cell = float(length.mean()) / 8.0
-    half = float(np.clip(0.45 * cell, 1.0, 3.0))
-    offsets = np.linspace(-half, half, 2 * int(math.ceil(4 * half)) + 1)          # 0.25 px or finer
-    s = np.linspace(0.15, 0.85, samples)
-    base = c[:, None, :] + s[None, :, None] * side[:, None, :]                    # (4,ns,2)
-    pts = base[:, :, None, :] + offsets[None, None, :, None] * nrm[:, None, None, :]   # (4,ns,no,2)
-    flat = pts.reshape(-1, len(offsets), 2).astype(np.float32)
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    m = len(c)
+    fallback = cam.ideal_pixels(c.reshape(-1, 2)).reshape(m, 4, 2)
+    if not m:
+        return fallback, np.zeros(0, dtype=bool)
+    side = np.roll(c, -1, axis=1) - c                                    # (m,4,2): side i from corner i to i+1
+    length = np.linalg.norm(side, axis=2)
+    t = side / np.maximum(length, 1e-9)[:, :, None]
+    nrm = np.stack((t[:, :, 1], -t[:, :, 0]), axis=2)
+    outward = np.sign(np.einsum('msi,msi->ms', nrm, c - c.mean(axis=1, keepdims=True)))
+    nrm *= np.where(outward == 0, 1.0, outward)[:, :, None]
+    half = np.clip(0.45 * length.mean(axis=1) / 8.0, 1.0, 3.0)             # (m,) 0.45 of a cell
+    u = np.linspace(-1.0, 1.0, PROFILE_SAMPLES)
+    s = np.linspace(0.15, 0.85, EDGE_SAMPLES)
+    base = c[:, :, None, :] + s[None, None, :, None] * side[:, :, None, :]            # (m,4,ns,2)
+    offsets = half[:, None] * u[None, :]                                             # (m,no)
+    pts = base[:, :, :, None, :] + offsets[:, None, None, :, None] * nrm[:, :, None, None, :]
+    flat = pts.reshape(-1, PROFILE_SAMPLES, 2).astype(np.float32)                    # (m·4·ns, no)
     prof = cv2.remap(image, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)          # (4·ns, no)
+                     borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+    rows = np.arange(len(prof))
     lo = prof[:, :2].mean(axis=1)
     hi = prof[:, -2:].mean(axis=1)
     mid = 0.5 * (lo + hi)
     above = prof >= mid[:, None]
     j = np.argmax(above, axis=1)                                          # first sample at or above half
-    ok = (hi - lo > 20.0) & (j > 0) & above[np.arange(len(j)), j]
+    ok = (hi - lo > 20.0) & (j > 0) & above[rows, j]
     j = np.maximum(j, 1)
-    p0 = prof[np.arange(len(j)), j - 1]
-    p1 = prof[np.arange(len(j)), j]
+    p0, p1 = prof[rows, j - 1], prof[rows, j]
     frac = np.where(p1 > p0, (mid - p0) / np.where(p1 > p0, p1 - p0, 1.0), 0.5)
-    x = offsets[j - 1] + frac * (offsets[1] - offsets[0])                  # crossing offset along the normal
-    edge = base.reshape(-1, 2) + x[:, None] * np.repeat(nrm, samples, axis=0)
-    ok = ok.reshape(4, samples)
-    if np.any(ok.sum(axis=1) < 4):
-        return None
-    ideal = cam.ideal_pixels(edge).reshape(4, samples, 2)
-    lines = []
-    for i in range(4):
-        q = ideal[i][ok[i]]
-        m = q.mean(axis=0)
-        _, _, vt = np.linalg.svd(q - m)
-        lines.append(np.array([vt[1, 0], vt[1, 1], -vt[1] @ m]))              # a x + b y + c = 0
-    out = np.empty((4, 2))
-    for i in range(4):
-        h = np.cross(lines[i - 1], lines[i])                                 # corner i: sides i-1 and i
-        if abs(h[2]) < 1e-12:
-            return None
-        out[i] = h[:2] / h[2]
-    if not np.all(np.isfinite(out)) or np.max(np.abs(out - cam.ideal_pixels(c))) > 2.0:
-        return None
-    return out
+    step = np.repeat(2.0 * half / (PROFILE_SAMPLES - 1), 4 * EDGE_SAMPLES)
+    x = np.repeat(offsets, 4 * EDGE_SAMPLES, axis=0)[rows, j - 1] + frac * step
+    edge = base.reshape(-1, 2) + x[:, None] * np.repeat(nrm.reshape(-1, 2), EDGE_SAMPLES, axis=0)
+    ideal = cam.ideal_pixels(edge).reshape(m, 4, EDGE_SAMPLES, 2)
+    w = ok.reshape(m, 4, EDGE_SAMPLES).astype(np.float64)
+    n_ok = w.sum(axis=2)                                                    # (m,4)
+    # Total least squares line per side: through the weighted mean, along the principal axis.
+    mean = np.einsum('msk,mski->msi', w, ideal) / np.maximum(n_ok, 1.0)[:, :, None]
+    d = (ideal - mean[:, :, None, :]) * w[:, :, :, None]
+    sxx = np.einsum('mski,mski->ms', d[..., :1], d[..., :1])
+    syy = np.einsum('mski,mski->ms', d[..., 1:], d[..., 1:])
+    sxy = np.einsum('msk,msk->ms', d[..., 0], d[..., 1])
+    theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)                          # direction of the edge
+    a, b = -np.sin(theta), np.cos(theta)                                    # its normal
+    lines = np.stack((a, b, -(a * mean[:, :, 0] + b * mean[:, :, 1])), axis=2)     # (m,4,3): a x + b y + c = 0
+    h = np.cross(np.roll(lines, 1, axis=1), lines)                          # corner i: sides i-1 and i
+    with np.errstate(divide='ignore', invalid='ignore'):
+        out = h[:, :, :2] / h[:, :, 2:]
+    good = (np.all(n_ok >= 4, axis=1) & np.all(length >= 8.0, axis=1) & np.all(np.isfinite(out), axis=(1, 2))
+            & np.all(np.abs(h[:, :, 2]) > 1e-12, axis=1))
+    good &= np.max(np.abs(np.where(np.isfinite(out), out, 1e9) - fallback), axis=(1, 2)) <= 2.0
+    return np.where(good[:, None, None], out, fallback), good
+
+
+def refine_corners(image: np.ndarray, corners: np.ndarray, cam: CameraIntrinsics) -> np.ndarray | None:
+    """:func:`refine_corners_batch` for one marker: (4,2) ideal pixel corners, or None if its edges failed."""
+    out, good = refine_corners_batch(image, np.asarray(corners).reshape(1, 4, 2), cam)
+    return out[0] if good[0] else None
 
 
 class MarkerDetector:
@@ -167,22 +184,26 @@ class MarkerDetector:
             ids = ids.reshape(-1).astype(np.int64)
             uniq, counts = np.unique(ids, return_counts=True)
             repeated = set(uniq[counts > 1].tolist())
-            image_f = image.astype(np.float32)
+            passed = []
             for c, mid in zip(corners, ids):
                 reason = self._check(int(mid), c.reshape(4, 2), cam, repeated)
                 if reason is None:
-                    ideal = refine_corners(image_f, c.reshape(4, 2), cam)
-                    if ideal is None:                        # no clean edges: the detector's own corners
-                        self.edge_fallbacks += 1
-                        ideal = cam.ideal_pixels(c.reshape(4, 2))
-                    reason, pts, err = self._pose(int(mid), ideal)
-                if reason is not None:
+                    passed.append((int(mid), c.reshape(4, 2)))
+                else:
                     drops[reason] = drops.get(reason, 0) + 1
-                    continue
-                keep_ids.append(mid)
-                keep_pts.append(pts)
-                keep_corners.append(c.reshape(4, 2))
-                keep_err.append(err)
+            if passed:
+                raw = np.array([c for _, c in passed])
+                ideal, good = refine_corners_batch(image.astype(np.float32), raw, cam)
+                self.edge_fallbacks += int(np.sum(~good))     # no clean edges: the detector's own corners
+                for (mid, c), ic in zip(passed, ideal):
+                    reason, pts, err = self._pose(mid, ic)
+                    if reason is not None:
+                        drops[reason] = drops.get(reason, 0) + 1
+                        continue
+                    keep_ids.append(mid)
+                    keep_pts.append(pts)
+                    keep_corners.append(c)
+                    keep_err.append(err)
         if keep_ids:
             mids = np.asarray(keep_ids, dtype=np.int64)
             order = np.argsort(mids, kind='stable')            # a frame's landmarks in id order
@@ -218,22 +239,22 @@ class MarkerDetector:
         size = float(self._sizes[np.searchsorted(self._known, mid)])
         obj = UNIT_CORNERS * size
         try:
-            ok, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, c, self._K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            # IPPE solves the homography of the square exactly (the better of its two poses); Levenberg-Marquardt
+            # on the reprojection error then weighs all four corners (measured: 4-5x smaller error at 1 m).
+            ok, rvec, tvec = cv2.solvePnP(obj, c, self._K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+            if not ok:
+                return 'pose_failed', None, None
+            rvec, tvec = cv2.solvePnPRefineLM(obj, c, self._K, None, rvec, tvec)
         except cv2.error:
             return 'pose_failed', None, None
-        if not ok or not len(rvecs):
-            return 'pose_failed', None, None
-        best = int(np.argmin(np.asarray(errs).reshape(-1)))
-        # IPPE solves the homography exactly; Levenberg-Marquardt on the reprojection error then uses all four
-        # corners in the least-squares sense (measured: 4-5x smaller translation error at 1 m).
-        rvec, tvec = cv2.solvePnPRefineLM(obj, c, self._K, None, rvecs[best].copy(), tvecs[best].copy())
         rvec, tvec = rvec.reshape(3), tvec.reshape(3)
-        proj, _ = cv2.projectPoints(obj, rvec, tvec, self._K, None)
-        err = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - c) ** 2, axis=1))))
         R, _ = cv2.Rodrigues(rvec)
         pts = np.vstack((tvec, obj @ R.T + tvec))
-        if not (np.all(np.isfinite(pts)) and math.isfinite(err)) or tvec[2] <= 0.0:
+        if not np.all(np.isfinite(pts)) or np.any(pts[:, 2] <= 0.0):
             return 'non_finite', None, None
+        K = self._K
+        proj = pts[1:, :2] / pts[1:, 2:] * (K[0, 0], K[1, 1]) + (K[0, 2], K[1, 2])     # ideal pinhole
+        err = float(np.sqrt(np.mean(np.sum((proj - c) ** 2, axis=1))))
         # Viewing angle: between the marker's normal and the line of sight to its centre.
         cos_view = -float(R[:, 2] @ tvec) / float(np.linalg.norm(tvec))
         if cos_view < self._cos_max:
