@@ -73,7 +73,8 @@ def refine_corners_batch(image: np.ndarray, corners: np.ndarray, cam: CameraIntr
     The corner detector of cv2.aruco (contour + cornerSubPix) leaves the corners of small markers biased
     inwards by 0.1-0.2 px (measured on rendered markers of 40-70 px), which scales every marker's depth by
     0.3-0.5 %. An edge is located instead where the grey level crosses halfway between the black border and
-    the white quiet zone (unbiased for any symmetric blur), sampled along each side away from the corners,
+    the white quiet zone (unbiased for a symmetric blur once the window reaches both plateaus: see
+    :func:`refine_corners_twice`), sampled along each side away from the corners,
     undistorted, fitted with a line; adjacent lines intersect at the corners. The profile stays within 0.45 of
     a cell of the edge, so it never reaches the data bits inside or the background outside the quiet zone.
     Vectorised over markers, sides and samples: one remap and one undistortion per frame.
@@ -136,9 +137,30 @@ def refine_corners_batch(image: np.ndarray, corners: np.ndarray, cam: CameraIntr
     return np.where(good[:, None, None], out, fallback), good
 
 
+def refine_corners_twice(image: np.ndarray, corners: np.ndarray, cam: CameraIntrinsics
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`refine_corners_batch`, then again from its own corners (distorted back into the image).
+
+    One pass samples a window centred on cv2.aruco's edges, which sit 0.1-0.37 px inside; where the rendered or
+    optical edge is soft the window's outer end misses the white plateau and the halfway level is pulled
+    inwards (corners 0.04-0.07 px in: +0.15-0.4 % range beyond 2.8 m at 640x480). Centred on the first pass's
+    edges, the second pass leaves about 0.005 px.
+    """
+    first, good = refine_corners_batch(image, corners, cam)
+    if not np.any(good):
+        return first, good
+    normalised = (first[good] - (cam.cx, cam.cy)) / (cam.fx, cam.fy)
+    again = cam.project(np.concatenate((normalised.reshape(-1, 2), np.ones((normalised.size // 2, 1))), axis=1))
+    second, good2 = refine_corners_batch(image, again.reshape(-1, 4, 2), cam)
+    out = first.copy()
+    idx = np.flatnonzero(good)
+    out[idx[good2]] = second[good2]
+    return out, good
+
+
 def refine_corners(image: np.ndarray, corners: np.ndarray, cam: CameraIntrinsics) -> np.ndarray | None:
-    """:func:`refine_corners_batch` for one marker: (4,2) ideal pixel corners, or None if its edges failed."""
-    out, good = refine_corners_batch(image, np.asarray(corners).reshape(1, 4, 2), cam)
+    """:func:`refine_corners_twice` for one marker: (4,2) ideal pixel corners, or None if its edges failed."""
+    out, good = refine_corners_twice(image, np.asarray(corners).reshape(1, 4, 2), cam)
     return out[0] if good[0] else None
 
 
@@ -193,7 +215,7 @@ class MarkerDetector:
                     drops[reason] = drops.get(reason, 0) + 1
             if passed:
                 raw = np.array([c for _, c in passed])
-                ideal, good = refine_corners_batch(image.astype(np.float32), raw, cam)
+                ideal, good = refine_corners_twice(image.astype(np.float32), raw, cam)
                 self.edge_fallbacks += int(np.sum(~good))     # no clean edges: the detector's own corners
                 for (mid, c), ic in zip(passed, ideal):
                     reason, pts, err = self._pose(mid, ic)
