@@ -127,8 +127,9 @@ def detector_alone(params: Path, *extra):
     node = Node('probe', context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    got: dict[str, list] = {'/landmarks': [], '/detector/status': []}
-    for topic, cls in (('/landmarks', 'PointCloud2'), ('/detector/status', 'DiagnosticArray')):
+    got: dict[str, list] = {'/landmarks': [], '/detector/status': [], '/camera/detections': []}
+    for topic, cls in (('/landmarks', 'PointCloud2'), ('/detector/status', 'DiagnosticArray'),
+                       ('/camera/detections', 'Image')):
         node.create_subscription(m.msg_class(cls), topic, got[topic].append, topic_qos(topic))
     pubs = {t: node.create_publisher(m.msg_class(c), t, topic_qos(t))
             for t, c in (('/camera/image_raw', 'Image'), ('/camera/camera_info', 'CameraInfo'))}
@@ -207,13 +208,18 @@ def test_detector_alone_on_the_scenario_file_knows_the_map_marker_ids():
     R, p = build_robot(scn).camera_pose(np.array(scn.value('simulator_node', 'q0')))
     sensor.observe(0, R, p)
     expected, _ = sensor.measure(R, p, 0.0)
-    with detector_alone(Path(CAMERA)) as (pubs, got, spin_until, _):
+    with detector_alone(Path(CAMERA), '-p', 'marker_detector_node:debug_image_every:=1') as (pubs, got, spin_until, _):
         pubs['/camera/camera_info'].publish(m.make_camera_info(0, 'camera', sensor.intrinsics))
         pubs['/camera/image_raw'].publish(m.make_image(0, 'camera', sensor.camera.image(0)))
-        spin_until(lambda: got['/landmarks'])
+        spin_until(lambda: got['/landmarks'] and got['/camera/detections'])
     ids, _ = cloud(got['/landmarks'][0])
     np.testing.assert_array_equal(ids, expected)
     assert np.sum(ids < 100) >= 10 and np.sum(ids >= 100) == 4
+    # The debug image: the frame in colour, the kept markers drawn (green outlines: pixels no grey frame has).
+    debug = got['/camera/detections'][0]
+    assert (debug.encoding, debug.width, debug.height) == ('bgr8', sensor.intrinsics.width, sensor.intrinsics.height)
+    pix = np.frombuffer(bytes(debug.data), dtype=np.uint8).reshape(debug.height, debug.width, 3).astype(int)
+    assert np.sum((pix[..., 1] > 200) & (pix[..., 0] < 50) & (pix[..., 2] < 50)) > 100
 
 
 def test_separate_processes_record_every_kth_image(tmp_path):
