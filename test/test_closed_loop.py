@@ -8,28 +8,30 @@ import pytest
 from vslam_control.config import load_scenario
 from vslam_control.lie import rotation_angle
 from vslam_control.metrics import compute_metrics, error_series
-from vslam_control.simulation import run_closed_loop
+from vslam_control.simulation import ClosedLoop, run_closed_loop
 
 
 @pytest.fixture(scope='module')
 def paper():
-    res = run_closed_loop(load_scenario('paper.yaml'))
-    return res, compute_metrics(res.log, res.wall_time_s)
+    loop = ClosedLoop(load_scenario('paper.yaml'))
+    res = loop.run()
+    return res, compute_metrics(res.log, res.wall_time_s), loop.controller
 
 
 def test_paper_tracking_and_estimation_thresholds(paper):
-    res, m = paper
+    res, m, ctl = paper
     side = 0.5
     assert m['tracking']['rms_position_error_m'] <= min(1e-3, 0.002 * side)
     assert m['tracking']['final_orientation_error_deg'] <= 0.05
     assert m['estimation']['position_error_at_window_start_m'] <= 1e-3
     assert m['estimation']['rotation_error_at_window_start_fro'] <= 1e-3
     assert m['jumps']['observer'] >= 1          # the 120° start is beyond the reach of the flow alone
-    assert res.extra['nonfinite_torques'] == 0 and np.all(np.isfinite(res.log.tau))
+    # counted on the law's output and the computed torque, before the fallback/clip (the log is sanitised)
+    assert ctl.raw_nonfinite_count == 0 and res.extra['nonfinite_torques'] == 0
 
 
 def test_paper_run_draws_the_square(paper):
-    res, _ = paper
+    res, _, _ = paper
     log = res.log
     lo, hi = log.window
     mask = (log.t >= lo) & (log.t <= hi)
@@ -39,7 +41,7 @@ def test_paper_run_draws_the_square(paper):
 
 
 def test_startup_hold_keeps_the_arm_still_until_the_observer_converged(paper):
-    res, m = paper
+    res, m, _ = paper
     hold = m['startup_hold']
     assert hold['release_time_s'] is not None and hold['release_time_s'] < res.log.window[0]
     assert hold['max_position_error_before_window_m'] < 1e-3
@@ -50,10 +52,38 @@ def test_startup_hold_keeps_the_arm_still_until_the_observer_converged(paper):
 
 
 def test_realistic_tracking_threshold():
-    res = run_closed_loop(load_scenario('realistic.yaml'))
+    loop = ClosedLoop(load_scenario('realistic.yaml'))
+    res = loop.run()
     m = compute_metrics(res.log, res.wall_time_s)
     assert m['tracking']['rms_position_error_m'] <= 5e-3
-    assert res.extra['nonfinite_torques'] == 0
+    assert loop.controller.raw_nonfinite_count == 0 and res.extra['nonfinite_torques'] == 0
+
+
+def test_raw_nonfinite_counter_counts_a_nan_estimate_in_the_loop():
+    """The counter of the checks above can be non-zero: a NaN estimate reaches the controller on 10 steps (4.000 to
+    4.009 s, after the start-up hold). Each is counted, the fallback is sent (the log stays finite, so the log alone
+    could never show it) and the arm tracks again afterwards."""
+    loop = ClosedLoop(load_scenario('paper.yaml', ['simulator.duration_s=5.5']))
+    ctl = loop.controller
+    real_step = ctl.step
+    applied = {}
+
+    def step(t, q, dq, R_hat, p_hat, *args, **kw):
+        k = int(round(t * 1000))
+        if 4000 <= k < 4010:
+            R_hat = np.full((3, 3), np.nan)
+        out = real_step(t, q, dq, R_hat, p_hat, *args, **kw)
+        applied[k] = out.applied
+        return out
+
+    ctl.step = step
+    res = loop.run()
+    assert res.log.hold_release_time < 4.0
+    assert ctl.raw_nonfinite_count == 10 and res.extra['nonfinite_torques'] == 10
+    assert [applied[k] for k in range(3998, 4012)] == ['law'] * 2 + ['fallback'] * 10 + ['law'] * 2
+    assert np.all(np.isfinite(res.log.tau))
+    e = error_series(res.log)['position_tracking_m']
+    assert e[-1] < 1e-4
 
 
 def test_landmark_only_observer_makes_the_arm_track_the_gauge_transformed_reference():

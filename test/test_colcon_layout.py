@@ -5,10 +5,10 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from conftest import Proc, node_ready_line, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = ('simulator_node', 'landmark_node', 'camera_node', 'marker_detector_node', 'observer_node',
@@ -42,17 +42,16 @@ def test_executables_and_share_files_are_where_ros2_run_looks(install):
     assert (install / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'vslam_control').is_file()
 
 
-def _installed_env(install: Path) -> dict:
+def _installed_env(install: Path, domain: int) -> dict:
     site = next((install / 'lib').glob('python3*/site-packages'))
-    return dict(os.environ, AMENT_PREFIX_PATH=str(install), PYTHONPATH=str(site), ROS_DOMAIN_ID='229',
-                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    return ros_env(domain, AMENT_PREFIX_PATH=str(install), PYTHONPATH=str(site))
 
 
-def test_installed_package_finds_config_through_the_ament_index(install, tmp_path):
+def test_installed_package_finds_config_through_the_ament_index(install, tmp_path, ros_domain):
     code = ('from vslam_control.config import resolve_data_file; import vslam_control; '
             "print(resolve_data_file('robots/long_arm.urdf')); print(vslam_control.__file__)")
-    proc = subprocess.run([sys.executable, '-c', code], env=_installed_env(install), capture_output=True, text=True,
-                          timeout=60, cwd=tmp_path)
+    proc = subprocess.run([sys.executable, '-c', code], env=_installed_env(install, ros_domain), capture_output=True,
+                          text=True, timeout=60, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     urdf, module = proc.stdout.split()
     assert Path(urdf).resolve() == (install / 'share' / 'vslam_control' / 'config' / 'robots' /
@@ -60,13 +59,16 @@ def test_installed_package_finds_config_through_the_ament_index(install, tmp_pat
     assert str(install) in module
 
 
-def test_installed_node_runs_like_ros2_run(install, tmp_path):
+def test_installed_node_runs_like_ros2_run(install, tmp_path, ros_domain):
     exe = install / 'lib' / 'vslam_control' / 'observer_node'
     params = install / 'share' / 'vslam_control' / 'config' / 'paper.yaml'
-    proc = subprocess.Popen([str(exe), '--ros-args', '--params-file', str(params)], env=_installed_env(install),
-                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)
-    assert proc.poll() is None, proc.communicate()[1]
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=20)
+    proc = Proc([str(exe), '--ros-args', '--params-file', str(params)], env=_installed_env(install, ros_domain),
+                cwd=tmp_path)
+    try:
+        proc.wait_for_line(node_ready_line('observer_node'))      # built, and SIGINT is its own from here on
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
     assert proc.returncode == 0, err
+    assert 'Traceback' not in err and '[observer_node]: published ' in err     # the clean shutdown path ran

@@ -1,10 +1,13 @@
-"""Two vslam_run at once on one machine never see each other's topics."""
+"""Two vslam_run at once on one machine never see each other's topics; processes start without a shell; scenario
+files cannot construct Python objects."""
 
+import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from test_pipeline import ROOT, RUN, assert_bag_complete, assert_matches_offline
 
 
@@ -23,7 +26,7 @@ def test_two_runs_at_once_are_isolated(tmp_path):
         assert_matches_offline(b, 1.0)
 
 
-def test_discovery_is_localhost_only_and_processes_start_without_a_shell(tmp_path):
+def test_fastdds_profiles_keep_discovery_local_or_on_the_link(tmp_path):
     from vslam_control.cli.run import dds_environment, fastdds_profile
 
     env = dds_environment(42, tmp_path / 'p.xml')
@@ -32,9 +35,113 @@ def test_discovery_is_localhost_only_and_processes_start_without_a_shell(tmp_pat
     linked = fastdds_profile('10.213.5.1', ('10.213.5.2',))
     assert '<useBuiltinTransports>false</useBuiltinTransports>' in linked      # no shared memory across the link
     assert '<address>10.213.5.1</address></interfaceWhiteList>' in linked
-    src = ''.join(p.read_text() for p in (ROOT / 'vslam_control').rglob('*.py'))
-    assert 'shell=True' not in src and 'yaml.load(' not in src and 'os.system(' not in src
-    assert Path(sys.executable).exists()
+
+
+# Process starts seen by the audit hook while a test audits (None otherwise). A hook cannot be removed once added,
+# so there is one for the whole session and it records only inside ``audited()``.
+_AUDITED: list | None = None
+_START_EVENTS = ('subprocess.Popen', 'os.system', 'os.exec', 'os.posix_spawn', 'os.spawn', 'os.fork', 'os.forkpty',
+                 'pty.spawn')
+
+
+def _audit_hook(event, args):
+    if _AUDITED is not None and event in _START_EVENTS:
+        _AUDITED.append((event, args))
+
+
+@pytest.fixture
+def audited():
+    """Record every process start (audit events) of the test; restores os.environ, which vslam_run's main()
+    changes in-process (its domain, discovery range, Fast DDS profile)."""
+    global _AUDITED
+    if not getattr(sys, '_vslam_audit_hook', False):
+        sys.addaudithook(_audit_hook)
+        sys._vslam_audit_hook = True
+    saved = dict(os.environ)
+    _AUDITED = events = []
+    try:
+        yield events
+    finally:
+        _AUDITED = None
+        os.environ.clear()
+        os.environ.update(saved)
+
+
+def test_every_process_of_a_run_starts_without_a_shell_on_the_runs_domain(tmp_path, audited, capfd):
+    """vslam_run (its main() in this process, so that every process start is audited): each node is the venv's
+    python with an argv list (no shell), on the run's own domain, with localhost-only discovery."""
+    from vslam_control.cli.run import NODE_MODULES, main
+
+    bag = tmp_path / 'audited'
+    assert main(['--duration', '0.3', '--bag', str(bag), '--no-metrics']) == 0
+    err = capfd.readouterr().err
+    domain = re.search(r'ROS_DOMAIN_ID=(\d+)', err).group(1)
+    assert 'bag complete' in err
+    assert [e for e, _ in audited if e != 'subprocess.Popen'] == []          # no os.system, exec*, spawn*, fork
+    starts = [args for e, args in audited if e == 'subprocess.Popen']
+    assert sys.prefix != sys.base_prefix and Path(sys.executable).parent == Path(sys.prefix) / 'bin'   # a venv
+    modules = []
+    for executable, argv, cwd, env in starts:
+        # shell=True would make this ['/bin/sh', '-c', '<one string>'] with /bin/sh as the executable
+        assert os.fspath(executable) == sys.executable, argv
+        assert isinstance(argv, list) and argv[0] == sys.executable and argv[1] == '-m', argv
+        assert env['ROS_DOMAIN_ID'] == domain and env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST', argv
+        assert Path(env['FASTRTPS_DEFAULT_PROFILES_FILE']).name == 'fastdds_profile.xml'
+        assert cwd is None
+        modules.append(argv[2])
+    assert sorted(modules) == sorted(NODE_MODULES[n] for n in ('simulator_node', 'landmark_node', 'observer_node',
+                                                               'controller_node'))
+    assert_bag_complete(bag)
+
+
+_PAYLOADS = {
+    'object': '!!python/object:vslam_payload.Touch {{path: {marker}}}',      # __setstate__ would create the file
+    'object/apply os.system': '!!python/object/apply:os.system ["touch {marker}"]',
+    'object/apply open': '!!python/object/apply:builtins.open ["{marker}", "w"]',
+}
+
+
+@pytest.fixture
+def payload_module(tmp_path, monkeypatch):
+    """An importable class whose construction from YAML (``!!python/object``) would leave a file behind."""
+    (tmp_path / 'vslam_payload.py').write_text(
+        'from pathlib import Path\n\n\nclass Touch:\n    def __setstate__(self, state):\n'
+        '        Path(state["path"]).touch()\n')
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+
+@pytest.mark.parametrize('kind', list(_PAYLOADS))
+def test_a_scenario_file_with_a_python_tag_is_refused_and_nothing_is_constructed(tmp_path, payload_module, kind):
+    from vslam_control.config import load_scenario
+    from vslam_control.errors import ConfigError
+
+    marker = tmp_path / 'constructed'
+    scn = tmp_path / 'evil.yaml'
+    scn.write_text('simulator_node:\n  ros__parameters:\n    duration_s: '
+                   + _PAYLOADS[kind].format(marker=marker) + '\n')
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(scn)
+    assert exc.value.param == '--config' and 'invalid YAML at line 3' in str(exc.value)
+    assert '\n' not in str(exc.value)
+    assert not marker.exists()
+
+
+def test_vslam_run_refuses_a_python_tag_in_one_line_before_anything_starts(tmp_path, payload_module, audited, capsys):
+    from vslam_control.cli.run import main
+
+    marker, bag = tmp_path / 'constructed', tmp_path / 'never'
+    scn = tmp_path / 'evil.yaml'
+    scn.write_text('simulator_node:\n  ros__parameters:\n    duration_s: '
+                   + _PAYLOADS['object/apply os.system'].format(marker=marker) + '\n')
+    assert main(['--config', str(scn), '--bag', str(bag)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith('vslam_run: error: --config: ') and 'invalid YAML' in err
+    # nor through --set, whose value is YAML too
+    assert main(['--set', f'simulator_node.duration_s={_PAYLOADS["object"].format(marker=marker)}',
+                 '--bag', str(bag)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and 'simulator_node.duration_s: cannot parse value' in err
+    assert not marker.exists() and not bag.exists() and audited == []
 
 
 def _can_make_namespaces() -> str | None:

@@ -1,4 +1,9 @@
-"""Each node on its own answers on its topics: a probe node in this process plays the rest of the pipeline."""
+"""Each node on its own answers on its topics: a probe node in this process plays the rest of the pipeline.
+
+No fixed waits: a lockstep node reads its inputs with the topics' transient-local QoS, so what the probe publishes
+before the node has matched still reaches it; a realtime node reads latest-only (volatile), so there the probe waits
+for the match and republishes until it is answered.
+"""
 
 import time
 from pathlib import Path
@@ -22,11 +27,9 @@ def _camera_pose():
     return build_robot(load_scenario('paper.yaml')).camera_pose(np.array(Q0))
 
 
-@pytest.mark.parametrize('idx', [1])
-def test_landmark_node_answers_a_pose_with_landmarks(probe, idx):
+def test_landmark_node_answers_a_pose_with_landmarks(probe):
     probe.start('landmark_node')
     R, p = _camera_pose()
-    time.sleep(1.0)
     probe.pubs['/ground_truth/ee_pose'].publish(probe.m.make_pose_stamped(0, 'base_link', R, p))
     msg = probe.wait_for('/landmarks', lambda x: _stamp(x) == 0)
     ids, pts = probe.m.point_cloud_to_arrays(msg)
@@ -35,10 +38,8 @@ def test_landmark_node_answers_a_pose_with_landmarks(probe, idx):
     assert len(probe.m.point_cloud_to_arrays(truth)[0]) == 24
 
 
-@pytest.mark.parametrize('idx', [2])
-def test_observer_node_answers_twist_and_landmarks_with_a_pose(probe, idx):
+def test_observer_node_answers_twist_and_landmarks_with_a_pose(probe):
     probe.start('observer_node')
-    time.sleep(1.0)
     R, p = _camera_pose()
     anchors = np.array([[5.0, -1.0, 0.5], [5.5, 1.0, 0.7], [4.8, 0.3, 2.3], [6.0, -0.4, 1.8]])
     pts = (anchors - p) @ R
@@ -53,10 +54,8 @@ def test_observer_node_answers_twist_and_landmarks_with_a_pose(probe, idx):
     assert np.all(np.isfinite(p_hat)) and not np.allclose(p_hat, [3.6, 1.0, 0.0])
 
 
-@pytest.mark.parametrize('idx', [3])
-def test_controller_node_answers_a_state_with_a_torque(probe, idx):
+def test_controller_node_answers_a_state_with_a_torque(probe):
     probe.start('controller_node')
-    time.sleep(1.0)
     R, p = _camera_pose()
     probe.pubs['/vslam/status'].publish(probe.m.make_status(0, 'vslam_observer', {'potential': 1e-9,
                                                                                    'measurements': 24}))
@@ -68,8 +67,7 @@ def test_controller_node_answers_a_state_with_a_torque(probe, idx):
     probe.wait_for('/controller/desired_pose', lambda x: _stamp(x) == 0)
 
 
-@pytest.mark.parametrize('idx', [4])
-def test_simulator_node_steps_when_answered(probe, idx):
+def test_simulator_node_steps_when_answered(probe):
     probe.start('simulator_node')
     js0 = probe.wait_for('/joint_states', lambda x: _stamp(x) == 0)
     assert np.allclose(probe.m.joint_vector(js0, 'position', NAMES), Q0)
@@ -112,8 +110,7 @@ def _set_parameter(probe, node, name, value):
     return result, current
 
 
-@pytest.mark.parametrize('idx', [5])
-def test_runtime_parameter_changes_are_validated(probe, idx):
+def test_runtime_parameter_changes_are_validated(probe):
     probe.start('controller_node')
     result, current = _set_parameter(probe, 'controller_node', 'kd', [-5.0])
     assert not result.successful and 'controller_node.kd' in result.reason
@@ -126,31 +123,35 @@ def test_runtime_parameter_changes_are_validated(probe, idx):
     assert not result.successful and 'restart' in result.reason
 
 
-@pytest.mark.parametrize('idx', [6])
-def test_controller_enters_and_leaves_safe_mode_on_a_stale_estimate(probe, idx):
-    probe.start('controller_node', '-p', 'controller_node:mode:=realtime')
-    time.sleep(1.0)
-    R, p = _camera_pose()
-    m = probe.m
-    probe.pubs['/vslam/pose'].publish(m.make_pose_stamped(0, 'base_link', R, p))
-    probe.spin(0.5)
-
-    def state(k):
-        probe.pubs['/joint_states'].publish(m.make_joint_state(k * 10**6, NAMES, Q0, [0.0] * 6, [0.0] * 6))
-
-    def status_at(k):
-        msg = probe.wait_for('/controller/status', lambda x: _stamp(x) == k * 10**6)
-        return m.status_values(msg, 'vslam_controller')
-    state(1)
-    assert status_at(1)['safe_mode'] == 'false'
-    state(500)                                                     # 0.5 s without a new estimate
-    assert status_at(500)['safe_mode'] == 'true'
-    cmd = probe.wait_for('/effort_command', lambda x: _stamp(x) == 500 * 10**6)
+def test_controller_enters_and_leaves_safe_mode_on_a_stale_estimate(probe):
+    """realtime: the estimate's age comes from the probe's own stamps (state k at k ms, estimates at 0 and 501 ms)."""
     from vslam_control.config import load_scenario
     from vslam_control.simulation import build_robot
+
+    probe.start('controller_node', '-p', 'controller_node:mode:=realtime')
+    R, p = _camera_pose()
+    m = probe.m
+    # The controller reads /joint_states latest-only (volatile): a state sent before it matched would be lost.
+    probe.wait_matched('/joint_states', '/vslam/pose')
+    # The estimate is in the controller's reader (acknowledged) before any state is sent: its callback comes first.
+    probe.publish_acked('/vslam/pose', m.make_pose_stamped(0, 'base_link', R, p))
+
+    def status_after_state(k):
+        """Send state k (again, until answered: a repeat is dropped as a duplicate stamp) and return the status."""
+        msg = probe.publish_until('/joint_states', m.make_joint_state(k * 10**6, NAMES, Q0, [0.0] * 6, [0.0] * 6),
+                                  '/controller/status', lambda x: _stamp(x) == k * 10**6)
+        return m.status_values(msg, 'vslam_controller')
+
+    st = status_after_state(1)
+    assert st['safe_mode'] == 'false' and float(st['estimate_age_s']) == pytest.approx(0.001)
+    st = status_after_state(500)                                   # 0.5 s without a new estimate (timeout 0.05 s)
+    assert st['safe_mode'] == 'true' and float(st['estimate_age_s']) == pytest.approx(0.5)
+    cmd = probe.wait_for('/effort_command', lambda x: _stamp(x) == 500 * 10**6)
     g = build_robot(load_scenario('paper.yaml')).gravity(np.array(Q0))
     assert np.allclose(m.joint_vector(cmd, 'effort', NAMES), g, rtol=1e-9, atol=1e-6)   # gravity compensation
-    probe.pubs['/vslam/pose'].publish(m.make_pose_stamped(501 * 10**6, 'base_link', R, p))
-    probe.spin(0.5)
-    state(502)
-    assert status_at(502)['safe_mode'] == 'false'
+    probe.publish_acked('/vslam/pose', m.make_pose_stamped(501 * 10**6, 'base_link', R, p))
+    st = status_after_state(502)
+    assert st['safe_mode'] == 'false' and float(st['estimate_age_s']) == pytest.approx(0.001)
+    # every state was answered once, stamped with the state it answers (its own topic: it may come after the status)
+    probe.wait_for('/effort_command', lambda x: _stamp(x) == 502 * 10**6)
+    assert [_stamp(c) // 10**6 for c in probe.received['/effort_command']] == [1, 500, 502]

@@ -2,6 +2,7 @@
 
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -11,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import Proc, node_ready_line, ros_env
 
 from vslam_control.bag import read_run_log
 from vslam_control.config import load_scenario
@@ -86,16 +88,26 @@ def test_lockstep_separate_processes_reproduce_the_offline_loop(tmp_path):
     assert_bag_complete(bag)
 
 
-def assert_bag_complete(bag: Path):
-    """Per topic, the bag holds exactly what its node reports it published."""
-    import json
-
+def assert_bag_complete(bag: Path) -> dict:
+    """Per topic, the bag holds exactly what its node reports it published; returns the run report."""
     report = json.loads((bag / 'vslam_run_report.json').read_text())
     assert len(report['reporting_nodes']) == 4
     _, info = read_run_log(bag)
     for topic, n in report['published'].items():
         assert info['message_counts'].get(topic, 0) == n, topic
     assert report['lost'] == {}
+    return report
+
+
+def messages_in_file(bag: Path) -> dict[str, int]:
+    """Messages per topic as read back from the MCAP file (not the counts metadata.yaml claims)."""
+    from rosbags.highlevel import AnyReader
+
+    counts: dict[str, int] = {}
+    with AnyReader([bag]) as reader:
+        for conn, _, _ in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    return counts
 
 
 def test_composed_bag_is_complete_and_decodes_with_rosbags_and_mcap(composed_bag):
@@ -146,33 +158,56 @@ def test_replay_metrics_and_figures_equal_the_offline_tool(composed_bag, tmp_pat
 
 
 def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
-    bag = tmp_path / 'rt'
-    proc = vslam_run('--composed', '--mode', 'realtime', '--duration', '1.0', '--bag', str(bag), '--no-metrics')
-    assert proc.returncode == 0, proc.stderr
+    """Properties of a realtime run that hold at any speed of the machine (no threshold on misses or samples)."""
     from rosbags.highlevel import AnyReader
 
     from vslam_control.ros.messages import status_values
-    last = None
+    bag = tmp_path / 'rt'
+    proc = vslam_run('--composed', '--mode', 'realtime', '--duration', '1.0', '--bag', str(bag), '--no-metrics')
+    assert proc.returncode == 0, proc.stderr          # 0 also means the bag is complete (checked by vslam_run)
+    statuses, js_steps, cmd_steps = [], [], []
     with AnyReader([bag]) as reader:
-        conns = [c for c in reader.connections if c.topic == '/simulator/status']
+        conns = [c for c in reader.connections if c.topic in ('/simulator/status', '/joint_states', '/effort_command')]
         for c, _, raw in reader.messages(connections=conns):
-            last = status_values(reader.deserialize(raw, c.msgtype), 'vslam_simulator')
-    assert last['mode'] == 'realtime' and last['done'] == 'true'
+            msg = reader.deserialize(raw, c.msgtype)
+            if c.topic == '/simulator/status':
+                statuses.append(status_values(msg, 'vslam_simulator'))
+            else:
+                k = (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) // 10**6
+                (js_steps if c.topic == '/joint_states' else cmd_steps).append(k)
+    *running, last = statuses
+    assert last['mode'] == 'realtime' and last['done'] == 'true' and running
     ticks, steps, misses = int(last['ticks']), int(last['step']), int(last['deadline_misses'])
-    # every period of the wall clock is a step: its own tick's, or a missed one integrated at the next tick
+    # One state per tick (the first at the start, none after the last, which ends the run), on the step grid.
+    js = np.sort(np.array(js_steps))
+    assert len(js) == ticks and js[0] == 0 and np.all(np.diff(js) >= 1) and js[-1] < steps
+    # Every period of the wall clock is a step: its tick's own, or a missed one integrated at the next tick. At each
+    # status along the way exactly: step = ticks so far + misses so far (ticks so far = states published after 0).
+    for st in running:
+        k = int(st['step'])
+        assert k == int(np.count_nonzero((js > 0) & (js <= k))) + int(st['deadline_misses']), st
+    # At the end the last tick may have been due for more periods than the run had left: the excess is bounded by
+    # how late the run ended (wall_lag_s).
     assert steps == 1000 and ticks <= steps <= ticks + misses
+    assert ticks + misses - steps <= float(last['wall_lag_s']) / 1e-3 + 1e-6
+    # Commands are answers: each stamped with a state that was published; every state after the first is answered
+    # (the first comes before any estimate, composed).
+    assert set(js[1:]) <= set(cmd_steps) <= set(js) and len(cmd_steps) == len(set(cmd_steps))
     # composed, the command answering state k can be in before tick k (age 0); percentiles are ordered
     p50, p99, amax = float(last['command_age_p50_steps']), float(last['command_age_p99_steps']), \
         int(last['command_age_max_steps'])
     assert 0 <= p50 <= p99 <= amax
     assert float(last['tick_late_p50_s']) <= float(last['tick_late_p99_s'])
     report = json.loads((bag / 'vslam_run_report.json').read_text())
+    assert report['lost'] == {} and report['published']['/joint_states'] == ticks
     (proc_cpu,) = report['cpu_per_process']            # composed: one process for the four nodes
     assert sorted(proc_cpu['nodes']) == ['controller_node', 'landmark_node', 'observer_node', 'simulator_node']
     assert 0 < proc_cpu['cpu_s'] and 0 < proc_cpu['cpu_fraction'] < 2.5     # 2 cores (and DDS threads)
     assert 0 < report['recorder_cpu']['cpu_s']
     log, _ = read_run_log(bag)
-    assert np.all(np.isfinite(log.tau)) and len(log.t) > 500
+    # the replay samples the states that were answered, whatever their number
+    assert np.all(np.isfinite(log.tau)) and set(np.rint(log.t * 1000).astype(int)) <= set(js)
+    assert len(log.t) >= len(js) - 1
 
 
 def test_bad_configuration_exits_2_before_anything_starts(tmp_path):
@@ -199,21 +234,32 @@ def _children(pid: int) -> dict[int, str]:
     return out
 
 
-def _wait_for_progress(proc, timeout=60.0):
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout:
-        line = proc.stderr.readline()
-        if 'simulated' in line:
-            return
-    raise AssertionError('no progress from vslam_run')
+def start_run(bag: Path, *args) -> Proc:
+    """vslam_run in the background, returned once its SIGINT/SIGTERM handlers are in place (its first line, which
+    names the domain and the bag, comes after them)."""
+    proc = Proc([*RUN, *args, '--bag', str(bag), '--no-metrics'], cwd=ROOT)
+    proc.wait_for_line('ROS_DOMAIN_ID=')
+    return proc
+
+
+CHUNK = 2**20          # the MCAP writer puts a chunk in the file once it holds more than 1 MiB
+
+
+def wait_until_recorded(proc: Proc, bag: Path, size: int = CHUNK + 1, timeout: float = 90.0) -> int:
+    """Until the bag's .mcap file has reached ``size`` bytes: recording, and the pipeline stepping (a chunk holds
+    about a thousand steps). Returns the size seen."""
+    def size_now():
+        f = next(bag.glob('*.mcap'), None)
+        n = f.stat().st_size if f is not None else 0
+        return n if n >= size else 0
+    return proc.wait_until(size_now, f'{size} bytes in {bag}/*.mcap', timeout)
 
 
 def test_a_dying_node_is_named_and_the_bag_is_closed(tmp_path):
     bag = tmp_path / 'crash'
-    proc = subprocess.Popen([*RUN, '--duration', '30', '--bag', str(bag), '--no-metrics'], stderr=subprocess.PIPE,
-                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    proc = start_run(bag, '--duration', '600')
     try:
-        _wait_for_progress(proc)
+        wait_until_recorded(proc, bag)
         victims = [p for p, cmd in _children(proc.pid).items() if 'observer_node' in cmd]
         assert victims
         os.kill(victims[0], signal.SIGKILL)
@@ -225,39 +271,51 @@ def test_a_dying_node_is_named_and_the_bag_is_closed(tmp_path):
     assert (bag / 'metadata.yaml').is_file()
 
 
-def test_sigint_stops_cleanly_and_leaves_a_readable_bag(tmp_path):
+# run.py: 130 after SIGINT (as a shell reports Ctrl-C), 1 after SIGTERM (a failure like any other)
+@pytest.mark.parametrize('sig, code', [(signal.SIGINT, 130), (signal.SIGTERM, 1)], ids=['SIGINT', 'SIGTERM'])
+def test_a_signal_stops_the_run_cleanly_and_the_bag_is_complete(tmp_path, sig, code):
     bag = tmp_path / 'interrupted'
-    proc = subprocess.Popen([*RUN, '--composed', '--duration', '30', '--bag', str(bag), '--no-metrics'],
-                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    proc = start_run(bag, '--composed', '--duration', '600')
     try:
-        _wait_for_progress(proc)
-        proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=60)
+        wait_until_recorded(proc, bag)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=90)
     finally:
         proc.kill()
-    assert proc.returncode == 130
+    assert proc.returncode == code, err
+    assert f'vslam_run: error: stopped by {sig.name}' in err and 'Traceback' not in err
+    assert 'bag complete' in err and (bag / 'metadata.yaml').is_file()
+    report = assert_bag_complete(bag)          # 4 nodes reported; per topic published == in metadata; lost == {}
+    assert sorted(report['reporting_nodes']) == ['controller_node', 'landmark_node', 'observer_node',
+                                                 'simulator_node']
+    assert messages_in_file(bag) == {t: n for t, n in report['published'].items() if n}    # and in the file
     log, info = read_run_log(bag)
-    assert len(log.t) > 100 and info['message_counts']['/ground_truth/ee_pose'] == len(log.t)
+    n = report['published']['/ground_truth/ee_pose']
+    assert n > 100 and info['message_counts']['/ground_truth/ee_pose'] == n
+    # every step from the first to the one the signal stopped, none missing (lockstep answers them all)
+    assert np.array_equal(np.rint(log.t * 1000).astype(np.int64), np.arange(len(log.t)))
+    assert len(log.t) in (n - 1, n) and report['published']['/effort_command'] in (n - 1, n)
 
 
 @pytest.mark.parametrize('module', ['simulator_node', 'landmark_node', 'observer_node', 'controller_node'])
-def test_each_node_runs_alone_and_stops_on_ctrl_c(module):
-    env = dict(os.environ, ROS_DOMAIN_ID='231', ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
-    proc = subprocess.Popen([sys.executable, '-m', f'vslam_control.ros.{module}', '--ros-args', '--params-file',
-                             str(ROOT / 'config' / 'paper.yaml')], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)
-    assert proc.poll() is None, proc.communicate()[1]
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=20)
+def test_each_node_runs_alone_and_stops_on_ctrl_c(module, ros_domain):
+    proc = Proc([sys.executable, '-m', f'vslam_control.ros.{module}', '--ros-args', '--params-file',
+                 str(ROOT / 'config' / 'paper.yaml')], env=ros_env(ros_domain))
+    try:
+        proc.wait_for_line(node_ready_line(module))     # from here on SIGINT is the node's own, not a traceback
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
     assert proc.returncode == 0, err
     assert 'Traceback' not in err
+    assert f'[{module}]: published ' in err                      # the shutdown path ran (flush, counts)
 
 
-def test_a_node_with_a_bad_parameter_exits_2_with_one_line():
+def test_a_node_with_a_bad_parameter_exits_2_with_one_line(ros_domain):
     proc = subprocess.run([sys.executable, '-m', 'vslam_control.ros.observer_node', '--ros-args', '--params-file',
                            str(ROOT / 'config' / 'paper.yaml'), '-p', 'observer_node:variant:=fancy'],
-                          capture_output=True, text=True, timeout=60, env=dict(os.environ, ROS_DOMAIN_ID='230'))
+                          capture_output=True, text=True, timeout=60, env=ros_env(ros_domain))
     assert proc.returncode == 2
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and 'observer_node.variant' in lines[0]
@@ -291,23 +349,42 @@ def test_truncated_recording_gives_its_readable_prefix(composed_bag, tmp_path):
     assert info['recovered']['complete_file'] is False
 
 
+def _wait_for_exit(pids: list[int], timeout: float) -> list[int]:
+    """Wait until every process in ``pids`` has ended (pidfds: they are not our children); returns those still
+    running at the timeout."""
+    fds = {}
+    for pid in pids:
+        try:
+            fds[os.pidfd_open(pid)] = pid
+        except ProcessLookupError:
+            pass                                  # already gone
+    try:
+        pending = set(fds)
+        if pending:
+            deadline = time.monotonic() + timeout
+            while pending and (left := deadline - time.monotonic()) > 0:
+                ready, _, _ = select.select(list(pending), [], [], left)
+                pending -= set(ready)
+        return [fds[fd] for fd in pending]
+    finally:
+        for fd in fds:
+            os.close(fd)
+
+
 def test_sigkill_of_vslam_run_leaves_a_bag_replay_can_read_and_repair(tmp_path):
     from vslam_control.bag import repair_bag
     bag = tmp_path / 'killed'
-    proc = subprocess.Popen([*RUN, '--composed', '--duration', '60', '--bag', str(bag), '--no-metrics'],
-                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    proc = start_run(bag, '--composed', '--duration', '600')
     try:
-        _wait_for_progress(proc)
-        time.sleep(3.0)                                  # past the first 1 MiB chunk of the recording
+        wait_until_recorded(proc, bag)                   # past the first 1 MiB chunk of the recording
         children = list(_children(proc.pid))
+        assert children
         proc.kill()
         proc.wait(timeout=30)
     finally:
         proc.kill()
-    deadline = time.monotonic() + 30
-    while any(Path(f'/proc/{c}').exists() for c in children) and time.monotonic() < deadline:
-        time.sleep(0.2)                                  # the nodes die with their parent (PR_SET_PDEATHSIG)
-    assert not any(Path(f'/proc/{c}').exists() for c in children)
+    # the nodes die with their parent (PR_SET_PDEATHSIG): wait for their ends, not for a time
+    assert _wait_for_exit(children, timeout=30) == []
     assert not (bag / 'metadata.yaml').exists()
     log, info = read_run_log(bag)
     assert len(log.t) > 100 and info['recovered'] is not None

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import PARAMS
+from conftest import PARAMS, domain_lock
 
 from vslam_control.config import load_scenario
 from vslam_control.simulation import build_robot, build_simulator
@@ -15,18 +15,19 @@ def realtime_simulator(monkeypatch):
 
     from vslam_control.ros import simulator_node as sn
 
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=231)
-    node = sn.SimulatorNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'mode:=realtime',
-                                                   '-p', 'use_sim_time:=false'])
-    wall = [1000.0]
-    monkeypatch.setattr(sn.time, 'monotonic', lambda: wall[0])
-    node._t0 = wall[0]                   # as when the graph is connected and the timer starts
-    try:
-        yield node, wall
-    finally:
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
+    with domain_lock() as domain:
+        ctx = Context()
+        rclpy.init(context=ctx, domain_id=domain)
+        node = sn.SimulatorNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'mode:=realtime',
+                                                       '-p', 'use_sim_time:=false'])
+        wall = [1000.0]
+        monkeypatch.setattr(sn.time, 'monotonic', lambda: wall[0])
+        node._t0 = wall[0]                   # as when the graph is connected and the timer starts
+        try:
+            yield node, wall
+        finally:
+            node.destroy_node()
+            rclpy.shutdown(context=ctx)
 
 
 def test_overrun_periods_are_integrated_counted_and_not_published(realtime_simulator):
@@ -55,3 +56,25 @@ def test_overrun_periods_are_integrated_counted_and_not_published(realtime_simul
     stats = node._tick_percentiles()
     assert stats['ticks'] == 2 and stats['command_age_p50_steps'] >= 0
     assert 0.0 <= stats['tick_late_p50_s'] <= stats['tick_late_p99_s'] < dt
+
+
+def test_every_wall_clock_period_is_a_step_whatever_the_tick_delays(realtime_simulator):
+    """At any speed: after each tick the arm has made one step per period the wall clock made (at least one step per
+    tick), every step is a tick or a counted miss, and each tick publishes exactly one state."""
+    node, wall = realtime_simulator
+    dt = node.clock_steps.dt
+    node.latest_command = (0, np.zeros(node.robot.nv))
+    rng = np.random.default_rng(3)
+    sent = node.published['/joint_states']
+    for i in range(400):
+        # early (timer jitter), on time, a little late, or an overrun of several periods
+        wall[0] += dt * float(rng.choice([0.3, 1.0, 1.02, 1.7, 4.5, 12.25]))
+        k_before = node.sim.step_index
+        node._on_tick()
+        elapsed = int((wall[0] - node._t0) / dt)
+        assert node.sim.step_index == max(k_before + 1, elapsed), i
+        assert node.sim.step_index == node.ticks + node.deadline_misses, i
+        assert node.published['/joint_states'] - sent == node.ticks == i + 1
+    assert node.deadline_misses > 100 and node.ticks < node.sim.step_index     # the overruns were exercised
+    stats = node._tick_percentiles()
+    assert stats['ticks'] == 400

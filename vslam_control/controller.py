@@ -5,6 +5,12 @@ least-squares inverse that is exact away from singularities. The pose used by th
 estimate; the twist is z = J(q)q̇ from the encoders (spec §12). Before the observer has converged the
 controller can hold the start pose in joint space (start-up hold), so that an unconverged estimate cannot
 swing the camera away from the landmarks.
+
+Non-finite values are counted where they arise, on the raw computed torque of every branch (law, hold, safe
+mode) before anything is sanitised; a non-finite law output a_cmd or q̈* always reaches that torque. Such a step
+sends the fallback instead (gravity compensation plus joint damping; zeros only when q itself is not finite), so
+no non-finite torque ever leaves :meth:`TaskSpaceController.step`, and ``raw_nonfinite_count`` says how often
+that was needed.
 """
 
 from __future__ import annotations
@@ -42,8 +48,9 @@ class ControlOutput:
     holding: bool
     reference_R: np.ndarray
     reference_p: np.ndarray
-    nonfinite: bool          # the law produced NaN/Inf and the fallback torque was used
+    nonfinite: bool          # a raw value (the law's a_cmd or the computed τ) was NaN/Inf: the fallback was sent
     safe_mode: bool = False  # the estimate was stale: gravity compensation + joint damping
+    applied: str = 'law'     # what τ is: 'law', 'hold', 'safe', or, after a non-finite raw value, 'fallback'/'zeros'
 
 
 def damped_pinv_solve(J: np.ndarray, b: np.ndarray, threshold: float, lambda_max: float) -> tuple[np.ndarray, float]:
@@ -86,12 +93,14 @@ class TaskSpaceController:
         self.tau_max = robot.tau_max
         self.q_hold: np.ndarray | None = None
         self.holding = cfg.startup_hold
-        self.hold_started = 0.0
+        self.hold_started: float | None = None     # set at the first step: the start-up hold begins there
         self.reholds = 0
         self.converged_once = False
         self.hold_release_time: float | None = None if cfg.startup_hold else 0.0
         self.jumps = 0
-        self.nonfinite_count = 0
+        self.nonfinite_count = 0          # steps whose torque was replaced because it was not finite
+        self.raw_nonfinite_count = 0      # steps with a non-finite raw value (a_cmd or τ, before sanitising)
+        self.zero_torque_count = 0        # of those, steps with no finite fallback either (q not finite): zeros sent
         self.saturated_steps = 0
         self.observer_potential: float | None = None
 
@@ -101,8 +110,16 @@ class TaskSpaceController:
             self.observer_potential = potential
 
     def _fallback(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        """Gravity compensation plus joint damping: what is sent when the law cannot give a finite torque."""
-        return self.robot.rnea(q, dq, -self.cfg.hold_bandwidth * dq) if np.all(np.isfinite(q)) else np.zeros_like(q)
+        """Gravity compensation plus joint damping: what is sent when the law cannot give a finite torque.
+
+        τ = rnea(q, q̇, −ω q̇) (ω = hold_bandwidth). A joint velocity that is not finite is taken as 0 (gravity
+        compensation still holds the arm); with a non-finite q nothing sensible exists and zeros are returned.
+        """
+        if not np.isfinite(q).all():
+            return np.zeros_like(q)
+        if not np.isfinite(dq).all():
+            dq = np.where(np.isfinite(dq), dq, 0.0)
+        return self.robot.rnea(q, dq, -self.cfg.hold_bandwidth * dq)
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, R_hat: np.ndarray, p_hat: np.ndarray,
              dt: float, kin: Kinematics | None = None, estimate_age_s: float = 0.0) -> ControlOutput:
@@ -114,6 +131,8 @@ class TaskSpaceController:
         cfg = self.cfg
         if self.q_hold is None:
             self.q_hold = np.array(q, dtype=float)
+        if self.hold_started is None:
+            self.hold_started = t          # hold_max_s counts from the first step, not from t = 0 (mid-run start)
         ref = self.trajectory.sample(t)
         u = self.observer_potential
         if u is not None and u <= cfg.hold_release_potential:
@@ -130,33 +149,47 @@ class TaskSpaceController:
                 if self.hold_release_time is None:
                     self.hold_release_time = t
         safe = estimate_age_s > cfg.estimate_timeout_s
+        law_state = None                   # (mode, θ) before the law's step, to undo it if its torque is unusable
         if safe:
             tau = self._fallback(q, dq) + self.friction.torque(dq)
-            potential, mode, jumped = math.nan, self.law.mode, False
+            potential, mode, jumped, applied = math.nan, self.law.mode, False, 'safe'
         elif self.holding:
             # Joint-space hold with gravity compensation: q̈* = ω²(q_hold − q) − 2ωq̇ (critically damped).
             w = cfg.hold_bandwidth
             ddq = w * w * (self.q_hold - q) - 2.0 * w * dq
             tau = self.robot.rnea(q, dq, ddq) + self.friction.torque(dq)
-            potential, mode, jumped = math.nan, self.law.mode, False
+            potential, mode, jumped, applied = math.nan, self.law.mode, False, 'hold'
         else:
             if kin is None:
                 kin = self.robot.kinematics(q, dq)
-            out = self.law.step(R_hat, p_hat, kin.z, ref.R, ref.p, ref.z, ref.z_dot, dt)
-            ddq, _ = damped_pinv_solve(kin.J, out.a_cmd - kin.jdot_dq, cfg.dls_threshold, cfg.dls_lambda_max)
+            law = self.law
+            law_state = (law.mode, law.theta)
+            out = law.step(R_hat, p_hat, kin.z, ref.R, ref.p, ref.z, ref.z_dot, dt)
+            try:
+                ddq, _ = damped_pinv_solve(kin.J, out.a_cmd - kin.jdot_dq, cfg.dls_threshold, cfg.dls_lambda_max)
+            except np.linalg.LinAlgError:  # a non-finite J (q not finite): the eigenvalues do not converge
+                ddq = np.full(len(q), math.nan)
+            # A non-finite a_cmd or q̈* reaches τ (0·NaN = NaN in every product): τ is the one value to check.
             tau = self.robot.rnea(q, dq, ddq) + self.friction.torque(dq)   # spec §8
-            potential, mode, jumped = out.potential, out.mode, out.jumped
-            self.jumps += int(jumped)
+            potential, mode, jumped, applied = out.potential, out.mode, out.jumped, 'law'
         nonfinite = saturated = False
         if not (np.abs(tau) <= self.tau_max).all():       # fails for NaN too: one test for the common case
             nonfinite = not np.isfinite(tau).all()
-            if nonfinite:
+            if nonfinite:                  # counted on the raw torque, before it is replaced or clipped
+                self.raw_nonfinite_count += 1
                 self.nonfinite_count += 1
-                tau = self._fallback(q, dq)
-                if not np.isfinite(tau).all():
-                    tau = np.zeros_like(tau)
+                if law_state is not None:
+                    # A non-finite input must not poison the hybrid state (the auxiliary θ would stay NaN for good).
+                    self.law.reset(mode=law_state[0], theta=law_state[1])
+                    potential, mode, jumped = math.nan, law_state[0], False
+                tau, applied = self._fallback(q, dq), 'fallback'
+                if not (np.isfinite(q).all() and np.isfinite(tau).all()):
+                    tau, applied = np.zeros(len(q)), 'zeros'
+                    self.zero_torque_count += 1
             clipped = np.minimum(np.maximum(tau, -self.tau_max), self.tau_max)
             saturated = bool((clipped != tau).any())
             tau = clipped
+        self.jumps += int(jumped)
         self.saturated_steps += saturated
-        return ControlOutput(tau, saturated, potential, mode, jumped, self.holding, ref.R, ref.p, nonfinite, safe)
+        return ControlOutput(tau, saturated, potential, mode, jumped, self.holding, ref.R, ref.p, nonfinite, safe,
+                             applied)

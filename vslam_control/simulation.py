@@ -58,6 +58,7 @@ class ArmSimulator:
         self.torque_clamps = 0
         self.velocity_clamps = 0
         self.limit_hits = 0
+        self.tau_applied = np.zeros(robot.nv)        # what the actuators delivered over the last step
 
     @property
     def t(self) -> float:
@@ -80,6 +81,7 @@ class ArmSimulator:
         if (np.abs(tau) > limit).any():
             tau = np.minimum(np.maximum(tau, -limit), limit)
             self.torque_clamps += 1
+        self.tau_applied = tau
         h, h2 = self.dt, 0.5 * self.dt
         aba, friction = self.robot.aba, self.friction.torque
 
@@ -482,7 +484,8 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         map_estimate=(observer.map_positions()[np.argsort(observer.landmark_ids, kind='stable')]
                       if observer.landmark_ids else None),
         hold_release_time=controller.hold_release_time)
-    extra = {'nonfinite_torques': controller.nonfinite_count, 'observer_gain_clamps': observer.gain_clamps,
+    extra = {'nonfinite_torques': controller.nonfinite_count, 'raw_nonfinite_torques': controller.raw_nonfinite_count,
+             'observer_gain_clamps': observer.gain_clamps,
              'late_frames_compensated': fusion.compensated, 'late_frames_uncompensated': fusion.uncompensated,
              'frames_rejected': fusion.rejected,
              'estimator_us_per_update': 1e6 * fusion.correct_seconds / max(fusion.corrections, 1),

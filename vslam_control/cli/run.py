@@ -138,7 +138,11 @@ def _parse_faults(args, nodes: tuple[str, ...]) -> tuple[list[tuple[str, float]]
         node, dot, param = lhs.partition('.')
         if not (eq and dot) or node not in nodes:
             raise ConfigError('--restart-set', f"expected NODE.PARAM=VALUE (got '{text}')")
-        extra.setdefault(node, []).extend(['-p', f'{node}:{param}:={_ros_value(yaml.safe_load(rhs))}'])
+        try:
+            value = yaml.safe_load(rhs)
+        except yaml.YAMLError as exc:
+            raise ConfigError('--restart-set', f"cannot parse value {rhs!r}: {exc.__class__.__name__}") from None
+        extra.setdefault(node, []).extend(['-p', f'{node}:{param}:={_ros_value(value)}'])
     return kills, set(args.restart), extra
 
 

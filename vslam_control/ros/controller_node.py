@@ -168,7 +168,8 @@ class ControllerNode(PipelineNode):
             vals = {'potential': float(out.potential), 'mode': out.mode, 'jumped': out.jumped, 'jumps': ctl.jumps,
                     'holding': out.holding, 'hold_release_time_s': math.nan if release is None else float(release),
                     'saturated': out.saturated, 'saturated_steps': ctl.saturated_steps,
-                    'nonfinite_torques': ctl.nonfinite_count, 'window_start_s': float(w0), 'window_end_s': float(w1),
+                    'nonfinite_torques': ctl.nonfinite_count, 'raw_nonfinite_torques': ctl.raw_nonfinite_count,
+                    'window_start_s': float(w0), 'window_end_s': float(w1),
                     'effort_limits': ctl.tau_max, 'joint_names': ','.join(self.names),
                     'safe_mode': out.safe_mode, 'estimate_age_s': age,
                     'dropped_messages': self.gate.total, 'drops': self.gate.summary()}

@@ -317,10 +317,12 @@ def make_status(ns: int, name: str, values: dict, level: int = 0, message: str =
 
 
 def _format_value(v) -> str:
-    if isinstance(v, bool):
+    if isinstance(v, (bool, np.bool_)):
         return 'true' if v else 'false'
-    if isinstance(v, float):
-        return repr(v)
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v))             # numpy 2 would write 'np.float64(...)', which parse_float reads as NaN
+    if isinstance(v, np.integer):
+        return str(int(v))
     if isinstance(v, (list, tuple, np.ndarray)):
         return ','.join(_format_value(float(x)) for x in v)
     return str(v)

@@ -156,6 +156,9 @@ def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | No
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)
+        # From here on SIGINT/SIGTERM stop the process cleanly (before the handlers above, Python's default turns a
+        # SIGINT into a KeyboardInterrupt traceback, e.g. in an import): what a supervisor or a test waits for.
+        print(f'{name}: ready', file=sys.stderr, flush=True)
         try:
             spin(executor, stop=stop, bus=bus)
         except (KeyboardInterrupt, ExternalShutdownException):

@@ -131,8 +131,8 @@ class SimulatorNode(PipelineNode):
 
     def _advance(self, tau: np.ndarray, publish: bool = True) -> None:
         """Integrate one step with τ, publish the new state, then (camera steps) the status nobody waits for."""
-        self.tau_applied = np.clip(tau, -self.robot.tau_max, self.robot.tau_max)
-        self.sim.step(self.tau_applied)
+        self.sim.step(tau)                          # the plant enforces the limits (and counts the clamps)
+        self.tau_applied = self.sim.tau_applied
         if self.sim.step_index >= self.n_steps:
             self._finish()
             return
