@@ -13,10 +13,11 @@
 # - 1280x960 (a 1.2 MP global-shutter machine-vision camera at 50 fps), f = 600 px: the 0.30 m markers are
 #   50-100 px wide at 1.8-3.4 m (6-12 px per cell). With the same lens at 640x480 (f = 300 px) they are
 #   25-50 px (3-6 px per cell): detection still works, but a tenth of a pixel of corner error is then 0.3-0.5 %
-#   of depth per marker, and the loop tracks the square several times less accurately (docs/camera.md;
+#   of depth per marker, and the loop tracks the square less accurately (docs/camera.md;
 #   python bench/camera_loop.py measures both);
-# - 0.30 m markers (black square 300 mm, printed on A2): larger ones would overlap their neighbours (most are
-#   0.43-0.7 m apart);
+# - 0.30 m markers (black square 300 mm, printed on A2): most are 0.43-0.7 m from their nearest neighbour, so
+#   larger ones would hide more of each other (from the start pose six map markers are already partly behind
+#   nearer ones, ids 2 and 8 are 6 cm apart);
 # - 50 Hz, a rate such a camera reaches and that divides the 1 kHz control rate; pixel noise of 2 grey levels
 #   (a well-lit industrial sensor); no motion blur by default (the camera moves at most 0.2 m/s: under 0.5 px
 #   in a 1 ms exposure): camera_node.exposure_s turns it on.
