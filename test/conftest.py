@@ -222,3 +222,22 @@ def probe(ros_domain):
     ex.shutdown()
     node.destroy_node()
     rclpy.shutdown(context=ctx)
+
+
+@pytest.fixture
+def landmark_node(probe):
+    """landmark_node in this process, on the probe's context (so on its domain), spun in a thread."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    from vslam_control.ros.landmark_node import LandmarkNode
+
+    ctx = probe.node.context
+    node = LandmarkNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'use_sim_time:=false'])
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    thread = threading.Thread(target=ex.spin, daemon=True)
+    thread.start()
+    yield node
+    ex.shutdown()
+    thread.join(timeout=10)
+    node.destroy_node()

@@ -351,8 +351,9 @@ def test_detector_survives_1000_corrupted_images_and_camera_infos(tmp_path):
                    detail=lambda: f'at the end: sent {sent}, {kinds}')
         assert proc.poll() is None
     final = status(got['/detector/status'][-1])
-    drops = dict(kv.split('=') for kv in final['drops'].split(';'))
-    drops = {k: int(v) for k, v in drops.items()}
+    from vslam_control.ros.messages import parse_drops
+
+    drops = parse_drops(final['drops'])
     # Every kind of bad input was sent, and every one was dropped and counted under its own reason.
     assert drops['/camera/image_raw:no_camera_info'] == 2
     for reason in ('bad_encoding', 'truncated', 'bad_size', 'wrong_size', 'blank_image'):

@@ -17,7 +17,6 @@ landmark_node has no status topic: it runs in this process (same class, same sub
 InputGate is read directly.
 """
 
-import threading
 from collections import Counter
 from pathlib import Path
 
@@ -50,11 +49,10 @@ def _stamp(msg):
 
 
 def _drops(vals):
-    """The status's drops 'topic:reason=n;...' as a dict, checked against its dropped_messages total."""
-    out = {}
-    for item in filter(None, vals['drops'].split(';')):
-        key, n = item.rsplit('=', 1)
-        out[key] = int(n)
+    """The status's drops as a dict, checked against its dropped_messages total."""
+    from vslam_control.ros.messages import parse_drops
+
+    out = parse_drops(vals['drops'])
     assert sum(out.values()) == int(vals['dropped_messages'])
     return out
 
@@ -519,25 +517,6 @@ def test_fuzzed_observer_drops_exactly_the_corrupt_inputs_and_keeps_a_finite_est
 
 
 # --------------------------------------------------------------------------- landmark_node
-@pytest.fixture
-def landmark_node(probe):
-    """landmark_node in this process, on the probe's context (so on its domain), spun in a thread."""
-    from rclpy.executors import SingleThreadedExecutor
-
-    from vslam_control.ros.landmark_node import LandmarkNode
-
-    ctx = probe.node.context
-    node = LandmarkNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'use_sim_time:=false'])
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    thread = threading.Thread(target=ex.spin, daemon=True)
-    thread.start()
-    yield node
-    ex.shutdown()
-    thread.join(timeout=10)
-    node.destroy_node()
-
-
 @pytest.mark.parametrize('idx', [13])
 def test_fuzzed_landmark_node_drops_exactly_the_corrupt_poses(probe, landmark_node, idx):
     m = probe.m

@@ -8,7 +8,6 @@ The messages of one topic arrive in order, so when the answer to the valid messa
 bad one has been handled. landmark_node has no status topic: it runs in this process and its gate is read.
 """
 
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -44,10 +43,10 @@ def _values(m, msg, name):
 
 
 def _drops(vals):
-    out = {}
-    for item in filter(None, vals['drops'].split(';')):
-        key, n = item.rsplit('=', 1)
-        out[key] = int(n)
+    """The status's drops as a dict, checked against its dropped_messages total."""
+    from vslam_control.ros.messages import parse_drops
+
+    out = parse_drops(vals['drops'])
     assert sum(out.values()) == int(vals['dropped_messages'])
     return out
 
@@ -305,25 +304,6 @@ def test_observer_node_counts_each_dropped_input(probe, idx, subtests):
 
 
 # --------------------------------------------------------------------------- landmark_node (in this process)
-@pytest.fixture
-def landmark_node(probe):
-    """landmark_node in this process, on the probe's context (so on its domain), spun in a thread."""
-    from rclpy.executors import SingleThreadedExecutor
-
-    from vslam_control.ros.landmark_node import LandmarkNode
-
-    ctx = probe.node.context
-    node = LandmarkNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'use_sim_time:=false'])
-    ex = SingleThreadedExecutor(context=ctx)
-    ex.add_node(node)
-    thread = threading.Thread(target=ex.spin, daemon=True)
-    thread.start()
-    yield node
-    ex.shutdown()
-    thread.join(timeout=10)
-    node.destroy_node()
-
-
 @pytest.mark.parametrize('idx', [24])
 def test_landmark_node_counts_each_dropped_pose(probe, landmark_node, idx, subtests):
     import time

@@ -336,6 +336,15 @@ def status_values(msg, name: str) -> dict[str, str] | None:
     return None
 
 
+def parse_drops(text: str) -> dict[str, int]:
+    """A status's ``drops`` value ('topic:reason=n;...', node_common.InputGate.summary) as a dict."""
+    out: dict[str, int] = {}
+    for item in filter(None, (text or '').split(';')):
+        key, _, n = item.rpartition('=')
+        out[key] = int(n)
+    return out
+
+
 def parse_float(text: str) -> float:
     try:
         return float(text)
