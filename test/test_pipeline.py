@@ -187,9 +187,10 @@ def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
         k = int(st['step'])
         assert k == int(np.count_nonzero((js > 0) & (js <= k))) + int(st['deadline_misses']), st
     # At the end the last tick may have been due for more periods than the run had left: the excess is bounded by
-    # how late the run ended (wall_lag_s).
+    # how late the run ended (wall_lag_s; negative when the last tick fired a fraction of a period early, seen
+    # once in a suite run: -0.49 ms), plus that one period.
     assert steps == 1000 and ticks <= steps <= ticks + misses
-    assert ticks + misses - steps <= float(last['wall_lag_s']) / 1e-3 + 1e-6
+    assert ticks + misses - steps <= max(float(last['wall_lag_s']) / 1e-3, 0.0) + 1.0
     # Commands are answers: each stamped with a state that was published; every state after the first is answered
     # (the first comes before any estimate, composed).
     assert set(js[1:]) <= set(cmd_steps) <= set(js) and len(cmd_steps) == len(set(cmd_steps))
