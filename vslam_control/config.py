@@ -338,11 +338,12 @@ def validate_section(section: str, values: dict[str, Any]) -> dict[str, Any]:
         if key not in params:
             raise ConfigError(f'{section}.{key}', f"unknown parameter (known: {', '.join(sorted(params))})")
     for name, p in params.items():
-        out[name] = _check_value(section, p, values[name]) if name in values else _copy(p.default)
+        out[name] = _check_value(section, p, values[name]) if name in values else copy_value(p.default)
     return out
 
 
-def _copy(value: Any) -> Any:
+def copy_value(value: Any) -> Any:
+    """A list copied (a default never shared; yaml writes a copy out, never an alias, which rcl refuses)."""
     return list(value) if isinstance(value, list) else value
 
 

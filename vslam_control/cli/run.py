@@ -21,7 +21,7 @@ from pathlib import Path
 
 import yaml
 
-from ..config import BORROWED, SHARED, load_scenario
+from ..config import BORROWED, SHARED, copy_value, load_scenario
 from ..errors import ConfigError
 from .common import run_tool
 
@@ -184,7 +184,7 @@ def write_params(scn, mode: str, path: Path, report_dir: Path) -> None:
     params = scn.to_ros_params()
     for node, sources in BORROWED.items():
         for section, keys in sources.items():
-            params[node]['ros__parameters'].update({k: _copy(scn.sections[section][k]) for k in keys})
+            params[node]['ros__parameters'].update({k: copy_value(scn.sections[section][k]) for k in keys})
     shared = params[SHARED]['ros__parameters']
     shared['robot_file'] = str(scn.resolve(shared['robot_file']).resolve())
     for section, body in params.items():
@@ -196,11 +196,6 @@ def write_params(scn, mode: str, path: Path, report_dir: Path) -> None:
             values['report_file'] = str(report_dir / f'{section}.json')
     params['simulator_node']['ros__parameters']['expected_recorders'] = 1
     path.write_text(yaml.safe_dump(params, sort_keys=False))
-
-
-def _copy(value):
-    """A list copied, so that yaml writes it out instead of an alias (rcl's parser refuses YAML aliases)."""
-    return list(value) if isinstance(value, list) else value
 
 
 class Supervisor:

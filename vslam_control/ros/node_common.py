@@ -13,6 +13,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from ..config import BORROWED, SCHEMA, SHARED, Param, Scenario, build_scenario
 from ..errors import ConfigError
+from . import messages as m
 from .topics import BY_NAME, TOPICS, Qos, Topic
 
 _TYPES = {'float': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
@@ -483,7 +484,6 @@ class FrameSensorNode(PipelineNode):
     def start_frames(self) -> None:
         """Call at the end of the subclass's __init__ (needs ``self.scn``)."""
         from ..simulation import build_measurement_delay
-        from . import messages as m
 
         self.steps = StepClock(self.scn)
         shared = self.scn.sections[SHARED]
@@ -491,7 +491,6 @@ class FrameSensorNode(PipelineNode):
         self.delay = build_measurement_delay(self.scn)
         self.in_flight: deque = deque()      # (stamp step, delivery step, frame)
         self.last_k = -1
-        self._pose_to_arrays, self._message_error = m.pose_to_arrays, m.MessageError
         self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose)
 
     def needs_pose(self, k: int) -> bool:
@@ -517,8 +516,8 @@ class FrameSensorNode(PipelineNode):
         self.last_k = k
         if self.needs_pose(k):
             try:
-                R, p = self._pose_to_arrays(msg.pose)
-            except self._message_error as exc:
+                R, p = m.pose_to_arrays(msg.pose)
+            except m.MessageError as exc:
                 self.gate.drop(topic, 'malformed', str(exc))
                 return
             self.observe(k, R, p)
