@@ -158,8 +158,11 @@ def probe(ros_domain):
 
         def start(self, module, *extra, ready=True):
             """Start ``vslam_control.ros.<module>``; with ``ready``, return once it handles SIGINT/SIGTERM."""
+            # The probe stands in for the node's real peers: trusted on every topic (intrusion detection stays on).
+            trusted = '[' + ', '.join(f"'{t.name}=/probe'" for t in TOPICS) + ']'
             self.proc = Proc([sys.executable, '-m', f'vslam_control.ros.{module}', '--ros-args', '--params-file',
-                              PARAMS, '-p', 'use_sim_time:=false', *extra], env=ros_env(domain))
+                              PARAMS, '-p', 'use_sim_time:=false', '-p', f'trusted_publishers:={trusted}', *extra],
+                             env=ros_env(domain))
             if ready:
                 self.proc.wait_for_line(node_ready_line(module))
 

@@ -53,6 +53,7 @@ class StatusNode:
         self.node = SimpleNamespace(
             fusion=fusion, observer=fusion.estimator, steps=StepClock(scn), t_last_measured=None, frames_done=0,
             gate=SimpleNamespace(drop=lambda *a: True, total=0, summary=lambda: ''),
+            input_status=lambda: {'dropped_messages': 0, 'drops': '', 'intrusions': 0},
             pub_status=SimpleNamespace(publish=self.published.append))
 
     def correct(self, k, frames):

@@ -98,6 +98,14 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            'marker_normals is given (a board hung to face the robot) [m]', length=3),
         _p('marker_normals', 'float[]', [], 'face normal of each marker, x y z per marker, map landmarks first, '
            'then anchors (empty: face marker_facing_point)', multiple_of=3),
+        # Outside participants (issue 13): every node checks who publishes on its inputs (ros/intrusion.py).
+        _p('intrusion_detection', 'bool', True, 'treat a publisher on an input topic that is not the topic '
+           "table's (or trusted_publishers') node as an intrusion: reported on /diagnostics, safe mode"),
+        _p('trusted_publishers', 'str[]', [], "extra allowed publishers, 'TOPIC=NODE' each (fully qualified node "
+           "name, e.g. '/camera/image_raw=/my_camera_driver' for a real camera)"),
+        _p('duplicate_publisher_grace_s', 'float', 5.0, 'a second publisher endpoint with the expected node name '
+           '(a restarted node whose old endpoint has not yet timed out) is tolerated this long [s]',
+           min=0.0, max=600.0),
     ),
     'simulator_node': (
         _p('q0', 'float[]', [0.0, -0.9, 1.2, 0.0, -0.3, 0.0], 'initial joint positions [rad]'),
@@ -503,6 +511,20 @@ def _cross_checks(scn: Scenario) -> None:
         raise ConfigError(f'{SHARED}.marker_normals', 'normals must be non-zero vectors')
     if np.linalg.norm(scn.sections['controller_node']['axis']) == 0:
         raise ConfigError('controller_node.axis', 'must be a non-zero vector')
+    trusted_publishers(scn)
+
+
+def trusted_publishers(scn: Scenario) -> dict[str, frozenset[str]]:
+    """/**.trusted_publishers as topic → fully qualified node names ('TOPIC=NODE' entries, validated)."""
+    out: dict[str, set[str]] = {}
+    for entry in scn.sections[SHARED]['trusted_publishers']:
+        topic, eq, node = str(entry).partition('=')
+        topic, node = topic.strip(), node.strip()
+        if not (eq and topic.startswith('/') and node.strip('/')):
+            raise ConfigError(f'{SHARED}.trusted_publishers', f"expected 'TOPIC=NODE' with an absolute topic, e.g. "
+                              f"'/camera/image_raw=/my_camera_driver' (got {entry!r})")
+        out.setdefault(topic, set()).add(node if node.startswith('/') else '/' + node)
+    return {t: frozenset(v) for t, v in out.items()}
 
 
 def xyz_rows(flat: list[float]) -> np.ndarray:

@@ -25,6 +25,21 @@ from .robot import Friction, Kinematics, RobotModel
 from .trajectory import SquareTrajectory
 
 
+def safe_hold_torque(robot, q: np.ndarray, dq: np.ndarray, bandwidth: float) -> np.ndarray:
+    """Gravity compensation plus joint damping, the torque that holds the arm safely without any estimate.
+
+    τ = rnea(q, q̇, −ω q̇) (ω = ``bandwidth``). A joint velocity that is not finite is taken as 0 (gravity
+    compensation still holds the arm); with a non-finite q nothing sensible exists and zeros are returned. The
+    controller sends it in safe mode and as its fallback; a realtime simulator applies it itself when its command
+    topic cannot be trusted (an intrusion).
+    """
+    if not np.isfinite(q).all():
+        return np.zeros_like(q)
+    if not np.isfinite(dq).all():
+        dq = np.where(np.isfinite(dq), dq, 0.0)
+    return robot.rnea(q, dq, -bandwidth * dq)
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     law: LawConfig
@@ -110,23 +125,16 @@ class TaskSpaceController:
             self.observer_potential = potential
 
     def _fallback(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        """Gravity compensation plus joint damping: what is sent when the law cannot give a finite torque.
-
-        τ = rnea(q, q̇, −ω q̇) (ω = hold_bandwidth). A joint velocity that is not finite is taken as 0 (gravity
-        compensation still holds the arm); with a non-finite q nothing sensible exists and zeros are returned.
-        """
-        if not np.isfinite(q).all():
-            return np.zeros_like(q)
-        if not np.isfinite(dq).all():
-            dq = np.where(np.isfinite(dq), dq, 0.0)
-        return self.robot.rnea(q, dq, -self.cfg.hold_bandwidth * dq)
+        """What is sent when the law cannot give a finite torque: :func:`safe_hold_torque`."""
+        return safe_hold_torque(self.robot, q, dq, self.cfg.hold_bandwidth)
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, R_hat: np.ndarray, p_hat: np.ndarray,
-             dt: float, kin: Kinematics | None = None, estimate_age_s: float = 0.0) -> ControlOutput:
+             dt: float, kin: Kinematics | None = None, estimate_age_s: float = 0.0,
+             force_safe: bool = False) -> ControlOutput:
         """τ for the state (q, q̇) at time t. ``kin`` may pass the camera kinematics at (q, q̇) if already known.
 
         An estimate older than ``estimate_timeout_s`` is not acted on: safe mode (gravity compensation and
-        joint damping) until a fresh one arrives.
+        joint damping) until a fresh one arrives. ``force_safe``: safe mode regardless (an intrusion).
         """
         cfg = self.cfg
         if self.q_hold is None:
@@ -148,7 +156,7 @@ class TaskSpaceController:
                 self.holding = False
                 if self.hold_release_time is None:
                     self.hold_release_time = t
-        safe = estimate_age_s > cfg.estimate_timeout_s
+        safe = force_safe or estimate_age_s > cfg.estimate_timeout_s
         law_state = None                   # (mode, θ) before the law's step, to undo it if its torque is unusable
         if safe:
             tau = self._fallback(q, dq) + self.friction.torque(dq)

@@ -13,7 +13,7 @@ import sys
 
 from ..simulation import build_simulated_camera
 from . import messages as m
-from .node_common import FrameSensorNode, declare_scenario, run_node
+from .node_common import FrameSensorNode, run_node
 
 
 class CameraNode(FrameSensorNode):
@@ -21,7 +21,7 @@ class CameraNode(FrameSensorNode):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self.scn, self.mode = declare_scenario(self, 'camera_node')
+        self.scn, self.mode = self.configure('camera_node')
         self.camera = build_simulated_camera(self.scn)
         self.intrinsics = self.camera.renderer.cam
         shared = self.scn.sections['/**']

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..simulation import build_controller, build_measurement_delay, build_robot
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, run_node
+from .node_common import PipelineNode, StepClock, WallBound, digest, run_node
 from .topics import CONTROLLER_STATUS, OBSERVER_STATUS
 
 
@@ -29,7 +29,7 @@ class ControllerNode(PipelineNode):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self.scn, self.mode = declare_scenario(self, 'controller_node')
+        self.scn, self.mode = self.configure('controller_node')
         self.enable_runtime_parameters('controller_node')
         self.robot = build_robot(self.scn)
         self.names = list(self.robot.joint_names)
@@ -45,6 +45,10 @@ class ControllerNode(PipelineNode):
         self._last_safe = False
         self._last_safe_published = False
         self.k_next = 0
+        self.joined = False               # lockstep: the first joint state fixes the step (mid-run restarts)
+        self.last_status_k = -1
+        self.wall = WallBound(self.steps.dt)
+        self.intrusion: str | None = None   # latched: safe mode for the rest of the run
         self._last_holding: bool | None = None
         self.pub_cmd = self.counted_publisher(m.msg_class('JointState'), '/effort_command')
         self.pub_des = self.counted_publisher(m.msg_class('PoseStamped'), '/controller/desired_pose')
@@ -52,6 +56,7 @@ class ControllerNode(PipelineNode):
         self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_joints, latest_only=self.mode == 'realtime')
         self.subscribe(m.msg_class('PoseStamped'), '/vslam/pose', self._on_pose)
         self.subscribe(m.msg_class('DiagnosticArray'), '/vslam/status', self._on_status)
+        self.subscribe(m.msg_class('DiagnosticArray'), '/diagnostics', self._on_diagnostics)
 
     def apply_scenario(self, scn, changed) -> None:
         """New gains: a new law (validated: SPD G, positive gains, synergy gap), same mode h."""
@@ -68,63 +73,111 @@ class ControllerNode(PipelineNode):
                 'controller_node', 'estimate_timeout_s'))
 
     # ------------------------------------------------------------------ inputs
+    def _window(self, last: int) -> tuple[int, int]:
+        """The steps an input may claim now: lockstep exactly the one being computed (any, before the first joint
+        state), realtime anything newer than ``last`` up to the wall clock's bound."""
+        if self.mode == 'realtime':
+            return last + 1, self.wall.hi()
+        return self.k_next, self.k_next if self.joined else 2 ** 62
+
     def _on_joints(self, msg) -> None:
+        topic, gate = '/joint_states', self.gate
+        k = gate.step_of(topic, msg.header)
+        if k is None or not self.source_ok(topic):
+            return
+        lo, hi = self._window(self.k_next - 1)
+        if not gate.admit(topic, k, lo, hi):
+            return
         try:
             q = m.joint_vector(msg, 'position', self.names)
             dq = m.joint_vector(msg, 'velocity', self.names)
+            if len(msg.effort):
+                m.joint_vector(msg, 'effort', self.names)      # not used, but a state with a bad one is bad
         except m.MessageError as exc:
-            return self.gate.drop('/joint_states', 'malformed', str(exc))
-        ns = self.gate.header('/joint_states', msg.header)
-        if ns is None:
-            return
-        k = self.steps.step(ns)
-        if k < self.k_next:
+            return gate.drop(topic, 'malformed', str(exc))
+        if not gate.accept(topic, k, lo, hi, digest(q, dq)):
             return
         if self.mode == 'realtime':
             # answer every joint state at once with the latest estimate (none yet: nothing to answer with)
+            self.wall.seen(k)
             self.k_next = k + 1
             if self.latest_pose is not None:
                 self._answer(k, q, dq, self.latest_pose)
             return
+        if not self.joined:
+            self.joined, self.k_next = True, k
+            for held in (self.poses, self.reports):
+                for j in [j for j in held if j < k]:
+                    del held[j]
         # The camera kinematics at (q, q̇) now, while the observer is still working on step k: off the critical path.
         self.states[k] = (q, dq, self.robot.kinematics(q, dq))
         self._advance()
 
     def _on_pose(self, msg) -> None:
+        topic, gate = '/vslam/pose', self.gate
+        k = gate.step_of(topic, msg.header, self.base_frame)
+        if k is None or not self.source_ok(topic):
+            return
+        lo, hi = self._window(self.latest_pose_k if self.latest_pose is not None else -1)
+        if not gate.admit(topic, k, lo, hi):
+            return
         try:
             pose = m.pose_to_arrays(msg.pose)
         except m.MessageError as exc:
-            return self.gate.drop('/vslam/pose', 'malformed', str(exc))
-        ns = self.gate.header('/vslam/pose', msg.header, self.base_frame)
-        if ns is None:
+            return gate.drop(topic, 'malformed', str(exc))
+        if not gate.accept(topic, k, lo, hi, digest(*pose)):
             return
-        k = self.steps.step(ns)
         self.latest_pose = pose
         self.latest_pose_k = k
-        if self.mode == 'lockstep' and k >= self.k_next:
+        if self.mode == 'lockstep':
             self.poses[k] = pose
             self._advance()
+        else:
+            self.wall.seen(k)
 
     def _on_status(self, msg) -> None:
+        topic, gate = '/vslam/status', self.gate
+        k = gate.step_of(topic, msg.header)
+        if k is None or not self.source_ok(topic):
+            return
+        lo, hi = self._window(self.last_status_k)
+        if not gate.admit(topic, k, lo, hi):
+            return
         vals = m.status_values(msg, OBSERVER_STATUS)
         if vals is None:
-            return self.gate.drop('/vslam/status', 'malformed', 'no vslam_observer status')
+            return gate.drop(topic, 'malformed', 'no vslam_observer status')
         potential = m.parse_float(vals.get('potential', 'nan'))
         n_meas = m.parse_float(vals.get('measurements', 'nan'))
         if not (math.isfinite(potential) and potential >= 0 and math.isfinite(n_meas) and n_meas >= 0):
-            return self.gate.drop('/vslam/status', 'malformed', 'potential or measurements not a finite number')
-        ns = self.gate.header('/vslam/status', msg.header)
-        if ns is None:
+            return gate.drop(topic, 'malformed', 'potential or measurements not a finite number')
+        if not gate.accept(topic, k, lo, hi, digest(np.array([potential, n_meas]))):
             return
-        k = self.steps.step(ns)
+        self.last_status_k = k
         report = (potential, int(n_meas))
         if self.mode == 'realtime':
+            self.wall.seen(k)
             if self.controller is not None:
                 self.controller.note_observer_report(*report)
             return
-        if k >= self.k_next:
-            self.reports[k] = report
-            self._advance()
+        self.reports[k] = report
+        self._advance()
+
+    def _on_diagnostics(self, msg) -> None:
+        """An intrusion reported by any pipeline node (level ERROR with an intrusion_kind): safe mode."""
+        if not self.source_ok('/diagnostics'):
+            return
+        for st in msg.status:
+            level = st.level[0] if isinstance(st.level, bytes) else int(st.level)
+            if level >= 2 and any(kv.key == 'intrusion_kind' for kv in st.values):
+                self._enter_intrusion_safe_mode(f'{st.name} reports {st.message}')
+
+    def intruded(self, intrusion) -> None:
+        self._enter_intrusion_safe_mode(intrusion.describe())
+
+    def _enter_intrusion_safe_mode(self, why: str) -> None:
+        if self.intrusion is None:
+            self.intrusion = why
+            self.get_logger().error(f'safe mode for the rest of the run (gravity compensation and damping): {why}')
 
     # ------------------------------------------------------------------ stepping
     def _advance(self) -> None:
@@ -147,10 +200,12 @@ class ControllerNode(PipelineNode):
     def _compute(self, k: int, q, dq, pose, kin=None) -> None:
         ctl = self.controller
         age = (k - self.latest_pose_k) * self.steps.dt if self.mode == 'realtime' else 0.0
-        out = ctl.step(k * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt, kin, estimate_age_s=age)
+        out = ctl.step(k * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt, kin, estimate_age_s=age,
+                       force_safe=self.intrusion is not None)
         if out.safe_mode != self._last_safe:
             self._last_safe = out.safe_mode
-            text = f'safe mode at t = {k * self.steps.dt:.3f} s (estimate age {age:.3f} s)'
+            text = (f'safe mode at t = {k * self.steps.dt:.3f} s ' + (f'(estimate age {age:.3f} s)' if self.intrusion
+                    is None else '(intrusion)'))
             if out.safe_mode:
                 self.get_logger().warning('entering ' + text)
             else:
@@ -172,7 +227,7 @@ class ControllerNode(PipelineNode):
                     'window_start_s': float(w0), 'window_end_s': float(w1),
                     'effort_limits': ctl.tau_max, 'joint_names': ','.join(self.names),
                     'safe_mode': out.safe_mode, 'estimate_age_s': age,
-                    'dropped_messages': self.gate.total, 'drops': self.gate.summary()}
+                    'intrusion': self.intrusion or '', **self.input_status()}
             self.pub_status.publish(m.make_status(ns, CONTROLLER_STATUS, vals, level=1 if out.holding else 0,
                                                   message='start-up hold' if out.holding else ''))
 

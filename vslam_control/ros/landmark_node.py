@@ -13,7 +13,7 @@ import sys
 
 from ..simulation import build_landmark_sensor
 from . import messages as m
-from .node_common import FrameSensorNode, declare_scenario, run_node
+from .node_common import FrameSensorNode, run_node
 
 
 class LandmarkNode(FrameSensorNode):
@@ -21,7 +21,7 @@ class LandmarkNode(FrameSensorNode):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self.scn, self.mode = declare_scenario(self, 'landmark_node')
+        self.scn, self.mode = self.configure('landmark_node')
         self.camera = build_landmark_sensor(self.scn)
         self.pub = self.counted_publisher(m.msg_class('PointCloud2'), '/landmarks')
         # The true world, once, for evaluation (transient-local: a recorder that joins later still gets it).

@@ -28,7 +28,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ..perception.detector import ImageError, MarkerDetector
 from ..simulation import build_marker_detector
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, run_node
+from .node_common import PipelineNode, StepClock, WallBound, run_node
 from .topics import DETECTOR_STATUS
 
 HELD_IMAGES = 10          # images kept while no camera_info has arrived yet
@@ -39,7 +39,7 @@ class MarkerDetectorNode(PipelineNode):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self.scn, self.mode = declare_scenario(self, 'marker_detector_node')
+        self.scn, self.mode = self.configure('marker_detector_node')
         self.detector: MarkerDetector = build_marker_detector(self.scn)
         self.steps = StepClock(self.scn)
         self.camera_frame = self.scn.sections['/**']['camera_frame']
@@ -53,6 +53,11 @@ class MarkerDetectorNode(PipelineNode):
         self.last = {'markers': 0, 'candidates': 0, 'ms': 0.0}
         self.marker_drops: dict[str, int] = {}        # detections dropped inside usable images, by reason
         self.received = {'images': 0, 'camera_info': 0}  # every message that reached a callback
+        # Image stamps: lockstep, the simulated camera's steps, one frame every camera_every steps, in order;
+        # realtime, a driver's own clock (nanoseconds, newer than the last and not ahead of the wall clock).
+        self.on_grid = self.mode == 'lockstep'
+        self.last_image = -1
+        self.wall = WallBound(self.steps.dt if self.on_grid else 1e-9)
         self.pub_landmarks = self.counted_publisher(m.msg_class('PointCloud2'), '/landmarks')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/detector/status')
         self.pub_debug = self.counted_publisher(m.msg_class('Image'), '/camera/detections')
@@ -62,9 +67,9 @@ class MarkerDetectorNode(PipelineNode):
             if best_effort and self.bus is None:
                 # Matches publishers of either reliability (camera drivers publish with sensor-data QoS).
                 depth = 1 if self.mode == 'realtime' else 10
-                self.create_subscription(cls, topic, cb, QoSProfile(
+                self.watch(topic, self.create_subscription(cls, topic, cb, QoSProfile(
                     history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
-                    durability=DurabilityPolicy.VOLATILE))
+                    durability=DurabilityPolicy.VOLATILE)))
             else:
                 self.subscribe(cls, topic, cb, latest_only=self.mode == 'realtime')
 
@@ -76,7 +81,7 @@ class MarkerDetectorNode(PipelineNode):
 
     def _take_info(self, msg) -> None:
         topic = '/camera/camera_info'
-        if not self.gate.frame(topic, msg.header.frame_id, self.camera_frame):
+        if not self.source_ok(topic) or not self.gate.frame(topic, msg.header.frame_id, self.camera_frame):
             return
         try:
             cam = m.camera_info_to_intrinsics(msg)
@@ -96,9 +101,21 @@ class MarkerDetectorNode(PipelineNode):
     def _on_image(self, msg) -> None:
         topic = '/camera/image_raw'
         self.received['images'] += 1
-        ns = self.gate.header(topic, msg.header, self.camera_frame)
-        if ns is None:
+        gate = self.gate
+        key = gate.step_of(topic, msg.header, self.camera_frame, grid=self.on_grid)
+        if key is None or not self.source_ok(topic):
             return
+        if self.on_grid:
+            lo = self.last_image + self.steps.every if self.last_image >= 0 else 0
+            hi = lo if self.last_image >= 0 else 2 ** 62
+        else:
+            lo, hi = self.last_image + 1, self.wall.hi()
+        # digest None: a second image for one stamp is a conflict (hashing every image would cost ~1 ms)
+        if not gate.accept(topic, key, lo, hi, None):
+            return
+        self.last_image = key
+        self.wall.seen(key)
+        ns = key * gate.dt_ns if self.on_grid else key
         if self.intrinsics is None:
             self.held.append((ns, msg))
             if len(self.held) > HELD_IMAGES:
@@ -142,7 +159,7 @@ class MarkerDetectorNode(PipelineNode):
                 'markers_per_frame_mean': self.detections_total / max(self.frames, 1),
                 'frame_ms': self.last['ms'], 'frame_ms_mean': 1e3 * self.seconds_total / max(self.frames, 1),
                 'edge_fit_fallbacks': self.detector.edge_fallbacks, 'calibrated': self.intrinsics is not None,
-                'dropped_messages': self.gate.total, 'drops': self.gate.summary(),
+                **self.input_status(),
                 'dropped_markers': sum(self.marker_drops.values()),
                 'marker_drops': ';'.join(f'{k}={v}' for k, v in sorted(self.marker_drops.items()))}
         self.pub_status.publish(m.make_status(ns, DETECTOR_STATUS, vals))

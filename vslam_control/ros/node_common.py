@@ -11,10 +11,11 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..config import BORROWED, SCHEMA, SHARED, Param, Scenario, build_scenario
+from ..config import BORROWED, SCHEMA, SHARED, Param, Scenario, build_scenario, trusted_publishers
 from ..errors import ConfigError
 from . import messages as m
-from .topics import BY_NAME, TOPICS, Qos, Topic
+from .intrusion import CONFLICT, WATCH_PERIOD_S, Intrusion, SourceGuard, fqn
+from .topics import BY_NAME, TOPICS, Qos, Topic, allowed_publishers, topics_for
 
 _TYPES = {'float': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
           'bool': ParameterType.PARAMETER_BOOL, 'str': ParameterType.PARAMETER_STRING,
@@ -39,7 +40,7 @@ def topic_qos(name: str) -> QoSProfile:
 def _descriptor(p: Param) -> ParameterDescriptor:
     text = p.description + (f" (one of: {', '.join(p.choices)})" if p.choices else '')
     d = ParameterDescriptor(description=text)
-    if p.kind in ('float[]', 'int[]'):
+    if p.kind in ('float[]', 'int[]', 'str[]'):
         # Lists are checked by the schema; dynamic typing lets [0, 1] stand for [0.0, 1.0] as it does in YAML.
         d.dynamic_typing = True
         return d
@@ -289,13 +290,27 @@ class InputGate:
     """Input hygiene of a node: what is dropped, why, and how often (issue 4: drop, never propagate).
 
     Every check counts its drops under ``topic:reason`` and logs a throttled warning; the counts go into the
-    node's status topic.
+    node's status topic. The cheap checks (frame, stamp, step window) come first, so a flood of bad messages is
+    rejected before any array is built (issue 13).
     """
+
+    #: steps of each topic whose accepted message is remembered, to recognise a second, different message for
+    #: a step already consumed (bounded memory: about 100 bytes per entry)
+    LEDGER_STEPS = 1024
 
     def __init__(self, node: Node):
         self.node = node
         self.drops: dict[str, int] = {}
         self._last_ns: dict[str, int] = {}
+        self._ledger: dict[str, dict[int, tuple[int | None, int]]] = {}
+        self.dt_ns = 1
+        self.last_k = -1                 # the newest step accepted on any topic (stamps the node's reports)
+        #: the publisher epoch of a topic (changes when its set of publisher endpoints changes), refreshed
+        #: from the graph on a conflict (SourceGuard.refresh_epoch); a conflict across epochs is a restarted
+        #: publisher replaying old steps, not an intrusion
+        self.epoch: Callable[[str, bool], int] = lambda topic, refresh: 0
+        #: called with (topic, step) when two different messages claim one step: an intrusion
+        self.on_conflict: Callable[[str, int], None] = lambda topic, k: None
 
     @property
     def total(self) -> int:
@@ -333,6 +348,95 @@ class InputGate:
         ns = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
         return ns if self.stamp(topic, ns) else None
 
+    def step_of(self, topic: str, header, frame: str | None = None, grid: bool = True) -> int | None:
+        """The control step a message claims (its stamp on the k·dt grid), or None if it is dropped: wrong frame,
+        negative stamp, or a stamp between steps (no node of the pipeline stamps one). ``grid=False``: the stamp in
+        nanoseconds (inputs from outside the pipeline's clock, e.g. a camera driver)."""
+        if frame is not None and header.frame_id != frame:
+            self.drop(topic, 'wrong_frame', f"'{header.frame_id}' instead of '{frame}'")
+            return None
+        ns = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+        if ns < 0:
+            self.drop(topic, 'negative_stamp')
+            return None
+        if not grid:
+            return ns
+        k, rest = divmod(ns, self.dt_ns)
+        if rest:
+            self.drop(topic, 'off_grid', f'stamp {ns} ns is not a multiple of {self.dt_ns} ns')
+            return None
+        return k
+
+    def admit(self, topic: str, k: int, lo: int, hi: int) -> bool:
+        """The cheap part of :meth:`accept`, before the message is parsed: a future step, or a past one the ledger
+        no longer remembers, is dropped at once (a flood of them costs a dict lookup each)."""
+        if k > hi:
+            return self.drop(topic, 'future', f'step {k} while waiting for steps up to {hi}')
+        if k < lo and k not in self._ledger.get(topic, ()):
+            return self.drop(topic, 'stale', f'step {k} while waiting for step {lo}')
+        return True
+
+    def accept(self, topic: str, k: int, lo: int, hi: int, digest: int | None = None) -> bool:
+        """Accept the message for step ``k`` only inside the window [lo, hi] the node is waiting for.
+
+        Nothing outside the window moves any state: a future stamp (k > hi) is dropped, and so is a step already
+        done (k < lo). A second message for a step remembered in the ledger is a duplicate if its ``digest``
+        equals the first's, and otherwise an intrusion (two different messages for one step of a single-writer
+        topic), unless the topic's publisher was replaced in between (a restart replaying old steps). ``digest``
+        None: any second message for the step conflicts (topics whose content is too large to hash per message).
+        """
+        if k > hi:
+            return self.drop(topic, 'future', f'step {k} while waiting for steps up to {hi}')
+        ledger = self._ledger.get(topic)
+        if ledger is None:
+            ledger = self._ledger[topic] = {}
+        seen = ledger.get(k)
+        if seen is not None:
+            if digest is not None and seen[0] == digest:
+                return self.drop(topic, 'duplicate')
+            epoch = self.epoch(topic, True)
+            if seen[1] != 0 and epoch != seen[1]:      # 0: written before the graph was first looked at
+                ledger[k] = (digest, epoch)
+                return self.drop(topic, 'replayed', f'step {k} again from a new publisher (restarted)')
+            self.on_conflict(topic, k)
+            return self.drop(topic, 'conflicting_message', f'a second, different message for step {k}')
+        if k < lo:
+            return self.drop(topic, 'stale', f'step {k} while waiting for step {lo}')
+        ledger[k] = (digest, self.epoch(topic, False))
+        if k > self.last_k:
+            self.last_k = k
+        if len(ledger) > self.LEDGER_STEPS:
+            del ledger[next(iter(ledger))]        # the oldest entry (steps arrive roughly in order)
+        return True
+
+
+class WallBound:
+    """realtime: the newest step a message may claim now. The pipeline's stamps follow the wall clock; the bound
+    is the wall clock plus the smallest lag seen so far (the largest k − t/dt over accepted messages), plus a
+    slack. The first message is taken on trust (no origin before it)."""
+
+    def __init__(self, unit_s: float, slack_s: float = 0.25):
+        import time
+        self._now = time.monotonic
+        self.unit_s = unit_s
+        self.slack = slack_s / unit_s
+        self.offset: float | None = None
+
+    def hi(self) -> int:
+        if self.offset is None:
+            return 2 ** 62
+        return int(self._now() / self.unit_s + self.offset + self.slack)
+
+    def seen(self, k: int) -> None:
+        off = k - self._now() / self.unit_s
+        if self.offset is None or off > self.offset:
+            self.offset = off
+
+
+def digest(*arrays) -> int:
+    """A keyed hash (SipHash) of the arrays' bytes: equal messages, equal digests."""
+    return hash(tuple(a.tobytes() for a in arrays))
+
 
 class PipelineNode(Node):
     """Base of the four nodes: counted publishers and a shutdown report of what was published."""
@@ -348,8 +452,61 @@ class PipelineNode(Node):
         self.published: dict[str, int] = {}
         self._counted: list[CountedPublisher] = []
         self.gate = InputGate(self)
+        self.guard: SourceGuard | None = None
         self.declare_parameter('report_file', '', ParameterDescriptor(
             description='write the published message counts here as JSON on shutdown (empty: do not)'))
+
+    def configure(self, section: str) -> tuple[Scenario, str]:
+        """Declare and validate the node's parameters (declare_scenario), then set up its input checks: the step
+        grid, and the intrusion guard over the topics this node subscribes to (ros/intrusion.py)."""
+        from rclpy.clock import Clock, ClockType
+
+        scn, mode = declare_scenario(self, section)
+        self.gate.dt_ns = int(round(scn.control_dt * 1e9))
+        shared = scn.sections[SHARED]
+        sensor = shared['sensor']
+        trusted = trusted_publishers(scn)
+        namespace = self.get_namespace()
+        allowed = {t.name: frozenset(fqn(namespace, n) for n in allowed_publishers(t, sensor))
+                   | trusted.get(t.name, frozenset())
+                   for t in topics_for(sensor) if self.NODE_NAME in t.subscribers}
+        self.guard = guard = SourceGuard(self, allowed, shared['duplicate_publisher_grace_s'], self._on_intrusion,
+                                         realtime=mode == 'realtime', enabled=shared['intrusion_detection'])
+        self.gate.epoch = guard.epoch_of
+        self.gate.on_conflict = lambda topic, k: guard.report(
+            Intrusion(topic, CONFLICT, '', f'two different messages for step {k}'))
+        self.pub_diagnostics = self.counted_publisher(m.msg_class('DiagnosticArray'), '/diagnostics')
+        if guard.enabled and allowed:
+            self._watch_timer = self.create_timer(WATCH_PERIOD_S, guard.check,
+                                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
+        return scn, mode
+
+    def _on_intrusion(self, intrusion: Intrusion) -> None:
+        """Latched: logged with topic and node, counted, /diagnostics ERROR, then the node's own reaction."""
+        self.get_logger().error(f'intrusion: {intrusion.describe()}')
+        vals = {'intrusion_kind': intrusion.kind, 'topic': intrusion.topic, 'publisher': intrusion.publisher,
+                'detail': intrusion.detail, 'intrusions': len(self.guard.intrusions) if self.guard else 1}
+        self.pub_diagnostics.publish(m.make_status(self.gate.dt_ns * max(self.gate.last_k, 0), self.get_name(),
+                                                   vals, level=2, message='intrusion: ' + intrusion.describe()))
+        self.intruded(intrusion)
+
+    def intruded(self, intrusion: Intrusion) -> None:
+        """The node's reaction to an intrusion on its inputs (default: none beyond the report)."""
+
+    @property
+    def intrusions(self) -> int:
+        return len(self.guard.intrusions) if self.guard is not None else 0
+
+    def input_status(self) -> dict:
+        """The input-hygiene fields of every node's status: drops by reason and intrusions."""
+        return {'dropped_messages': self.gate.total, 'drops': self.gate.summary(), 'intrusions': self.intrusions}
+
+    def source_ok(self, topic: str) -> bool:
+        """The per-message source check (one publisher on the subscription, or the lockstep step checks)."""
+        if self.guard is None or self.guard.source_ok(topic):
+            return True
+        return self.gate.drop(topic, 'untrusted_source', 'more than one publisher: the message cannot be '
+                              'attributed')
 
     # ------------------------------------------------------------------ run-time parameter changes
     #: parameters this node applies while running; all others are rejected (restart the node to change them)
@@ -413,7 +570,12 @@ class PipelineNode(Node):
         if latest_only:
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=qos.reliability,
                              durability=DurabilityPolicy.VOLATILE)
-        self.create_subscription(msg_type, topic, callback, qos)
+        self.watch(topic, self.create_subscription(msg_type, topic, callback, qos))
+
+    def watch(self, topic: str, subscription) -> None:
+        """Check the publishers of ``subscription`` (an input on the table's ``topic``) on every message."""
+        if self.guard is not None:
+            self.guard.watch(topic, subscription)
 
     def subscriber_count(self, topic: str) -> int:
         """Subscribers over DDS plus the composed ones on the bus."""
@@ -491,6 +653,7 @@ class FrameSensorNode(PipelineNode):
         self.delay = build_measurement_delay(self.scn)
         self.in_flight: deque = deque()      # (stamp step, delivery step, frame)
         self.last_k = -1
+        self.wall = WallBound(self.steps.dt)
         self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose)
 
     def needs_pose(self, k: int) -> bool:
@@ -506,14 +669,20 @@ class FrameSensorNode(PipelineNode):
         raise NotImplementedError
 
     def _on_pose(self, msg) -> None:
-        topic = '/ground_truth/ee_pose'
-        ns = self.gate.header(topic, msg.header, self.base_frame)
-        if ns is None:
+        topic, gate = '/ground_truth/ee_pose', self.gate
+        k = gate.step_of(topic, msg.header, self.base_frame)
+        if k is None or not self.source_ok(topic):
             return
-        k = self.steps.step(ns)
-        if k <= self.last_k:
+        # lockstep: the next step exactly (any, before the first pose); realtime: newer, not ahead of the wall
+        lo = self.last_k + 1
+        hi = self.wall.hi() if self.mode == 'realtime' else (lo if self.last_k >= 0 else 2 ** 62)
+        if not gate.admit(topic, k, lo, hi):
+            return
+        pos, ori = msg.pose.position, msg.pose.orientation
+        if not gate.accept(topic, k, lo, hi, hash((pos.x, pos.y, pos.z, ori.x, ori.y, ori.z, ori.w))):
             return
         self.last_k = k
+        self.wall.seen(k)
         if self.needs_pose(k):
             try:
                 R, p = m.pose_to_arrays(msg.pose)

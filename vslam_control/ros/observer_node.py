@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..simulation import build_delayed_correction, build_measurement_delay, build_observer
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, run_node
+from .node_common import PipelineNode, StepClock, WallBound, digest, run_node
 from .topics import OBSERVER_STATUS
 
 # Physically implausible inputs are dropped before they reach the filter state (a 1e300 twist is finite but
@@ -39,7 +39,7 @@ class ObserverNode(PipelineNode):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self.scn, self.mode = declare_scenario(self, 'observer_node')
+        self.scn, self.mode = self.configure('observer_node')
         self.enable_runtime_parameters('observer_node')
         if self.scn.sections['/**']['directions']:
             raise ConfigError('observer_node.directions', 'known directions need a direction-sensor topic, which '
@@ -53,6 +53,9 @@ class ObserverNode(PipelineNode):
         self.twists: dict[int, np.ndarray] = {}
         self.frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.k_next = 0
+        self.joined = False               # the first twist fixes the step (a mid-run restart joins the run there)
+        self.last_frame_k = -1
+        self.wall = WallBound(self.steps.dt)
         self._last_twist: tuple[int, np.ndarray] | None = None
         self.frames_done = 0
         self.t_last_measured: float | None = None
@@ -69,24 +72,35 @@ class ObserverNode(PipelineNode):
 
     # ------------------------------------------------------------------ inputs
     def _on_twist(self, msg) -> None:
+        topic, gate = '/ee_twist', self.gate
+        k = gate.step_of(topic, msg.header, self.camera_frame)
+        if k is None or not self.source_ok(topic):
+            return
+        # lockstep: exactly the step being processed (any before the first twist); realtime: newer, not ahead
+        # of the wall clock
+        lo = self.k_next
+        hi = self.wall.hi() if self.mode == 'realtime' else (self.k_next if self.joined else 2 ** 62)
+        if not gate.admit(topic, k, lo, hi):
+            return
         try:
             z = m.twist_to_array(msg.twist)
         except m.MessageError as exc:
-            return self.gate.drop('/ee_twist', 'malformed', str(exc))
+            return gate.drop(topic, 'malformed', str(exc))
         if np.any(np.abs(z) > MAX_RATE):
-            return self.gate.drop('/ee_twist', 'implausible', f'|z| > {MAX_RATE:g}')
-        ns = self.gate.header('/ee_twist', msg.header, self.camera_frame)
-        if ns is None:
+            return gate.drop(topic, 'implausible', f'|z| > {MAX_RATE:g}')
+        if not gate.accept(topic, k, lo, hi, digest(z)):
             return
-        k = self.steps.step(ns)
-        if self.k_next == 0 and not self.twists and k > 0:
-            self.k_next = k        # (re)started mid-run: begin with the oldest step the history still holds
-            self.get_logger().info(f'joining the run at step {k} (t = {k * self.steps.dt:.3f} s)')
-        if k < self.k_next:
-            return
+        if not self.joined:
+            self.joined = True
+            if k > 0:
+                self.k_next = k    # (re)started mid-run: begin with the oldest step the history still holds
+                self.get_logger().info(f'joining the run at step {k} (t = {k * self.steps.dt:.3f} s)')
+            for j in [j for j in self.frames if self.delay.arrival(j) < k]:
+                del self.frames[j]
         if self.fusion.step is None:
             self.fusion.start(k)
         if self.mode == 'realtime':
+            self.wall.seen(k)
             # The estimate at t_k: the previous twist held since its stamp (exact for a zero-order-hold twist).
             if self._last_twist is not None:
                 k_prev, z_prev = self._last_twist
@@ -99,22 +113,34 @@ class ObserverNode(PipelineNode):
         self._advance()
 
     def _on_landmarks(self, msg) -> None:
+        topic, gate = '/landmarks', self.gate
+        k = gate.step_of(topic, msg.header, self.camera_frame)
+        if k is None or not self.source_ok(topic):
+            return
+        if self.mode == 'realtime':
+            lo, hi = self.last_frame_k + 1, self.wall.hi()
+        else:
+            # lockstep: a frame is due (sensors.MeasurementDelay) at exactly the step being processed
+            due = self.delay.arrival(k)
+            if self.joined and due > self.k_next:
+                return gate.drop(topic, 'future', f'frame of step {k} due at step {due}, processing {self.k_next}')
+            lo, hi = (k if due >= self.k_next else k + 1), k
+        if not gate.admit(topic, k, lo, hi):
+            return
         try:
             ids, pts = m.point_cloud_to_arrays(msg)
         except m.MessageError as exc:
-            return self.gate.drop('/landmarks', 'malformed', str(exc))
+            return gate.drop(topic, 'malformed', str(exc))
         if len(pts) and np.any(np.abs(pts) > MAX_RANGE_M):
-            return self.gate.drop('/landmarks', 'implausible', f'a point beyond {MAX_RANGE_M:g} m')
-        ns = self.gate.header('/landmarks', msg.header, self.camera_frame)
-        if ns is None:
+            return gate.drop(topic, 'implausible', f'a point beyond {MAX_RANGE_M:g} m')
+        if not gate.accept(topic, k, lo, hi, digest(ids, pts)):
             return
-        k = self.steps.step(ns)
         if self.mode == 'realtime':
+            self.last_frame_k = k
+            self.wall.seen(k)
             step_now = k if self.fusion.step is None else max(self.fusion.step, k)
             if self._correct(step_now, [(k, ids, pts)]):
                 self._publish_map(step_now)
-            return
-        if self.delay.arrival(k) < self.k_next:
             return
         self.frames[k] = (ids, pts)
         self._advance()
@@ -156,8 +182,7 @@ class ObserverNode(PipelineNode):
                 'frame_stamp_s': j * self.steps.dt, 'latency_s': (k - j) * self.steps.dt,
                 'late_frames_compensated': self.fusion.compensated,
                 'late_frames_uncompensated': self.fusion.uncompensated,
-                'mode': 'corrected' if n else 'dead_reckoning', 'dropped_messages': self.gate.total,
-                'drops': self.gate.summary()}
+                'mode': 'corrected' if n else 'dead_reckoning', **self.input_status()}
         ns = self.steps.ns(k)
         self.pub_status.publish(m.make_status(ns, OBSERVER_STATUS, vals, level=0 if n else 1,
                                               message='' if n else 'no landmarks visible: velocity only'))

@@ -7,7 +7,7 @@ own QoS, so every message a RELIABLE publisher sends after the match is recorded
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from rclpy.node import Node
@@ -20,9 +20,12 @@ from .topics import Topic
 
 class BagRecorder(Node):
     def __init__(self, bag_path: Path, topics: Iterable[Topic], custom_data: dict[str, str] | None = None,
-                 every: dict[str, int] | None = None, compress: bool = False, **kwargs):
-        """``every``: record only every k-th message of these topics (images); ``compress``: zstd MCAP chunks."""
+                 every: dict[str, int] | None = None, compress: bool = False,
+                 on_message: dict[str, Callable[[bytes], None]] | None = None, **kwargs):
+        """``every``: record only every k-th message of these topics (images); ``compress``: zstd MCAP chunks;
+        ``on_message``: also hand the raw message of these topics to a callback (after it is recorded)."""
         super().__init__('vslam_recorder', **kwargs)
+        self.on_message = dict(on_message or {})
         self.topics = list(topics)
         self.writer = BagWriter(bag_path, self.topics, custom_data, compress=compress)
         self.counts = {t.name: 0 for t in self.topics}
@@ -53,6 +56,12 @@ class BagRecorder(Node):
             counts[name] += 1
             if is_clock:
                 self.sim_time_ns = _clock_ns(raw)
+        hook = self.on_message.get(name)
+        if hook is not None:
+            def watched(raw: bytes) -> None:
+                callback(raw)
+                hook(raw)
+            return watched
         return callback
 
     def close(self) -> None:

@@ -15,9 +15,10 @@ import numpy as np
 from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
 
+from ..controller import safe_hold_torque
 from ..simulation import build_robot, build_simulator
 from . import messages as m
-from .node_common import PipelineNode, StepClock, declare_scenario, request_stop, run_node
+from .node_common import PipelineNode, StepClock, digest, request_stop, run_node
 from .topics import SIMULATOR_STATUS, topics_for
 
 
@@ -26,7 +27,7 @@ class SimulatorNode(PipelineNode):
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self.scn, self.mode = declare_scenario(self, 'simulator_node')
+        self.scn, self.mode = self.configure('simulator_node')
         self.declare_parameter('expected_recorders', 0)
         self.declare_parameter('start_timeout_s', 60.0)
         self.declare_parameter('exit_when_done', True)
@@ -48,6 +49,13 @@ class SimulatorNode(PipelineNode):
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/simulator/status')
         self.subscribe(m.msg_class('JointState'), '/effort_command', self._on_command,
                        latest_only=self.mode == 'realtime')
+        # Intrusion on /effort_command: lockstep ends the run (exit code 4, vslam_run names the intruder);
+        # realtime holds the arm with its own safe torque from then on, as a drive does when its command channel
+        # is compromised (controller.safe_hold_torque), and also while the channel is ambiguous.
+        self.intrusion: str | None = None
+        self.untrusted_until = -1.0
+        self.safe_hold_steps = 0
+        self.hold_bandwidth = float(self.scn.value('controller_node', 'hold_bandwidth'))
         # realtime bookkeeping
         self.latest_command: tuple[int, np.ndarray] | None = None
         self.deadline_misses = 0
@@ -113,21 +121,43 @@ class SimulatorNode(PipelineNode):
     def _on_command(self, msg) -> None:
         if self.done:
             return
+        topic = '/effort_command'
+        gate = self.gate
+        k_cmd = gate.step_of(topic, msg.header)
+        if k_cmd is None:
+            return
+        if not self.source_ok(topic):
+            self.untrusted_until = time.monotonic() + 0.5
+            return
+        k_now = self.sim.step_index
+        # lockstep waits for exactly the answer to step k; realtime takes any answer newer than the one it has,
+        # never one for a state not yet published
+        lo = k_now if self.mode == 'lockstep' else (self.latest_command[0] + 1 if self.latest_command else 0)
+        if not gate.admit(topic, k_cmd, lo, k_now):
+            return
         try:
             tau = m.joint_vector(msg, 'effort', self.names)
         except m.MessageError as exc:
-            self.gate.drop('/effort_command', 'malformed', str(exc))
+            gate.drop(topic, 'malformed', str(exc))
             return
-        ns = self.gate.header('/effort_command', msg.header)
-        if ns is None:
+        if not gate.accept(topic, k_cmd, lo, k_now, digest(tau)):
             return
-        k_cmd = self.clock_steps.step(ns)
         if self.mode == 'realtime':
             self.latest_command = (k_cmd, tau)
             return
-        if k_cmd != self.sim.step_index:
-            return                                  # an old or future command: not the one this step waits for
         self._advance(tau)
+
+    def intruded(self, intrusion) -> None:
+        if intrusion.topic != '/effort_command' or self.intrusion is not None:
+            return
+        self.intrusion = intrusion.describe()
+        if self.mode == 'lockstep' and not self.done:
+            self.get_logger().error(f'stopping the run at step {self.sim.step_index}: {self.intrusion}')
+            self.exit_code = 4
+            self._finish()
+        else:
+            self.get_logger().error('holding the arm with the safe torque from now on (gravity compensation and '
+                                    'damping): the command topic cannot be trusted')
 
     def _advance(self, tau: np.ndarray, publish: bool = True) -> None:
         """Integrate one step with τ, publish the new state, then (camera steps) the status nobody waits for."""
@@ -153,7 +183,11 @@ class SimulatorNode(PipelineNode):
         n = max(int(now / dt) - k, 1)              # steps the wall clock has made since the last tick
         self.deadline_misses += n - 1
         late = now - (k + n) * dt                  # how far into its period the tick came
-        if self.latest_command is None:
+        if self.intrusion is not None or time.monotonic() < self.untrusted_until:
+            tau = safe_hold_torque(self.robot, self.sim.q, self.sim.dq, self.hold_bandwidth)
+            self.safe_hold_steps += n
+            age = -1
+        elif self.latest_command is None:
             tau = np.zeros(self.robot.nv)
             self.stale_steps += n
             age = -1                               # no command yet
@@ -177,7 +211,8 @@ class SimulatorNode(PipelineNode):
         vals = {'mode': self.mode, 'step': k, 'done': final, 'deadline_misses': self.deadline_misses,
                 'wall_lag_s': lag,
                 'command_age_max_steps': self.command_age_max, 'stale_command_steps': self.stale_steps,
-                'dropped_messages': self.gate.total, 'drops': self.gate.summary(),
+                **self.input_status(), 'safe_hold_steps': self.safe_hold_steps,
+                'intrusion': self.intrusion or '',
                 'velocity_clamps': self.sim.velocity_clamps, 'joint_limit_hits': self.sim.limit_hits,
                 'torque_clamps': self.sim.torque_clamps}
         if final and self.mode == 'realtime':

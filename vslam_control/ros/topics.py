@@ -17,11 +17,15 @@ class Qos:
     depth: int = 100
 
 
+#: the publisher of a topic every pipeline node may publish on (/diagnostics)
+ANY_PIPELINE_NODE = '*'
+
+
 @dataclass(frozen=True)
 class Topic:
     name: str
     msgtype: str          # ROS 2 type name, e.g. 'sensor_msgs/msg/JointState'
-    publisher: str
+    publisher: str        # the one node that may publish on it (single writer), or ANY_PIPELINE_NODE
     subscribers: tuple[str, ...]
     qos: Qos
     meaning: str
@@ -59,6 +63,10 @@ TOPICS: tuple[Topic, ...] = (
           'joint names + effort, stamped with the state it answers'),
     Topic('/simulator/status', 'diagnostic_msgs/msg/DiagnosticArray', 'simulator_node', (), DATA,
           'mode, step, deadline misses and command age (realtime)'),
+    # The one topic with several writers: any pipeline node reports an intrusion on it (level ERROR), as
+    # diagnostic_aggregator and rqt_robot_monitor expect; the controller and vslam_run act on it.
+    Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', ANY_PIPELINE_NODE, ('controller_node',),
+          Qos('reliable', 'transient_local', 100), 'intrusions (ERROR) reported by any pipeline node'),
 )
 
 # The camera path (/**.sensor: camera): camera_node replaces landmark_node as the simulated sensor, and
@@ -96,6 +104,13 @@ def topics_for(sensor: str) -> tuple[Topic, ...]:
 def pipeline_nodes(sensor: str) -> tuple[str, ...]:
     """The nodes of the pipeline, in the order vslam_run starts them."""
     return ('simulator_node', *SENSOR_NODES[sensor], 'observer_node', 'controller_node')
+
+
+def allowed_publishers(topic: Topic, sensor: str) -> frozenset[str]:
+    """Node names that may publish on ``topic``: its one writer, or every pipeline node (/diagnostics)."""
+    if topic.publisher == ANY_PIPELINE_NODE:
+        return frozenset(pipeline_nodes(sensor))
+    return frozenset((topic.publisher,))
 
 
 #: every topic either pipeline has (QoS lookup, bag repair); a name has the same type and QoS in both
