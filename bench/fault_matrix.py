@@ -1,4 +1,5 @@
-"""Print the fault matrix of the README: every fault of vslam_control.faults.FAULTS, injected and measured.
+"""Print the fault matrix of the README: every fault of vslam_control.faults.FAULTS, injected and measured, then
+its intrusion rows: every attack of vslam_control.attacks.ATTACKS (an outside node publishing into the run).
 
     python bench/fault_matrix.py [--only NAME ...]
 
@@ -12,16 +13,26 @@ from __future__ import annotations
 import argparse
 import sys
 
+from vslam_control.attacks import ATTACKS, format_attacks, run_attack
 from vslam_control.faults import FAULTS, fault_evidence, format_matrix, injection, run_fault, without_fault
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--only', nargs='*', default=None, help='fault names to run (default: all)')
+    ap.add_argument('--only', nargs='*', default=None, help='fault or attack names to run (default: all)')
     args = ap.parse_args()
     faults = [f for f in FAULTS if args.only is None or f.name in args.only]
+    attacks = [a for a in ATTACKS if args.only is None or a.name in args.only]
     rows = [(f, run_fault(f)) for f in faults]
-    print(format_matrix(rows))
+    if rows:
+        print(format_matrix(rows))
+    if attacks:
+        hits = [(a, run_attack(a)) for a in attacks]
+        print('\n' + format_attacks(hits))
+        for a, r in hits:
+            print(f"{a.name}: exit {r['exit_code']}, attack at {r['attack_started_s']} s, intrusions "
+                  f"{len(r['intrusions'])}, outsider rounds {r['outsider_rounds']}, skipped by the replay "
+                  f"{r['skipped_messages']}, wall {r['wall_s']:.0f} s", file=sys.stderr)
     baselines: dict[str, dict] = {}
     missing = 0
     for f, r in rows:

@@ -120,6 +120,15 @@ class Proc(subprocess.Popen):
         return self.text('stdout'), self.text('stderr')
 
 
+def _probe_trusted() -> str:
+    """The probe stands in for a node's real peers: trusted on every topic (intrusion detection stays on)."""
+    from vslam_control.ros.topics import TOPICS
+    return '[' + ', '.join(f"'{t.name}=/probe'" for t in TOPICS) + ']'
+
+
+PROBE_TRUSTED = _probe_trusted()
+
+
 @pytest.fixture
 def probe(ros_domain):
     """A node in the test process that plays the rest of the pipeline around one node under test.
@@ -158,11 +167,9 @@ def probe(ros_domain):
 
         def start(self, module, *extra, ready=True):
             """Start ``vslam_control.ros.<module>``; with ``ready``, return once it handles SIGINT/SIGTERM."""
-            # The probe stands in for the node's real peers: trusted on every topic (intrusion detection stays on).
-            trusted = '[' + ', '.join(f"'{t.name}=/probe'" for t in TOPICS) + ']'
             self.proc = Proc([sys.executable, '-m', f'vslam_control.ros.{module}', '--ros-args', '--params-file',
-                              PARAMS, '-p', 'use_sim_time:=false', '-p', f'trusted_publishers:={trusted}', *extra],
-                             env=ros_env(domain))
+                              PARAMS, '-p', 'use_sim_time:=false', '-p', f'trusted_publishers:={PROBE_TRUSTED}',
+                              *extra], env=ros_env(domain))
             if ready:
                 self.proc.wait_for_line(node_ready_line(module))
 
@@ -235,7 +242,8 @@ def landmark_node(probe):
     from vslam_control.ros.landmark_node import LandmarkNode
 
     ctx = probe.node.context
-    node = LandmarkNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'use_sim_time:=false'])
+    node = LandmarkNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'use_sim_time:=false',
+                                               '-p', f'trusted_publishers:={PROBE_TRUSTED}'])
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     thread = threading.Thread(target=ex.spin, daemon=True)

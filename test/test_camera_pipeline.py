@@ -358,7 +358,9 @@ def test_detector_survives_1000_corrupted_images_and_camera_infos(tmp_path):
     assert drops['/camera/image_raw:no_camera_info'] == 2
     for reason in ('bad_encoding', 'truncated', 'bad_size', 'wrong_size', 'blank_image'):
         assert drops.get(f'/camera/image_raw:{reason}', 0) >= kinds[reason], (reason, drops, kinds)
-    assert drops['/camera/image_raw:out_of_order'] + drops.get('/camera/image_raw:duplicate_stamp', 0) \
+    # An older or repeated stamp: stale if the detector no longer remembers that step, else a duplicate (the same
+    # image) or a conflicting message (another image for a step already taken: an intrusion).
+    assert sum(drops.get(f'/camera/image_raw:{r}', 0) for r in ('stale', 'duplicate', 'conflicting_message')) \
         == kinds['old_stamp']
     assert drops['/camera/camera_info:bad_camera_info'] == kinds['bad_camera_info']
     assert drops['/camera/camera_info:camera_info_changed'] == kinds['camera_info_changed']

@@ -83,17 +83,21 @@ def settled_after(x, t, t0, thr):
 def check_observer_restart(f, r, base):
     inj, log, e = injection(f), r['log'], error_series(r['log'])
     t_join = r['evidence']['observer_rejoins_s'][0]
-    # The --restart-set estimate (README: 1.9 m, 130 deg off) reaches the estimate: from the rejoin the replayed
-    # estimate is the new observer's, off by > 1 m (the no-fault run: 5 um). Measured 1.70 m.
-    e_restart = float(np.max(e['position_estimation_m'][window(log, t_join, f.t_fault + 1.0)]))
-    assert e_restart > 1.0, e_restart
-    # Estimate within: the restarted observer re-converges from its join (it starts at the oldest step of the
-    # topics' history, 1 s before the kill) like the paper start-up from its own wrong start. The no-fault run
-    # converges from 1.40 m / 120 deg in 2.84 s; exponential convergence scales the time with ln(e0 / threshold),
-    # 30 % margin for the larger attitude error: 3.8 s after the join. Measured 3.03 s after the join (2.04 s after
-    # the kill; the README's 2.84 s was measured with a 0.2 s history, joining at 4.8 s: 3.04 s after the join).
+    # The --restart-set estimate (README: 1.9 m, 130 deg off) reaches the estimate. The new observer joins at the
+    # oldest step of its topics' history (1 s before the kill) and recomputes the steps up to the kill; the replay
+    # keeps, per stamp, the first pose recorded (the one the controller used: the old observer's), so from the kill
+    # the estimate is the new observer's, 1 s into its re-convergence: still far off (the no-fault run: 5 um).
+    # Measured 0.15 m.
+    e_restart = float(np.max(e['position_estimation_m'][window(log, f.t_fault, f.t_fault + 1.0)]))
+    assert e_restart > 0.05, e_restart
+    assert np.max(e['position_estimation_m'][window(log, t_join, f.t_fault - 0.01)]) < 1e-3   # the old observer's
+    # Estimate within: the restarted observer re-converges from its join like the paper start-up from its own wrong
+    # start (1.9 m at the join). The no-fault run converges from 1.40 m / 120 deg in 2.84 s; exponential convergence
+    # scales the time with ln(e0 / threshold), 30 % margin for the larger attitude error: 3.8 s after the join.
+    # Measured 3.03 s after the join (2.04 s after the kill).
+    e_join = 1.9
     converge = 1.3 * whole_run(base, f.threshold_m)['time_to_estimate_within_s'] * math.log(
-        e_restart / f.threshold_m) / math.log(float(error_series(base['log'])['position_estimation_m'][0]) / f.threshold_m)
+        e_join / f.threshold_m) / math.log(float(error_series(base['log'])['position_estimation_m'][0]) / f.threshold_m)
     bound = t_join + converge - f.t_fault
     assert r['time_to_estimate_within_s'] is not None and r['time_to_estimate_within_s'] <= bound, (r, bound)
     # Recovery: the controller holds the arm while the observer re-converges and releases it after; the arm is

@@ -2,35 +2,67 @@
 each under the reason of the first of its checks that fails, reports the counts in its status, and keeps answering
 the valid ones with finite outputs within the URDF limits.
 
-The sending side keeps the ledger: the faults each message carries and, from the order of the node's checks, the
-``topic:reason`` counter it must land in (InputGate's stamp rule: per topic, stamps strictly increase and a
-negative one is dropped; a message dropped for its content or frame does not advance the stamp). The node's final
-status must hold exactly those counts.
+The sending side keeps a model of the node's InputGate (issue 13): per input topic, the window of steps the node
+waits for and its ledger of the last 1024 steps it accepted (with what content). For every message, the model gives
+the ``topic:reason`` counter it must land in, the first check that fails in the node's order: the frame (wrong_frame);
+the stamp (negative_stamp; off_grid, not a multiple of the 1 ms control period); the window (future: after it; stale:
+before it and not in the ledger); the content (malformed, implausible); the ledger (an identical second message for
+an accepted step: duplicate). The node's final status must hold exactly those counts. A different second message for
+an accepted step would be an intrusion (conflicting_message), latched: the fuzz never sends one (the model refuses
+it), test_input_drops has it as each node's last case.
 
-Synchronisation is on what the nodes publish, never on sleeps: the floods go in batches far below the topics'
-history depth (1000), each closed by a valid message whose answer is awaited, so no message is lost in a queue.
-That is also why the simulator and the controller run in lockstep here: in realtime their /effort_command and
-/joint_states subscriptions keep only the newest message (depth 1), and what they skip there is never read, so
-never counted. The observer runs in realtime, where every message is read as it comes.
+The windows, as the sender knows them. simulator_node (lockstep): the one step it waits for. controller_node
+(lockstep): on all three inputs, the step it computes and up to HOLD_STEPS after it (held until their step); the run
+starts at step K0 (the controller joins there), so the steps before it were never accepted. observer_node
+(realtime): per topic, after the last step accepted, up to a wall-clock bound (node_common.WallBound) that is at
+least that step + 249 (the bound's 250-step slack, less a rounding) and below FAR for the whole test (asserted);
+stamps in between are never sent. landmark_node (lockstep): the step after the last pose accepted (a pose for every
+step); it reads the pose only on camera steps, once its gate (ledger included) took it, so there a malformed pose
+uses up the step, elsewhere it is not counted at all, and a second pose for a remembered step is a duplicate only if
+its raw fields are the same (else a conflict, never sent).
+
+Synchronisation is on what the nodes publish, never on sleeps: the floods go in batches far below the topics' history
+depth (1000), each closed by a valid message whose answer is awaited, so no message is lost in a queue. That is also
+why the simulator and the controller run in lockstep here: in realtime their /effort_command and /joint_states
+subscriptions keep only the newest message (depth 1), and what they skip there is never read, so never counted. The
+observer runs in realtime, where every message is read as it comes.
+
+DDS keeps the order of one topic's messages, not across topics. The controller's window moves when a step is
+computed, which takes its three inputs, so when it reads a message it is at a step the sender knows only within a
+range: not before the first step it has not answered yet, not after the first step whose inputs are not all sent. A
+bad message whose reason differs across that range is never sent (the model is asked at both ends: the reason is
+monotone in the step, future below, stale above).
 
 landmark_node has no status topic: it runs in this process (same class, same subscriptions over DDS) and its
 InputGate is read directly.
 """
 
+import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from vslam_control.ros.topics import DATA
+
 NAMES = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']
 Q0 = np.array([0.0, -0.9, 1.2, 0.0, -0.3, 0.0])
 N_MESSAGES = 10_000
 BATCH = 250                      # messages between two synchronisations (history depth: 1000)
-MS = 1_000_000
+MS = 1_000_000                   # one control step (1 kHz) in ns
 NONFINITE = (np.nan, np.inf, -np.inf)
 PARAMS = str(Path(__file__).resolve().parents[1] / 'config' / 'paper.yaml')
 ANCHORS = np.array([[5.0, -1.0, 0.5], [5.5, 1.0, 0.7], [4.8, 0.3, 2.3], [6.0, -0.4, 1.8]])
+LEDGER = 1024                    # steps of a topic a node remembers (InputGate.LEDGER_STEPS)
+AHEAD = 1000                     # steps: well ahead of a lockstep window
+FAR = 10**7                      # steps (2.8 h): realtime future stamps are at least this (above any wall bound here)
+NEAR = 249                       # steps: a realtime stamp at most this far after the topic's last one is never future
+UNBOUNDED = 2**62
+HOLD_STEPS = DATA.depth          # lockstep controller: inputs this far ahead are held (the topics' history depth)
+CONFLICT = 'conflicting_message'
+STAMP_FAULTS = ('stamp_negative', 'stamp_off_grid', 'stamp_future', 'stamp_stale', 'stamp_remembered')
+STAMP_REASONS = ('negative_stamp', 'off_grid', 'future', 'stale', 'duplicate')
 
 
 def _robot():
@@ -57,43 +89,70 @@ def _drops(vals):
     return out
 
 
-class Ledger:
-    """What was sent, and what the node must make of it."""
+class Ambiguous(Exception):
+    """The message's reason depends on what the node has read on other topics: not sent."""
+
+
+class Gate:
+    """The sender's model of the node's InputGate, and what was sent.
+
+    ``ledger[topic]``: step → the key of the content accepted for it, oldest first, at most LEDGER steps (the node's
+    ledger; equal keys for equal digests: a copy carries its original's key). A window is (lo, hi): the steps the
+    node accepts now.
+    """
 
     def __init__(self, probe):
         self.probe = probe
-        self.last: dict[str, int] = {}           # per topic, the last stamp the node accepted
+        self.ledger: dict[str, dict[int, object]] = {}
         self.expected: Counter = Counter()       # topic:reason → drops the node must count
         self.faults: Counter = Counter()         # topic:fault → messages sent with that fault
         self.multi = 0                           # messages with more than one fault
         self.sent = 0
+        self.took = False                        # the gate took the step of the last message sent
 
-    def stamp_reason(self, topic, ns):
+    def reason(self, topic, ns, window, frame_ok=True, content=None, key=None, read_after=False):
+        """The counter a message lands in (None: accepted), in the node's order of checks. ``content``: the reason its
+        content fails for (None: valid); ``key``: what its valid content is; ``read_after``: the content is read only
+        once the gate has taken the step (landmark_node)."""
+        lo, hi = window
+        if not frame_ok:
+            return 'wrong_frame'
         if ns < 0:
             return 'negative_stamp'
-        last = self.last.get(topic)
-        if last is not None and ns <= last:
-            return 'duplicate_stamp' if ns == last else 'out_of_order'
-        return None
+        k, rest = divmod(ns, MS)
+        if rest:
+            return 'off_grid'
+        ledger = self.ledger.get(topic, {})
+        if k > hi:
+            return 'future'
+        if k < lo and k not in ledger:
+            return 'stale'
+        if content is not None and not read_after:
+            return content
+        if k in ledger:
+            return 'duplicate' if key is not None and ledger[k] == key else CONFLICT
+        return content
 
-    def bad_stamp(self, rng, topic):
-        """A stamp the gate refuses: a repeat of the last accepted one, an older one or a negative one."""
-        last = self.last.get(topic)
-        r = rng.random()
-        if last is None or r < 0.2:
-            return -int(rng.integers(1, 5000)) * MS, 'stamp_negative'
-        if r < 0.6:
-            return last, 'stamp_repeated'
-        return last - int(rng.integers(1, 50)) * MS, 'stamp_older'      # below 0 near the start: negative
+    def decide(self, topic, ns, windows, **kw):
+        """The reason under each window the node may be in when it reads the message: one answer, or Ambiguous."""
+        reasons = {self.reason(topic, ns, w, **kw) for w in windows}
+        if len(reasons) != 1:
+            raise Ambiguous(reasons)
+        return reasons.pop()
 
-    def send(self, topic, msg, faults, reason=None):
-        """Publish ``msg`` (``faults``: what was done to it). ``reason``: the node's check before the stamp that it
-        fails first (None: the stamp check decides). Returns the reason it is dropped for (None: accepted)."""
-        ns = _stamp(msg)
-        if reason is None:
-            reason = self.stamp_reason(topic, ns)
-            if reason is None:
-                self.last[topic] = ns
+    def send(self, topic, msg, faults, windows, frame_ok=True, content=None, key=None, read_after=False):
+        """Publish ``msg`` (``faults``: what was done to it) unless its reason is ambiguous (Ambiguous) or it would be
+        an intrusion (never sent); returns the reason it is dropped for (None: accepted)."""
+        reason = self.decide(topic, _stamp(msg), windows, frame_ok=frame_ok, content=content, key=key,
+                             read_after=read_after)
+        if reason == CONFLICT:
+            raise Ambiguous(reason)          # a different message for an accepted step: an intrusion, not sent
+        self.took = reason is None or (read_after and reason == content)
+        if self.took:
+            ledger = self.ledger.setdefault(topic, {})
+            ledger[_stamp(msg) // MS] = key
+            if len(ledger) > LEDGER:
+                del ledger[next(iter(ledger))]
         if reason is not None:
             self.expected[f'{topic}:{reason}'] += 1
         self.faults.update(f'{topic}:{f}' for f in faults)
@@ -102,19 +161,49 @@ class Ledger:
         self.sent += 1
         return reason
 
-    def check(self, drops, kinds):
-        """The node's counts are the expected ones, and the flood did send every kind of fault of ``kinds``."""
-        assert drops == dict(self.expected)
+    def bad_stamp(self, rng, topic, lo, hi, copyable=(), realtime=False):
+        """(ns, fault): a stamp the gate refuses before the content (negative, off the grid, future, stale: before the
+        window and forgotten or never accepted), or that of a step it remembers ('stamp_remembered', among
+        ``copyable``: steps whose message the caller can send again)."""
+        ledger = self.ledger.get(topic, {})
+        while True:
+            r = rng.random()
+            if r < 0.2:
+                sub = int(rng.integers(0, MS)) if rng.random() < 0.3 else 0
+                return -int(rng.integers(1, 5000)) * MS - sub, 'stamp_negative'
+            if r < 0.35:
+                return max(lo + int(rng.integers(-3, 4)), 0) * MS + int(rng.integers(1, MS)), 'stamp_off_grid'
+            if r < 0.6:
+                if realtime:
+                    j = FAR + int(rng.integers(FAR))
+                else:
+                    j = hi + (1, int(rng.integers(2, AHEAD + 1)), AHEAD + int(rng.integers(10**6)))[rng.integers(3)]
+                return j * MS, 'stamp_future'
+            if r < 0.8:
+                for _ in range(10):
+                    j = int(rng.integers(0, lo)) if lo > 0 else -1
+                    if j >= 0 and j not in ledger:
+                        return j * MS, 'stamp_stale'
+                continue
+            steps = [j for j in ledger if j in copyable]
+            if steps:
+                j = steps[-1] if rng.random() < 0.4 else int(rng.choice(steps))     # often the last one again
+                return j * MS, 'stamp_remembered'
+
+    def check(self, drops, kinds, reasons):
+        """The node's counts are the expected ones, the flood did send every kind of fault of ``kinds``, and every
+        reason of ``reasons`` was expected."""
+        assert drops == dict(self.expected), f'node {sorted(drops.items())}\nmodel {sorted(self.expected.items())}'
         missing = {k for k in kinds if not self.faults[k]}
         assert not missing, f'never sent: {missing}'
+        assert not set(reasons) - set(self.expected), f'never expected: {set(reasons) - set(self.expected)}'
         assert self.multi > 50
 
 
 def _until(probe, cond, what, led=None, status=None, timeout=30.0):
     """Spin the probe until ``cond()`` (checks the tail of what arrived, not the whole list). On a timeout, the
-    counts of the node's last ``status`` (topic, name) against the ledger's: a message the node took for valid
-    when the ledger did not (or the reverse) stalls a lockstep node."""
-    import time
+    counts of the node's last ``status`` (topic, name) against the model's: a message the node took for valid
+    when the model did not (or the reverse) stalls a lockstep node."""
     t0 = time.monotonic()
     while not cond():
         if time.monotonic() - t0 > timeout:
@@ -122,7 +211,7 @@ def _until(probe, cond, what, led=None, status=None, timeout=30.0):
             last = _drops(probe.m.status_values(got[-1], status[1])) if got else None
             what = what() if callable(what) else what
             raise AssertionError(f'timed out waiting for {what}; last status counts {last}, '
-                                 f'ledger {dict(led.expected) if led else None}')
+                                 f'model {dict(led.expected) if led else None}')
         probe.spin(0.0)
         proc = getattr(probe, 'proc', None)
         if proc is not None:
@@ -132,6 +221,16 @@ def _until(probe, cond, what, led=None, status=None, timeout=30.0):
 def _last_stamp(probe, topic):
     got = probe.received[topic]
     return _stamp(got[-1]) if got else None
+
+
+def _retry(make, tries=100):
+    """``make()`` until a message is sent (not Ambiguous); returns what it returns."""
+    for _ in range(tries):
+        try:
+            return make()
+        except Ambiguous:
+            pass
+    raise AssertionError(f'no unambiguous message in {tries} tries')
 
 
 # --------------------------------------------------------------------------- message makers
@@ -222,12 +321,13 @@ def test_fuzzed_simulator_drops_exactly_the_corrupt_commands(probe, idx):
     probe.start('simulator_node', '-p', 'simulator_node:duration_s:=1000.0')
     probe.wait_for('/joint_states', lambda x: _stamp(x) == 0)
     rng = np.random.default_rng(4)
-    led = Ledger(probe)
+    gate = Gate(probe)
     applied = {0: np.zeros(6)}     # state k → the torque the simulator must report as applied over step k-1
-    k = 0                          # the step the simulator waits for: a valid command must be stamped k
+    taken = {}                     # step → the torque (NAMES order) it was commanded with
+    k = 0                          # the step the simulator waits for: its window is [k, k]
 
     def sync():
-        _until(probe, lambda: _last_stamp(probe, '/joint_states') == k * MS, f'/joint_states at step {k}', led,
+        _until(probe, lambda: _last_stamp(probe, '/joint_states') == k * MS, f'/joint_states at step {k}', gate,
                ('/simulator/status', 'vslam_simulator'))
 
     def valid():
@@ -236,36 +336,46 @@ def test_fuzzed_simulator_drops_exactly_the_corrupt_commands(probe, idx):
         if rng.random() < 0.1:
             tau[int(rng.integers(6))] = rng.choice((3.0, -3.0, 1e300, -1e300)) * TAU_MAX[0]
         names, vals, _ = _joints(rng, {'effort': tau}, corrupt=False)
-        assert led.send(topic, m.make_joint_state(k * MS, names, effort=vals['effort']), []) is None
+        msg = m.make_joint_state(k * MS, names, effort=vals['effort'])
+        assert gate.send(topic, msg, [], [(k, k)], key=tau.tobytes()) is None
+        taken[k] = tau
         k += 1
         applied[k] = np.clip(tau, -TAU_MAX, TAU_MAX)
 
-    while led.sent < N_MESSAGES - 12:
+    def corrupt():
+        content = rng.random() < 0.6
+        names, vals, faults = _joints(rng, {'effort': rng.normal(size=6) * TAU_MAX}, content)
+        ns, key = k * MS, None
+        if not content or rng.random() < 0.3:
+            ns, fault = gate.bad_stamp(rng, topic, k, k, taken)
+            faults.append(fault)
+            if fault == 'stamp_remembered' and not content:
+                # a copy of that step's command, maybe with its joints in another order: the same torque per joint
+                tau = taken[ns // MS]
+                names, vals, _ = _joints(rng, {'effort': tau}, corrupt=False)
+                key = tau.tobytes()
+        msg = m.make_joint_state(ns, names, effort=vals['effort'])
+        assert gate.send(topic, msg, faults, [(k, k)], content='malformed' if content else None, key=key) is not None
+
+    while gate.sent < N_MESSAGES - 12:
         if rng.random() < 0.45:
-            corrupt_content = rng.random() < 0.6
-            names, vals, faults = _joints(rng, {'effort': rng.normal(size=6) * TAU_MAX}, corrupt_content)
-            ns = k * MS
-            if not corrupt_content or rng.random() < 0.3:
-                ns, fault = led.bad_stamp(rng, topic)
-                faults.append(fault)
-            reason = led.send(topic, m.make_joint_state(ns, names, effort=vals['effort']), faults,
-                              'malformed' if corrupt_content else None)
-            assert reason is not None
+            _retry(corrupt)
         else:
             valid()
-        if led.sent % BATCH == 0:
+        if gate.sent % BATCH == 0:
             sync()
     while k % 10:                  # up to the next status (every camera step)
         valid()
     st = probe.wait_for('/simulator/status', lambda x: _stamp(x) == k * MS)
     vals = m.status_values(st, 'vslam_simulator')
-    assert N_MESSAGES - 12 <= led.sent <= N_MESSAGES
+    assert N_MESSAGES - 12 <= gate.sent <= N_MESSAGES
+    assert k > 3 * LEDGER                               # long enough for the ledger to forget (stale after it)
 
-    led.check(_drops(vals), [f'{topic}:{f}' for f in ('missing_joint', 'unknown_joint', 'repeated_joint',
-                                                        'value_count', 'nonfinite', 'stamp_negative',
-                                                        'stamp_repeated', 'stamp_older')])
-    assert set(led.expected) == {f'{topic}:{r}' for r in ('malformed', 'negative_stamp', 'duplicate_stamp',
-                                                          'out_of_order')}
+    gate.check(_drops(vals), [f'{topic}:{f}' for f in ('missing_joint', 'unknown_joint', 'repeated_joint',
+                                                         'value_count', 'nonfinite') + STAMP_FAULTS],
+               [f'{topic}:{r}' for r in ('malformed',) + STAMP_REASONS])
+    assert set(gate.expected) == {f'{topic}:{r}' for r in ('malformed',) + STAMP_REASONS}
+    assert vals['intrusions'] == '0'
     sync()
     states = probe.received['/joint_states']
     assert [_stamp(s) // MS for s in states] == list(range(k + 1))        # one state per valid command
@@ -298,86 +408,140 @@ def _observer_status(m, rng, ns, corrupt):
     return m.make_status(ns, name, vals), faults
 
 
+K0 = 200           # the controller's first step: it joins the run there, no step before it is ever accepted
+EARLY = 20         # steps: how far ahead a valid input may be sent (held by the controller until its step)
+
+
 @pytest.mark.parametrize('idx', [11])
 def test_fuzzed_controller_drops_exactly_the_corrupt_inputs_and_keeps_every_torque_in_its_limit(probe, idx):
     m = probe.m
     probe.start('controller_node')
     rng = np.random.default_rng(1)
-    led = Ledger(probe)
-    k = 0
-    todo: list[str] = []           # the valid messages step k still needs
+    gate = Gate(probe)
+    js, ps, vs = '/joint_states', '/vslam/pose', '/vslam/status'
+    k = K0                         # the first step whose inputs are not all sent: the controller is not beyond it
+    known = K0                     # every step before this one is answered: the controller is not before it
+    todo: list[str] = []           # the valid inputs step k still needs
+    early = {js: set(), ps: set(), vs: set()}     # steps after k whose input was sent ahead (held)
+    sent = {js: {}, ps: {}, vs: {}}               # topic → step → (message, key) accepted for it (for copies)
 
-    def new_step():
-        todo[:] = ['/joint_states', '/vslam/pose'] + (['/vslam/status'] if k % 10 == 0 else [])
-        rng.shuffle(todo)
+    def required(j):
+        return [js, ps] + ([vs] if j % 10 == 0 else [])
 
-    def valid(topic):
-        ns = k * MS
-        if topic == '/joint_states':
+    def windows():
+        """The windows the controller may be in when it reads a message sent now: at a step in [known, k], each
+        holding HOLD_STEPS after it. A message's reason is monotone in that step (future below, stale above, else
+        the same), so the two ends decide it."""
+        return [(known, known + HOLD_STEPS), (k, k + HOLD_STEPS)]
+
+    def valid(topic, j):
+        ns = j * MS
+        if topic == js:
             q = np.clip(Q0 + rng.normal(size=6) * 0.05, ROBOT.q_lower, ROBOT.q_upper)
             dq = rng.normal(size=6) * 0.05
             if rng.random() < 0.02:                          # finite, so accepted, however absurd
                 (q if rng.random() < 0.5 else dq)[int(rng.integers(6))] = rng.choice((1e300, -1e300))
             names, vals, _ = _joints(rng, {'position': q, 'velocity': dq}, corrupt=False)
             msg = m.make_joint_state(ns, names, vals['position'], vals['velocity'])
-        elif topic == '/vslam/pose':
+        elif topic == ps:
             msg, _, _ = _pose(m, rng, ns, corrupt=False, p=P0 + rng.normal(size=3) * 0.01)
         else:
             msg, _ = _observer_status(m, rng, ns, corrupt=False)
-        assert led.send(topic, msg, []) is None
+        key = object()
+        assert gate.send(topic, msg, ['held'] if j > k else [], windows(), key=key) is None
+        sent[topic][j] = (msg, key)
 
     def corrupt(topic):
         content = rng.random() < 0.6
-        ns = k * MS if rng.random() < 0.7 else (k + int(rng.integers(1, 100))) * MS
-        if topic == '/joint_states':
+        key, frame_ok = None, True
+        ns = k * MS
+        if topic == js:
             q, dq = Q0 + rng.normal(size=6) * 0.05, rng.normal(size=6) * 0.05
             names, vals, faults = _joints(rng, {'position': q, 'velocity': dq}, content)
             msg = m.make_joint_state(ns, names, vals['position'], vals['velocity'])
             reason = 'malformed' if faults else None
-        elif topic == '/vslam/pose':
+        elif topic == ps:
             msg, cf, wrong = _pose(m, rng, ns, corrupt=content)
-            faults = cf + (['wrong_frame'] if wrong else [])
-            reason = 'malformed' if cf else 'wrong_frame' if wrong else None
+            faults, frame_ok = cf + (['wrong_frame'] if wrong else []), not wrong
+            reason = 'malformed' if cf else None
         else:
             msg, faults = _observer_status(m, rng, ns, corrupt=content)
             reason = 'malformed' if faults else None
-        if not faults or rng.random() < 0.3:
-            ns, fault = led.bad_stamp(rng, topic)
-            m.fill_stamp(msg.header.stamp, ns)
+        if reason and rng.random() < 0.2:
+            # inside the hold: the content decides
+            m.fill_stamp(msg.header.stamp, (k + int(rng.integers(1, HOLD_STEPS + 1))) * MS)
+            faults.append('stamp_held')
+        elif not faults or rng.random() < 0.3:
+            ns, fault = gate.bad_stamp(rng, topic, known, k + HOLD_STEPS, sent[topic])
             faults.append(fault)
-        assert led.send(topic, msg, faults, reason) is not None
+            if fault == 'stamp_remembered' and reason is None and frame_ok:
+                msg, key = sent[topic][ns // MS]             # that step's input again
+            else:
+                m.fill_stamp(msg.header.stamp, ns)
+        assert gate.send(topic, msg, faults, windows(), frame_ok, reason, key) is not None
 
-    new_step()
-    while True:
-        if led.sent >= N_MESSAGES - 40 and not todo and (k - 1) % 10 == 0:
-            break                  # the last step sent was a camera step: its status accounts for everything
-        if led.sent < N_MESSAGES - 40 and rng.random() < 0.4:
-            corrupt(rng.choice(['/joint_states'] * 6 + ['/vslam/pose'] * 3 + ['/vslam/status']))
+    def next_step():
+        nonlocal k
+        k += 1
+        todo[:] = [t for t in required(k) if k not in early[t]]
+        rng.shuffle(todo)
+        for t in early:
+            early[t].discard(k)
+
+    def sync():
+        """Until the controller has answered every step whose inputs are all sent."""
+        nonlocal known
+        _until(probe, lambda: _last_stamp(probe, '/effort_command') == (k - 1) * MS,
+               f'/effort_command at step {k - 1}', gate, ('/controller/status', 'vslam_controller'))
+        known = k
+
+    # The first step, clean: before its first joint state the controller takes any step (it joins there).
+    todo[:] = required(k)
+    while todo:
+        valid(todo.pop(), k)
+    next_step()
+    sync()
+    while gate.sent < N_MESSAGES - 40:
+        r = rng.random()
+        if r < 0.4:
+            topic = rng.choice([js] * 6 + [ps] * 3 + [vs])
+            _retry(lambda topic=topic: corrupt(topic))
+        elif r < 0.45:
+            j = k + int(rng.integers(1, EARLY + 1))
+            topic = rng.choice(required(j))
+            if j not in early[topic]:
+                valid(topic, j)                              # held until step j
+                early[topic].add(j)
         else:
-            if not todo:
-                new_step()
-            valid(todo.pop())
-            if not todo:
-                k += 1
-        if led.sent % BATCH == 0 and k > 0:
-            _until(probe, lambda ns=(k - 1) * MS: _last_stamp(probe, '/effort_command') == ns,
-                   f'/effort_command at step {k - 1}', led, ('/controller/status', 'vslam_controller'))
-    last = k - 1
+            while not todo:
+                next_step()
+            valid(todo.pop(), k)
+            while not todo:
+                next_step()
+        if gate.sent % BATCH == 0:
+            sync()
+    # Clean steps up to a camera step after every input sent ahead: each topic's input for it comes after every bad
+    # message, so its status accounts for all of them.
+    last = (max(max(e, default=k) for e in early.values()) // 10 + 1) * 10
+    while k <= last:
+        while todo:
+            valid(todo.pop(), k)
+        next_step()
     st = probe.wait_for('/controller/status', lambda x: _stamp(x) == last * MS)
     vals = m.status_values(st, 'vslam_controller')
-    assert N_MESSAGES - 40 <= led.sent <= N_MESSAGES
+    assert N_MESSAGES - 40 <= gate.sent <= N_MESSAGES
 
-    led.check(_drops(vals), [f'/joint_states:{f}' for f in ('missing_joint', 'unknown_joint', 'repeated_joint',
-                                                             'value_count', 'nonfinite', 'stamp_negative',
-                                                             'stamp_repeated', 'stamp_older')]
-              + [f'/vslam/pose:{f}' for f in ('nonfinite_position', 'zero_quaternion', 'tiny_quaternion',
-                                               'nonfinite_quaternion', 'wrong_frame', 'stamp_repeated')]
-              + [f'/vslam/status:{f}' for f in ('other_status', 'bad_potential', 'bad_measurements',
-                                                 'stamp_repeated')])
+    topics = {js: ('missing_joint', 'unknown_joint', 'repeated_joint', 'value_count', 'nonfinite'),
+              ps: ('nonfinite_position', 'zero_quaternion', 'tiny_quaternion', 'nonfinite_quaternion', 'wrong_frame'),
+              vs: ('other_status', 'bad_potential', 'bad_measurements')}
+    gate.check(_drops(vals), [f'{t}:{f}' for t, kinds in topics.items() for f in kinds + STAMP_FAULTS
+                              + ('stamp_held', 'held')],
+               [f'{t}:{r}' for t in topics for r in ('malformed',) + STAMP_REASONS] + [f'{ps}:wrong_frame'])
+    assert vals['intrusions'] == '0' and vals['safe_mode'] == 'false'
     assert np.array_equal(m.parse_floats(vals['effort_limits']), TAU_MAX)
     _until(probe, lambda: _last_stamp(probe, '/effort_command') == last * MS, 'the last torque')
     cmds = probe.received['/effort_command']
-    assert [_stamp(c) // MS for c in cmds] == list(range(k))              # every step answered, once
+    assert [_stamp(c) // MS for c in cmds] == list(range(K0, last + 1))    # every step answered, once
     efforts = np.array([m.joint_vector(c, 'effort', NAMES) for c in cmds])
     assert all(list(c.name) == NAMES for c in cmds)
     assert np.all(np.isfinite(efforts))
@@ -387,7 +551,7 @@ def test_fuzzed_controller_drops_exactly_the_corrupt_inputs_and_keeps_every_torq
 # --------------------------------------------------------------------------- observer_node
 def _twist(m, rng, ns, corrupt):
     """/ee_twist; with ``corrupt`` 1-3 faults: a non-finite component (malformed), one beyond 1e3 (implausible),
-    a wrong frame. Returns (msg, faults, reason of the content and frame checks in the node's order)."""
+    a wrong frame. Returns (msg, faults, frame ok, reason of the content checks in the node's order)."""
     z = rng.normal(size=6) * 0.05
     faults = []
     if corrupt:
@@ -398,9 +562,8 @@ def _twist(m, rng, ns, corrupt):
         if 'nonfinite' in faults:
             z[int(rng.integers(6))] = rng.choice(NONFINITE)
     frame = rng.choice(('tool0', 'base_link', '')) if 'wrong_frame' in faults else 'camera'
-    reason = next((r for f, r in (('nonfinite', 'malformed'), ('implausible', 'implausible'),
-                                  ('wrong_frame', 'wrong_frame')) if f in faults), None)
-    return m.make_twist_stamped(ns, frame, z), faults, reason
+    content = 'malformed' if 'nonfinite' in faults else 'implausible' if 'implausible' in faults else None
+    return m.make_twist_stamped(ns, frame, z), faults, 'wrong_frame' not in faults, content
 
 
 CLOUD_MALFORMED = ('missing_field', 'float32_field', 'id_not_integer', 'big_endian', 'truncated', 'zero_point_step',
@@ -410,7 +573,7 @@ CLOUD_MALFORMED = ('missing_field', 'float32_field', 'id_not_integer', 'big_endi
 def _cloud(m, rng, ns, corrupt):
     """/landmarks; with ``corrupt`` 1-3 faults: the malformed ones of messages.point_cloud_to_arrays, a point beyond
     1e4 m (implausible), a wrong frame. Valid ones may be empty or carry uint32 ids.
-    Returns (msg, faults, reason of the content and frame checks in the node's order)."""
+    Returns (msg, faults, frame ok, reason of the content checks in the node's order)."""
     ids, pts = _camera_points(rng)
     faults = []
     if corrupt:
@@ -450,10 +613,9 @@ def _cloud(m, rng, ns, corrupt):
         msg.data = bytes(msg.data)[: int(rng.integers(0, len(msg.data)))]
     if 'zero_point_step' in faults:
         msg.point_step = 0
-    malformed = any(f in CLOUD_MALFORMED for f in faults)
-    reason = 'malformed' if malformed else 'implausible' if 'implausible' in faults else \
-        'wrong_frame' if 'wrong_frame' in faults else None
-    return msg, faults, reason
+    content = 'malformed' if any(f in CLOUD_MALFORMED for f in faults) else \
+        'implausible' if 'implausible' in faults else None
+    return msg, faults, 'wrong_frame' not in faults, content
 
 
 @pytest.mark.parametrize('idx', [12])
@@ -461,111 +623,156 @@ def test_fuzzed_observer_drops_exactly_the_corrupt_inputs_and_keeps_a_finite_est
     m = probe.m
     probe.start('observer_node', '-p', 'observer_node:mode:=realtime')
     rng = np.random.default_rng(2)
-    led = Ledger(probe)
+    gate = Gate(probe)
     dt = 1.0 / 1000.0
-    accepted = {'/ee_twist': [], '/landmarks': []}
+    tw, lm = '/ee_twist', '/landmarks'
+    accepted = {tw: [], lm: []}
+    sent = {tw: {}, lm: {}}            # topic → step → (message, key) accepted for it (for copies)
+    t_start = time.monotonic()
 
-    def next_ns(topic):
-        last = led.last.get(topic)
-        return 0 if last is None else last + MS * int(rng.integers(1, 3))
+    def window(topic):
+        """realtime: after the last step accepted on the topic, up to the wall bound (never below last + NEAR)."""
+        last = accepted[topic][-1] // MS if accepted[topic] else -1
+        return last + 1, last + NEAR
 
     def send(topic, corrupt_it):
-        maker = _twist if topic == '/ee_twist' else _cloud
-        ns = next_ns(topic)
-        msg, faults, reason = maker(m, rng, ns, corrupt_it and rng.random() < 0.6)
+        maker = _twist if topic == tw else _cloud
+        lo, hi = window(topic)
+        ns = (lo + int(rng.integers(0, 2))) * MS if accepted[topic] else 0
+        msg, faults, frame_ok, content = maker(m, rng, ns, corrupt_it and rng.random() < 0.6)
+        key = None if faults else object()
         if corrupt_it and (not faults or rng.random() < 0.3):
-            ns, fault = led.bad_stamp(rng, topic)
-            m.fill_stamp(msg.header.stamp, ns)
+            ns, fault = gate.bad_stamp(rng, topic, lo, hi, sent[topic], realtime=True)
             faults.append(fault)
-        if led.send(topic, msg, faults, reason) is None:
+            if fault == 'stamp_remembered' and frame_ok and content is None:
+                msg, key = sent[topic][ns // MS]             # that step's message again
+            else:
+                m.fill_stamp(msg.header.stamp, ns)
+        reason = gate.send(topic, msg, faults, [(lo, hi)], frame_ok, content, key)
+        if reason is None:
             assert not faults
             accepted[topic].append(ns)
+            sent[topic][ns // MS] = (msg, key)
         else:
             assert faults
 
     def sync():
         """A valid twist and cloud, and their answers: a pose at the twist's stamp, a status for the frame."""
-        send('/ee_twist', False)
-        send('/landmarks', False)
-        t, j = accepted['/ee_twist'][-1], accepted['/landmarks'][-1] // MS
+        send(tw, False)
+        send(lm, False)
+        t, j = accepted[tw][-1], accepted[lm][-1] // MS
         status = ('/vslam/status', 'vslam_observer')
-        _until(probe, lambda: _last_stamp(probe, '/vslam/pose') == t, f'/vslam/pose at {t}', led, status)
+        _until(probe, lambda: _last_stamp(probe, '/vslam/pose') == t, f'/vslam/pose at {t}', gate, status)
         _until(probe, lambda: probe.received['/vslam/status'] and m.parse_float(m.status_values(
             probe.received['/vslam/status'][-1], 'vslam_observer')['frame_stamp_s']) == j * dt, f'status of frame {j}',
-            led, status)
+            gate, status)
 
-    while led.sent < N_MESSAGES - 2:
-        send('/ee_twist' if rng.random() < 0.75 else '/landmarks', rng.random() < 0.45)
-        if led.sent % BATCH == 0:
+    sync()                         # a valid start: the wall bound starts at the first message accepted
+    while gate.sent < N_MESSAGES - 2:
+        topic = tw if rng.random() < 0.75 else lm
+        corrupt_it = rng.random() < 0.45
+        _retry(lambda topic=topic, corrupt_it=corrupt_it: send(topic, corrupt_it))
+        if gate.sent % BATCH == 0:
             sync()
     sync()
     vals = m.status_values(probe.received['/vslam/status'][-1], 'vslam_observer')
-    assert led.sent == N_MESSAGES
+    assert gate.sent == N_MESSAGES
+    # the model's realtime future: above any bound the node's wall clock reached (its newest step + elapsed + slack)
+    newest = max(accepted[tw][-1], accepted[lm][-1]) // MS
+    assert newest + (time.monotonic() - t_start) / dt + 250 < FAR
 
     drops = _drops(vals)
-    rejected = drops.pop('/landmarks:nonfinite_result', 0)         # accepted, then refused by the estimator
-    led.check(drops, [f'/ee_twist:{f}' for f in ('nonfinite', 'implausible', 'wrong_frame', 'stamp_negative',
-                                                  'stamp_repeated', 'stamp_older')]
-              + [f'/landmarks:{f}' for f in CLOUD_MALFORMED + ('implausible', 'wrong_frame', 'stamp_repeated')])
+    rejected = drops.pop(f'{lm}:nonfinite_result', 0)         # accepted, then refused by the estimator
+    gate.check(drops, [f'{tw}:{f}' for f in ('nonfinite', 'implausible', 'wrong_frame') + STAMP_FAULTS]
+               + [f'{lm}:{f}' for f in CLOUD_MALFORMED + ('implausible', 'wrong_frame') + STAMP_FAULTS],
+               [f'{t}:{r}' for t in (tw, lm) for r in ('malformed', 'implausible', 'wrong_frame') + STAMP_REASONS])
+    assert vals['intrusions'] == '0'
     statuses = probe.received['/vslam/status']
-    assert len(statuses) + rejected == len(accepted['/landmarks'])   # one status per frame used
+    assert len(statuses) + rejected == len(accepted[lm])      # one status per frame used
     poses = probe.received['/vslam/pose']
-    assert [_stamp(p) for p in poses] == accepted['/ee_twist']         # one pose per twist used, at its stamp
+    assert [_stamp(p) for p in poses] == accepted[tw]         # one pose per twist used, at its stamp
     for msg in poses:
-        R, p = m.pose_to_arrays(msg.pose)                              # raises on a non-finite pose
+        R, p = m.pose_to_arrays(msg.pose)                     # raises on a non-finite pose
         assert np.all(np.isfinite(R)) and np.all(np.abs(p) < 1e6)
 
 
 # --------------------------------------------------------------------------- landmark_node
+K0_POSE = 100      # landmark_node's first pose: no step before it is ever accepted
+
+
+def _raw(msg):
+    """The pose fields landmark_node's ledger digest is taken of."""
+    pos, ori = msg.pose.position, msg.pose.orientation
+    return pos.x, pos.y, pos.z, ori.x, ori.y, ori.z, ori.w
+
+
 @pytest.mark.parametrize('idx', [13])
 def test_fuzzed_landmark_node_drops_exactly_the_corrupt_poses(probe, landmark_node, idx):
     m = probe.m
     topic = '/ground_truth/ee_pose'
     rng = np.random.default_rng(3)
-    led = Ledger(probe)
+    gate = Gate(probe)
     frames = []                    # the stamps a frame must be published for
+    last = K0_POSE - 1             # the last step the gate took a pose for (before the first: any step goes)
+    clean = {}                     # step → the pose taken for it, if it was valid (for copies)
 
-    def next_k(camera=None):
-        last = led.last.get(topic)
-        k = -1 if last is None else last // MS
-        if camera or (camera is None and rng.random() < 0.2):
-            return (k // 10 + 1) * 10                        # the next camera step
-        return k + int(rng.integers(1, 10))
+    def window():
+        return (last + 1, last + 1) if last >= K0_POSE else (0, UNBOUNDED)
 
     def send(corrupt):
-        k = next_k()
+        """A pose for the awaited step, or (``corrupt``) a bad one. The node's order: frame, stamp, window, ledger
+        (it reads the pose only on camera steps, once the gate took it: a malformed pose there uses up its step;
+        elsewhere it is not read, not counted). A pose is sent again only as an exact copy of a valid one: the
+        digest is a hash() of the raw floats, and a NaN's hash is its object's (see the report)."""
+        nonlocal last
+        k = last + 1
         msg, content, wrong = _pose(m, rng, k * MS, corrupt and rng.random() < 0.6, p=P0 + rng.normal(size=3) * 0.01)
         faults = content + (['wrong_frame'] if wrong else [])
         if corrupt and (not faults or rng.random() < 0.3):
-            ns, fault = led.bad_stamp(rng, topic)
-            m.fill_stamp(msg.header.stamp, ns)
+            ns, fault = gate.bad_stamp(rng, topic, *window(), clean)
             faults.append(fault)
-        # The node's order: frame, stamp; then, on camera steps only (the pose is not read on the others),
-        # the pose itself. A malformed pose on a camera step has used up its stamp.
-        reason = led.send(topic, msg, faults, 'wrong_frame' if wrong else None)
-        if reason is None and k % 10 == 0:
-            if content:
-                led.expected[f'{topic}:malformed'] += 1
+            if fault == 'stamp_remembered' and not faults[:-1]:
+                msg = clean[ns // MS]                        # that step's pose again
             else:
-                frames.append(k * MS)
+                m.fill_stamp(msg.header.stamp, ns)
+        k = _stamp(msg) // MS
+        read = k % 10 == 0 and k >= 0                        # a camera step: the pose is read
+        reason = gate.send(topic, msg, faults, [window()], not wrong, 'malformed' if content and read else None,
+                           _raw(msg), read_after=True)
+        if gate.took:
+            assert k == last + 1
+            last = k
+            if not content:
+                clean[k] = msg
+                if read:
+                    frames.append(k * MS)
+        if corrupt:
+            assert faults and (reason is not None or (content and not read))
+        else:
+            assert reason is None
         return reason
 
     def sync():
-        k = next_k(camera=True)
-        assert led.send(topic, _pose(m, rng, k * MS, False)[0], []) is None
-        frames.append(k * MS)
-        _until(probe, lambda: _last_stamp(probe, '/landmarks') == k * MS,
-               lambda: f'/landmarks at step {k} (gate counts {dict(landmark_node.gate.drops)})', led)
+        """Valid poses up to the next camera step, and its frame."""
+        while True:
+            send(False)
+            if last % 10 == 0:
+                break
+        _until(probe, lambda: _last_stamp(probe, '/landmarks') == last * MS,
+               lambda: f'/landmarks at step {last} (gate counts {dict(landmark_node.gate.drops)})', gate)
 
-    while led.sent < N_MESSAGES - 1:
-        send(rng.random() < 0.45)
-        if led.sent % BATCH == 0:
+    sync()                         # a valid start: before the first pose any step is taken
+    while gate.sent < N_MESSAGES - 10:
+        corrupt = rng.random() < 0.45
+        _retry(lambda corrupt=corrupt: send(corrupt))
+        if gate.sent % BATCH == 0:
             sync()
     sync()
-    assert led.sent == N_MESSAGES
-    led.check(dict(landmark_node.gate.drops), [f'{topic}:{f}' for f in (
-        'nonfinite_position', 'zero_quaternion', 'tiny_quaternion', 'nonfinite_quaternion', 'wrong_frame',
-        'stamp_negative', 'stamp_repeated', 'stamp_older')])
+    assert N_MESSAGES - 10 <= gate.sent <= N_MESSAGES
+    gate.check(dict(landmark_node.gate.drops), [f'{topic}:{f}' for f in (
+        'nonfinite_position', 'zero_quaternion', 'tiny_quaternion', 'nonfinite_quaternion', 'wrong_frame')
+        + STAMP_FAULTS], [f'{topic}:{r}' for r in ('malformed', 'wrong_frame') + STAMP_REASONS])
+    assert not [i for i in landmark_node.guard.intrusions if i.kind == CONFLICT]
     clouds = probe.received['/landmarks']
     assert [_stamp(c) for c in clouds] == frames                     # a frame for each camera pose used, only
     for msg in clouds:

@@ -4,7 +4,10 @@
 directory (what Jazzy's ``ros2 bag record`` writes), with the QoS of the topic table so that
 ``ros2 bag play`` offers the same QoS as the live nodes. :func:`read_run_log` turns any rosbag2
 bag with the required topics back into a :class:`~vslam_control.metrics.RunLog`, so the replay
-reports metrics and figures through exactly the code path of the offline simulation.
+reports metrics and figures through exactly the code path of the offline simulation. It survives
+what an outside publisher or a restarted node leaves in a bag: a message that fails validation is
+skipped and counted per topic and reason, and of several messages with one stamp the first recorded
+is used, as a lockstep consumer did.
 
 Conversions of single messages are the duck-typed readers of :mod:`vslam_control.ros.messages`
 (they accept rosbags message objects as well as rclpy ones); this module only collects them and
@@ -15,6 +18,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from types import TracebackType
@@ -27,8 +32,6 @@ from .metrics import RunLog
 from .ros import topics as tp
 from .ros.messages import (
     MessageError,
-    joint_vector,
-    ns_from_stamp,
     parse_float,
     parse_floats,
     point_cloud_to_arrays,
@@ -169,102 +172,334 @@ def _bag_metadata(bag: Path) -> dict:
         return {}
 
 
+#: how far (in control steps) a lockstep message may be stamped ahead of the last /clock recorded before it: the
+#: recorder receives the writers' messages in an order that may differ by a step from the order they were sent
+AHEAD_OF_CLOCK_STEPS = 2
+
+
+def _run_params(bag: Path) -> dict:
+    """The shared (``/**``) parameters of the run from the params.yaml vslam_run keeps beside the data ({} if none)."""
+    try:
+        data = yaml.safe_load((bag / 'params.yaml').read_text())
+    except (OSError, yaml.YAMLError, UnicodeDecodeError):
+        return {}
+    shared = data.get('/**') if isinstance(data, dict) else None
+    shared = shared.get('ros__parameters') if isinstance(shared, dict) else None
+    return shared if isinstance(shared, dict) else {}
+
+
+def _step_ns(params: Mapping) -> int | None:
+    """The control step in ns as the nodes compute it (node_common.StepClock), None if the rate is not given."""
+    rate = params.get('control_rate_hz')
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
+        return None
+    step = int(round(1.0 / rate * 1e9))
+    return step if step >= 1 else None
+
+
+def _scrub(text: str, path: Path, shown: str) -> str:
+    """``text`` with every spelling of ``path`` replaced by the name the user gave (never a temporary folder)."""
+    for spelling in sorted({str(path), str(path.resolve())}, key=len, reverse=True):
+        text = text.replace(spelling, shown)
+    return text
+
+
 def _hold_index(stamps: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
     """Index of the latest sample with stamp <= each of ``t_ns`` (-1 if none): exact match or zero-order hold.
 
-    ``stamps`` must be sorted; for equal stamps the last one (the most recently received) wins.
+    ``stamps`` must be sorted and unique (:class:`_Streams` keeps one message per stamp).
     """
     return np.searchsorted(stamps, t_ns, side='right') - 1
 
 
-def _sorted_stream(stamps: list[int], *values: list) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Stamps and stacked values sorted by stamp (stable: receive order breaks ties)."""
-    s = np.asarray(stamps, dtype=np.int64)
-    order = np.argsort(s, kind='stable')
-    return s[order], [np.asarray(v)[order] if len(v) else np.asarray(v) for v in values]
+# ---- validation: every message the replay reads is checked; a message that fails is skipped and counted
+NS_PER_S = 1_000_000_000
+POSE_TOPICS = ('/ground_truth/ee_pose', '/controller/desired_pose', '/vslam/pose')
+CLOUD_TOPICS = ('/vslam/map', '/ground_truth/landmarks')
+#: Replay topics whose header frame is the scenario's base frame; the others (effort, statuses) have no fixed frame.
+BASE_FRAME_TOPICS = POSE_TOPICS + CLOUD_TOPICS
+#: Float-valued status keys the replay reads, and whether NaN is a legal value (the node's "not yet").
+_STATUS_FLOATS: dict[str, dict[str, bool]] = {
+    tp.OBSERVER_STATUS: {'potential': False},
+    tp.CONTROLLER_STATUS: {'potential': True, 'hold_release_time_s': True, 'window_start_s': False,
+                           'window_end_s': False},
+}
+
+
+class _Skip(Exception):
+    """A message the replay does not use; ``reason`` is its counter in ``info['skipped_messages']``."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+def _pose_payload(msg) -> tuple[np.ndarray, np.ndarray]:
+    o, t = msg.pose.orientation, msg.pose.position
+    if not all(math.isfinite(v) for v in (t.x, t.y, t.z, o.x, o.y, o.z, o.w)):
+        raise _Skip('non_finite')
+    try:
+        return pose_to_arrays(msg.pose)
+    except MessageError:
+        raise _Skip('bad_quaternion') from None
+
+
+def _effort_payload(msg) -> tuple[tuple[str, ...], np.ndarray]:
+    """(names, effort) of a JointState; the names are checked against the run's joints later."""
+    names = tuple(str(n) for n in msg.name)
+    effort = np.asarray(msg.effort, dtype=float)
+    if effort.shape != (len(names),):
+        raise _Skip('wrong_length')
+    if not np.all(np.isfinite(effort)):
+        raise _Skip('non_finite')
+    return names, effort
+
+
+def _parsed_float(text: str, nan_ok: bool) -> float:
+    try:
+        x = float(text)
+    except (TypeError, ValueError):
+        raise _Skip('unparsable') from None
+    if math.isinf(x) or (math.isnan(x) and not nan_ok):
+        raise _Skip('non_finite')
+    return x
+
+
+def _status_payload(name: str, msg) -> dict[str, str]:
+    """The KeyValues of the node's DiagnosticStatus; every value the replay reads must parse."""
+    values = status_values(msg, name)
+    if values is None:
+        raise _Skip('no_status_entry')
+    for key, nan_ok in _STATUS_FLOATS[name].items():
+        if key in values:
+            _parsed_float(values[key], nan_ok)
+    if 'jumped' in values and values['jumped'].strip().lower() not in ('true', 'false'):
+        raise _Skip('unparsable')
+    if 'jumps' in values and _int_or_none(values['jumps']) is None:
+        raise _Skip('unparsable')
+    if 'effort_limits' in values:
+        if any(_parsed_float(x, False) <= 0 for x in values['effort_limits'].split(',')):
+            raise _Skip('implausible')
+    return values
+
+
+def _cloud_payload(msg) -> tuple[np.ndarray, np.ndarray]:
+    try:
+        return point_cloud_to_arrays(msg)
+    except MessageError as exc:
+        text = str(exc)
+        reason = 'non_finite' if 'non-finite' in text else 'duplicate_ids' if 'duplicate' in text else 'malformed'
+        raise _Skip(reason) from None
+
+
+_PAYLOADS: dict[str, Callable[[object], object]] = {
+    **{name: _pose_payload for name in POSE_TOPICS},
+    '/effort_command': _effort_payload,
+    '/vslam/status': functools.partial(_status_payload, tp.OBSERVER_STATUS),
+    '/controller/status': functools.partial(_status_payload, tp.CONTROLLER_STATUS),
+    **{name: _cloud_payload for name in CLOUD_TOPICS},
+}
+
+
+def _most_common(items: Iterable) -> object | None:
+    """The most frequent item (the first seen on a tie), None if there is none."""
+    counts = Counter(items)
+    return counts.most_common(1)[0][0] if counts else None
 
 
 class _Streams:
-    """Per-topic accumulators filled in one pass over the bag; one handler call per message."""
+    """The replay topics of a bag, validated, in one pass over the bag plus one over what it kept.
 
-    def __init__(self) -> None:
-        self.poses: dict[str, tuple[list[int], list[np.ndarray], list[np.ndarray]]] = {
-            name: ([], [], []) for name in ('/ground_truth/ee_pose', '/controller/desired_pose', '/vslam/pose')}
-        self.joint_names: list[str] | None = None
-        self.tau_stamps: list[int] = []
-        self.tau: list[np.ndarray] = []
-        self.obs: list[tuple[int, dict[str, str]]] = []
-        self.ctl: list[tuple[int, dict[str, str]]] = []
-        self.map_msg = None
-        self.landmarks_msg = None
-        self.unnamed_status = 0
+    :meth:`add` (once per message, in recording order) decodes a message and applies the checks that need no
+    context: stamp (negative, nanosec out of range, off the control-step grid when the step is known), finite
+    values, array lengths, parsable status values. :meth:`finish` applies those that need the whole bag (the base
+    frame and the joint names, unless params.yaml gives them) and keeps, per topic and stamp, the first valid
+    message in recording order: what a lockstep consumer uses, which drops a later message for a step it has
+    consumed already as stale. A later message with the same stamp is counted ``duplicate`` (identical bytes) or
+    ``conflicting_stamp`` (different content). Every message that is not used is counted per topic and reason
+    in :attr:`skipped`.
+    """
 
-    def handler(self, topic: str) -> Callable[[object], None]:
-        if topic in self.poses:
-            stamps, rots, pos = self.poses[topic]
+    def __init__(self, params: Mapping | None = None) -> None:
+        params = params or {}
+        self.step_ns = _step_ns(params)
+        frame = params.get('base_frame')
+        self.base_frame: str | None = frame if isinstance(frame, str) and frame else None
+        self.base_frame_from = 'params.yaml' if self.base_frame else None
+        self.joint_names: list[str] = []
+        self.joint_names_from: str | None = None
+        self.records: dict[str, list[tuple[int, str, object, bytes]]] = {name: [] for name in REPLAY_TYPES}
+        self.kept: dict[str, list[tuple[int, object]]] = {name: [] for name in REPLAY_TYPES}
+        self.skipped: dict[str, Counter] = {}
+        self.conflicting_stamps: dict[str, int] = {}
+        #: lockstep bags: the newest /clock recorded so far (None: no rule, e.g. realtime)
+        self.clock_ns: int | None = None
 
-            def pose(msg) -> None:
-                r, p = pose_to_arrays(msg.pose)
-                stamps.append(ns_from_stamp(msg.header.stamp))
-                rots.append(r)
-                pos.append(p)
-            return pose
-        if topic == '/effort_command':
-            return self._effort
-        if topic == '/vslam/status':
-            return functools.partial(self._status, self.obs, tp.OBSERVER_STATUS)
-        if topic == '/controller/status':
-            return functools.partial(self._status, self.ctl, tp.CONTROLLER_STATUS)
-        if topic == '/vslam/map':
-            return self._map
-        if topic == '/ground_truth/landmarks':
-            return self._landmarks
-        raise KeyError(topic)
+    def clock(self, raw: bytes) -> None:
+        """A recorded /clock message (lockstep bags): the simulated time the pipeline had reached. The chain only
+        advances one step at a time (the simulator's), so an outsider's /clock cannot move it ahead."""
+        if len(raw) < 12 or self.step_ns is None:
+            return
+        ns = int.from_bytes(raw[4:8], 'little', signed=True) * NS_PER_S + int.from_bytes(raw[8:12], 'little')
+        if (self.clock_ns is None and ns >= 0) or (self.clock_ns is not None
+                                                   and 0 < ns - self.clock_ns <= self.step_ns):
+            self.clock_ns = ns
 
-    def _effort(self, msg) -> None:
-        if self.joint_names is None:
-            self.joint_names = [str(n) for n in msg.name]
-        self.tau.append(joint_vector(msg, 'effort', self.joint_names))
-        self.tau_stamps.append(ns_from_stamp(msg.header.stamp))
+    def skip(self, topic: str, reason: str) -> None:
+        self.skipped.setdefault(topic, Counter())[reason] += 1
 
-    def _status(self, out: list, name: str, msg) -> None:
-        values = status_values(msg, name)
-        if values is None:
-            self.unnamed_status += 1
+    def add(self, topic: str, raw: bytes, deserialize: Callable[[], object]) -> None:
+        """Decode and check one message (``deserialize`` decodes ``raw``); a failing one is counted, not kept."""
+        try:
+            try:
+                msg = deserialize()
+                stamp = msg.header.stamp
+                sec, nsec, frame = int(stamp.sec), int(stamp.nanosec), str(msg.header.frame_id)
+            except Exception:       # noqa: BLE001 - whatever the CDR decoder raises: the bytes are not a message
+                raise _Skip('undecodable') from None
+            if not 0 <= nsec < NS_PER_S:
+                raise _Skip('bad_stamp')
+            ns = sec * NS_PER_S + nsec
+            if ns < 0:
+                raise _Skip('negative_stamp')
+            if self.step_ns is not None and ns % self.step_ns:
+                raise _Skip('off_grid')
+            if self.clock_ns is not None and ns > self.clock_ns + AHEAD_OF_CLOCK_STEPS * self.step_ns:
+                raise _Skip('ahead_of_clock')
+            try:
+                payload = _PAYLOADS[topic](msg)
+            except (MessageError, ValueError, TypeError, AttributeError):
+                raise _Skip('malformed') from None
+        except _Skip as skip:
+            self.skip(topic, skip.reason)
+            return
+        self.records[topic].append((ns, frame, payload, bytes(raw)))
+
+    def finish(self) -> None:
+        """Checks that need the whole bag, then the first valid message per stamp; frees the raw records."""
+        if self.base_frame is None:
+            self.base_frame = _most_common(rec[1] for name in BASE_FRAME_TOPICS for rec in self.records[name])
+            self.base_frame_from = 'most messages' if self.base_frame is not None else None
+        declared = _most_common(names for names in (
+            tuple(n.strip() for n in rec[2].get('joint_names', '').split(',') if n.strip())
+            for rec in self.records['/controller/status']) if names)
+        if declared is not None:
+            self.joint_names, self.joint_names_from = list(declared), 'controller status'
         else:
-            out.append((ns_from_stamp(msg.header.stamp), values))
+            sent = _most_common(rec[2][0] for rec in self.records['/effort_command'])
+            if sent is not None:
+                self.joint_names, self.joint_names_from = list(sent), 'most /effort_command messages'
+        for topic, records in self.records.items():
+            first: dict[int, tuple[object, bytes]] = {}
+            conflicting: set[int] = set()
+            for ns, frame, payload, raw in records:
+                try:
+                    if topic in BASE_FRAME_TOPICS and frame != self.base_frame:
+                        raise _Skip('wrong_frame')
+                    if topic == '/effort_command':
+                        payload = self._ordered_effort(*payload)
+                    elif topic == '/controller/status':
+                        self._check_declared_joints(payload)
+                except _Skip as skip:
+                    self.skip(topic, skip.reason)
+                    continue
+                if ns in first:
+                    if first[ns][1] == raw:
+                        self.skip(topic, 'duplicate')
+                    else:
+                        self.skip(topic, 'conflicting_stamp')
+                        conflicting.add(ns)
+                    continue
+                first[ns] = (payload, raw)
+            self.kept[topic] = sorted(((ns, kept[0]) for ns, kept in first.items()), key=lambda item: item[0])
+            if conflicting:
+                self.conflicting_stamps[topic] = len(conflicting)
+        self.records = {}
 
-    def _map(self, msg) -> None:
-        self.map_msg = msg
+    def _ordered_effort(self, names: tuple[str, ...], effort: np.ndarray) -> np.ndarray:
+        """The effort in the order of the run's joints; the message may list them in any order."""
+        if list(names) == self.joint_names:
+            return effort
+        if len(set(names)) != len(names) or set(names) != set(self.joint_names):
+            raise _Skip('wrong_names')
+        index = {n: i for i, n in enumerate(names)}
+        return effort[[index[n] for n in self.joint_names]]
 
-    def _landmarks(self, msg) -> None:
-        self.landmarks_msg = msg
+    def _check_declared_joints(self, values: dict[str, str]) -> None:
+        names = [n.strip() for n in values.get('joint_names', '').split(',') if n.strip()]
+        if names and sorted(names) != sorted(self.joint_names):
+            raise _Skip('wrong_names')
+        limits = values.get('effort_limits')
+        if limits and self.joint_names and len(limits.split(',')) != len(self.joint_names):
+            raise _Skip('wrong_length')
+
+    def stamps(self, topic: str) -> np.ndarray:
+        return np.array([ns for ns, _ in self.kept[topic]], dtype=np.int64)
+
+    def poses(self, topic: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(stamps, R (n,3,3), p (n,3)) of a pose topic, by stamp."""
+        kept = self.kept[topic]
+        rots = np.array([payload[0] for _, payload in kept], dtype=float).reshape(-1, 3, 3)
+        pos = np.array([payload[1] for _, payload in kept], dtype=float).reshape(-1, 3)
+        return self.stamps(topic), rots, pos
+
+    def status(self, topic: str) -> list[tuple[int, dict[str, str]]]:
+        return list(self.kept[topic])
+
+    def latest(self, topic: str):
+        """The payload of the valid message with the latest stamp (None if there is none)."""
+        return self.kept[topic][-1][1] if self.kept[topic] else None
+
+    def warnings(self) -> list[str]:
+        out = []
+        for topic, reasons in sorted(self.skipped.items()):
+            n = sum(reasons.values())
+            out.append(f"skipped {n} message{'' if n == 1 else 's'} on {topic} ({_reasons_text(reasons)})")
+        for topic, n in sorted(self.conflicting_stamps.items()):
+            out.append(f"{n} {'stamp' if n == 1 else 'stamps'} of {topic} {'has' if n == 1 else 'have'} conflicting "
+                       'messages: the first recorded is used; the bag holds no publisher id per message, so they '
+                       'cannot be attributed')
+        return out
 
 
-def _open_reader(bag: Path):
-    """An opened AnyReader, or ConfigError with a one-line reason (never a rosbags traceback)."""
+def _reasons_text(reasons: Mapping[str, int]) -> str:
+    return ', '.join(f'{reason}: {n}' for reason, n in sorted(reasons.items()))
+
+
+def _open_reader(bag: Path, shown: str | None = None):
+    """An opened AnyReader, or ConfigError with a one-line reason (never a rosbags traceback).
+
+    ``shown`` is the name the messages give the bag (default: ``bag``), so that a temporary copy is never named."""
     from rosbags.highlevel import AnyReader, AnyReaderError
     from rosbags.rosbag2 import ReaderError
 
+    shown = str(bag) if shown is None else shown
     if not bag.exists():
-        raise ConfigError('bag', f'{bag} does not exist')
+        raise ConfigError('bag', f'{shown} does not exist')
     if not bag.is_dir() or not (bag / 'metadata.yaml').is_file():
-        raise ConfigError('bag', f'{bag} is not a rosbag2 directory (no metadata.yaml)')
+        raise ConfigError('bag', f'{shown} is not a rosbag2 directory (no metadata.yaml)')
     try:
         reader = AnyReader([bag], default_typestore=_typestore())
         reader.open()
     except (AnyReaderError, ReaderError, OSError, KeyError, ValueError) as exc:
         detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError('bag', f'cannot open {bag}: {detail}') from None
+        raise ConfigError('bag', f'cannot open {shown}: {_scrub(detail, bag, shown)}') from None
     return reader
 
 
-def _read_streams(bag: Path, require: bool = True) -> tuple[_Streams, dict[str, int], dict[str, str]]:
-    """Decode the replay topics of ``bag``: (streams, message count per topic, type per topic)."""
+def _read_streams(bag: Path, require: bool = True, shown: str | None = None,
+                  params: Mapping | None = None) -> tuple[_Streams, dict[str, int], dict[str, str]]:
+    """Decode and validate the replay topics of ``bag``: (streams, message count per topic, type per topic).
+
+    Raises ConfigError naming ``shown`` (default: ``bag``) if the bag cannot be opened or read, lacks a required
+    topic (with ``require``) or has a replay topic only in a wrong type. A single message that fails to decode or
+    to validate is not an error: it is counted in ``streams.skipped``.
+    """
     from rosbags.highlevel import AnyReaderError
     from rosbags.rosbag2 import ReaderError
 
-    reader = _open_reader(bag)
+    shown = str(bag) if shown is None else shown
+    reader = _open_reader(bag, shown)
     try:
         counts: dict[str, int] = {}
         types: dict[str, str] = {}
@@ -273,38 +508,42 @@ def _read_streams(bag: Path, require: bool = True) -> tuple[_Streams, dict[str, 
             types.setdefault(conn.topic, conn.msgtype)
         missing = [name for name in tp.REPLAY_REQUIRED if name not in counts or counts[name] == 0]
         if missing and require:
-            raise ConfigError('bag', f"bag {bag} lacks topics: {', '.join(missing)} "
+            raise ConfigError('bag', f"bag {shown} lacks topics: {', '.join(missing)} "
                               f"(has: {', '.join(sorted(counts)) or 'nothing'})")
+        right = {c.topic for c in reader.connections if REPLAY_TYPES.get(c.topic) == c.msgtype}
         wrong = [f'{c.topic} is {c.msgtype}, expected {REPLAY_TYPES[c.topic]}' for c in reader.connections
-                 if c.topic in REPLAY_TYPES and c.msgtype != REPLAY_TYPES[c.topic]]
+                 if c.topic in REPLAY_TYPES and c.topic not in right]
         if wrong:
-            raise ConfigError('bag', f"bag {bag} has topics of the wrong type: {'; '.join(wrong)}")
-        streams = _Streams()
+            raise ConfigError('bag', f"bag {shown} has topics of the wrong type: {'; '.join(wrong)}")
+        streams = _Streams(params)
         wanted = [c for c in reader.connections if c.topic in REPLAY_TYPES]
-        handlers = {c.id: (streams.handler(c.topic), c.msgtype) for c in wanted}
+        # Lockstep: no message of the pipeline is stamped ahead of the simulated time it has reached, by more than
+        # the recorder's reordering between writers; an outsider's message stamped further ahead is skipped
+        # (ahead_of_clock) before it could win its stamp over the real one recorded later.
+        mode = ((_bag_metadata(bag).get('custom_data') or {}).get('mode') if (bag / 'metadata.yaml').is_file()
+                else None)
+        clocks = [c for c in reader.connections if c.topic == '/clock' and c.msgtype == 'rosgraph_msgs/msg/Clock'] \
+            if mode == 'lockstep' else []
+        typed = {c.id: c.msgtype == REPLAY_TYPES[c.topic] for c in wanted}
         deserialize = reader.deserialize
         where = 'before the first message'
         try:
-            for conn, ts, raw in reader.messages(connections=wanted):
+            for conn, ts, raw in reader.messages(connections=wanted + clocks):
                 where = f'in a {conn.topic} message at bag time {ts} ns'
-                handle, msgtype = handlers[conn.id]
-                handle(deserialize(raw, msgtype))
-        except (MessageError, AnyReaderError, ReaderError, AttributeError, TypeError, KeyError) as exc:
-            raise ConfigError('bag', f'{bag}: cannot decode {where}: {exc}') from None
+                if conn.topic == '/clock':
+                    streams.clock(raw)
+                    continue
+                if not typed[conn.id]:               # a second connection of another type beside the right one
+                    streams.skip(conn.topic, 'wrong_type')
+                    continue
+                streams.add(conn.topic, raw, functools.partial(deserialize, raw, conn.msgtype))
+        except (AnyReaderError, ReaderError, OSError) as exc:
+            detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ConfigError('bag', f'{shown}: cannot read {where}: {_scrub(detail, bag, shown)}') from None
+        streams.finish()
         return streams, counts, types
     finally:
         reader.close()
-
-
-def _stack_poses(entry: tuple[list[int], list[np.ndarray], list[np.ndarray]]):
-    stamps, rots, pos = entry
-    s, (r, p) = _sorted_stream(stamps, rots, pos)
-    return s, r.reshape(-1, 3, 3), p.reshape(-1, 3)
-
-
-def _sorted_status(status: list[tuple[int, dict[str, str]]]) -> list[tuple[int, dict[str, str]]]:
-    """Status messages by stamp (stable: receive order breaks ties, so 'last' means last published)."""
-    return sorted(status, key=lambda item: item[0])
 
 
 def _status_column(status: list[tuple[int, dict[str, str]]], key: str) -> list[str | None]:
@@ -321,6 +560,47 @@ def _last_value(status: list[tuple[int, dict[str, str]]], key: str) -> str | Non
         if key in values:
             return values[key]
     return None
+
+
+def _foreign_publishers(bag: Path, warnings: list[str]) -> dict[str, list[dict]] | None:
+    """``foreign_publishers`` of the run report in the bag (topic → publishers vslam_run saw in the graph that the
+    topic table does not name), with one warning per topic; None if the report or the key is absent."""
+    import json
+
+    path = bag / 'vslam_run_report.json'
+    if not path.is_file():
+        return None
+    try:
+        report = json.loads(path.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        warnings.append('vslam_run_report.json in the bag is unreadable: unexpected publishers, if any, are unknown')
+        return None
+    if not isinstance(report, dict) or 'foreign_publishers' not in report:
+        return None
+    given = report['foreign_publishers']
+    out: dict[str, list[dict]] = {}
+    malformed = 0
+    for topic, publishers in (given.items() if isinstance(given, dict) else ()):
+        for pub in publishers if isinstance(publishers, list) else [publishers]:
+            if not isinstance(pub, dict) or not isinstance(pub.get('node'), str):
+                malformed += 1
+                continue
+            seen = pub.get('first_seen_s')
+            seen = float(seen) if isinstance(seen, (int, float)) and not isinstance(seen, bool) \
+                and math.isfinite(seen) else None
+            out.setdefault(str(topic), []).append(
+                {'node': pub['node'], 'namespace': str(pub.get('namespace') or '/'), 'first_seen_s': seen})
+    if malformed or not isinstance(given, dict):
+        warnings.append('vslam_run_report.json: foreign_publishers has malformed entries (ignored)')
+    for topic, pubs in sorted(out.items()):
+        one = len(pubs) == 1
+        who = ', '.join(f"'{p['node']}' ({p['namespace']})" for p in pubs)
+        seen = [p['first_seen_s'] for p in pubs if p['first_seen_s'] is not None]
+        when = f' (first seen at {min(seen):g} s)' if seen else ''
+        what, verb = ('an unexpected publisher', 'was') if one else ('unexpected publishers', 'were')
+        warnings.append(f'messages on {topic} recorded while {what} {who} {verb} in the graph cannot be '
+                        f'attributed{when}')
+    return dict(sorted(out.items()))
 
 
 # --------------------------------------------------------------------------- damaged bags
@@ -376,13 +656,14 @@ def repair_bag(bag_dir: str | Path) -> dict:
     import shutil
     import tempfile
 
+    shown = os.fspath(bag_dir)
     bag = Path(bag_dir)
     mcap_path = _single_mcap(bag)
     if mcap_path is None:
-        raise ConfigError('bag', f'{bag}: no single .mcap file to repair')
+        raise ConfigError('bag', f'{shown}: no single .mcap file to repair')
     if (bag / 'metadata.yaml').is_file():
         try:
-            _read_streams(bag, require=False)
+            _read_streams(bag, require=False, shown=shown)
             return {'repaired': False, 'reason': 'the bag is readable as it is'}
         except ConfigError:
             pass
@@ -390,7 +671,12 @@ def repair_bag(bag_dir: str | Path) -> dict:
         if (bag / 'metadata.yaml').is_file() else None
     with tempfile.TemporaryDirectory(dir=bag.parent, prefix='.repair_') as tmp:
         new = Path(tmp) / 'bag'
-        info = rebuild_bag(mcap_path, new, custom)
+        try:
+            info = rebuild_bag(mcap_path, new, custom)
+        except (ConfigError, KeyError, ValueError, OSError) as exc:      # never name the temporary copy
+            detail = _scrub(str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__,
+                            new, shown)
+            raise ConfigError('bag', f'{shown}: cannot rebuild {mcap_path.name}: {detail}') from None
         orig = mcap_path.with_name(mcap_path.name + '.orig')
         mcap_path.rename(orig)
         (bag / 'metadata.yaml').unlink(missing_ok=True)
@@ -418,49 +704,73 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
 
     Sample times are the ground-truth stamps. Desired pose, estimate and effort are aligned to them by
     stamp: an exact match in lockstep, otherwise the latest earlier message (zero-order hold, realtime
-    runs); leading samples before every stream has a message are dropped. ``info`` holds the message
-    count per topic, the scenario, the bag metadata (storage, version, custom_data), how many samples
-    needed the hold per stream and warnings about missing status fields (filled with safe defaults).
-    Raises ConfigError (one line) for a path that is not a bag, missing topics or undecodable messages.
+    runs); leading samples before every stream has a message are dropped.
+
+    Every message is validated first (see :class:`_Streams`): one that does not decode, has a negative stamp or
+    one off the control-step grid (the step is known from the params.yaml vslam_run keeps in the bag), non-finite
+    values, wrong array lengths, joint names other than the run's, a frame other than the base frame on the pose
+    and map topics, or status values that do not parse, is skipped and counted per topic and reason; of several
+    messages with one stamp the first recorded is used (what a lockstep consumer used) and the later ones are
+    counted ``duplicate`` or ``conflicting_stamp``. ``info`` holds the message count per topic, the scenario, the
+    bag metadata (storage, version, custom_data), how many samples needed the hold per stream, the skipped
+    messages (``skipped_messages``: {topic: {reason: count}}), stamps with conflicting messages, the unexpected
+    publishers the run report names (``foreign_publishers``, only if it has the key) and ``warnings`` (one line
+    each: skipped messages per topic, conflicting stamps, unexpected publishers, missing status fields filled with
+    safe defaults). Raises ConfigError (one line, naming the bag as given) for a path that is not a bag, missing
+    topics, or a required topic without a single valid message.
     """
     import tempfile
 
+    shown = os.fspath(bag_dir)
     bag = Path(bag_dir)
+    params = _run_params(bag) if bag.is_dir() else {}
     recovered = None
     with tempfile.TemporaryDirectory(prefix='vslam_replay_') as tmp:
         damaged = _single_mcap(bag) is not None and not (bag / 'metadata.yaml').is_file()
         if not damaged:
             try:
-                streams, counts, types = _read_streams(bag)
+                streams, counts, types = _read_streams(bag, shown=shown, params=params)
             except ConfigError as exc:
                 if 'lacks topics' in exc.message or 'wrong type' in exc.message or _single_mcap(bag) is None:
                     raise
                 damaged = True
         if damaged:
             # No metadata (recorder killed) or an unreadable file: read what the MCAP file still holds.
-            recovered = rebuild_bag(_single_mcap(bag), Path(tmp) / 'recovered')
+            mcap_path = _single_mcap(bag)
+            copy = Path(tmp) / 'recovered'
+            try:
+                recovered = rebuild_bag(mcap_path, copy)
+            except (ConfigError, KeyError, ValueError, OSError) as exc:
+                detail = _scrub(str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__,
+                                copy, shown)
+                raise ConfigError('bag', f'{shown}: cannot recover {mcap_path.name}: {detail}') from None
             if recovered['messages'] == 0:
-                raise ConfigError('bag', f'{bag}: nothing readable in {_single_mcap(bag).name}')
-            streams, counts, types = _read_streams(Path(tmp) / 'recovered')
+                raise ConfigError('bag', f'{shown}: nothing readable in {mcap_path.name}')
+            streams, counts, types = _read_streams(copy, shown=shown, params=params)
+    empty = [name for name in tp.REPLAY_REQUIRED if not streams.kept[name]]
+    if empty:
+        raise ConfigError('bag', f'{shown}: no valid message left on ' + '; '.join(
+            f"{name} ({sum(streams.skipped.get(name, {}).values())} skipped: "
+            f"{_reasons_text(streams.skipped.get(name, {})) or 'none recorded'})" for name in empty))
     meta = _bag_metadata(bag) if (bag / 'metadata.yaml').is_file() else {}
     custom = meta.get('custom_data') or {}
     custom = {str(k): str(v) for k, v in custom.items()} if isinstance(custom, dict) else {}
     warnings: list[str] = []
+    foreign = _foreign_publishers(bag, warnings)
+    warnings += streams.warnings()
 
-    gt_ns, r_true, p_true = _stack_poses(streams.poses['/ground_truth/ee_pose'])
-    keep_last = np.append(gt_ns[1:] != gt_ns[:-1], True)         # duplicate stamps: the last received wins
-    gt_ns, r_true, p_true = gt_ns[keep_last], r_true[keep_last], p_true[keep_last]
-    des_ns, r_des, p_des = _stack_poses(streams.poses['/controller/desired_pose'])
-    hat_ns, r_hat, p_hat = _stack_poses(streams.poses['/vslam/pose'])
-    tau_ns, (tau,) = _sorted_stream(streams.tau_stamps, streams.tau)
-    names = streams.joint_names or []
-    tau = tau.reshape(len(tau_ns), len(names))
+    gt_ns, r_true, p_true = streams.poses('/ground_truth/ee_pose')
+    des_ns, r_des, p_des = streams.poses('/controller/desired_pose')
+    hat_ns, r_hat, p_hat = streams.poses('/vslam/pose')
+    tau_ns = streams.stamps('/effort_command')
+    names = streams.joint_names
+    tau = np.array([v for _, v in streams.kept['/effort_command']], dtype=float).reshape(len(tau_ns), len(names))
 
     aligned = {'/controller/desired_pose': _hold_index(des_ns, gt_ns), '/vslam/pose': _hold_index(hat_ns, gt_ns),
                '/effort_command': _hold_index(tau_ns, gt_ns)}
     first = max(int(np.argmax(idx >= 0)) if np.any(idx >= 0) else len(gt_ns) for idx in aligned.values())
     if first >= len(gt_ns):
-        raise ConfigError('bag', f'{bag}: no ground-truth stamp has a desired pose, estimate and effort at or '
+        raise ConfigError('bag', f'{shown}: no ground-truth stamp has a desired pose, estimate and effort at or '
                           f'before it (stamps {gt_ns[0]}..{gt_ns[-1]} ns)')
     t_ns = gt_ns[first:]
     idx = {k: v[first:] for k, v in aligned.items()}
@@ -469,7 +779,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     t = t_ns / 1e9
 
     # Observer potential: at the sample with the status stamp (or the latest earlier one), NaN elsewhere.
-    obs = _sorted_status(streams.obs)
+    obs = streams.status('/vslam/status')
     obs_ns = np.array([ns for ns, _ in obs], dtype=np.int64)
     obs_u = np.array([parse_float(v or '') for v in _status_column(obs, 'potential')], dtype=float)
     observer_potential = np.full(len(t_ns), math.nan)
@@ -478,7 +788,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     observer_potential[at[ok]] = obs_u[ok]            # ascending stamps: the last status of a sample wins
 
     # Controller potential and everything else of the controller status: last message at or before each sample.
-    ctl = _sorted_status(streams.ctl)
+    ctl = streams.status('/controller/status')
     ctl_ns = np.array([ns for ns, _ in ctl], dtype=np.int64)
     ctl_u = np.array([parse_float(v or '') for v in _status_column(ctl, 'potential')], dtype=float)
     controller_potential = np.full(len(t_ns), math.nan)
@@ -492,24 +802,14 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
         warnings.append(f'controller status has no valid window ({window_text}); using the whole run')
         window = (float(t[0]), float(t[-1]))
 
-    tau_max = _effort_limits(ctl, names, warnings)
+    tau_max = _effort_limits(ctl, names, warnings, shown)
     hold = [parse_float(v) for v in _status_column(ctl, 'hold_release_time_s') if v is not None]
     hold = [h for h in hold if math.isfinite(h)]
 
-    map_estimate = None
-    if streams.map_msg is not None:
-        try:
-            ids, pts = point_cloud_to_arrays(streams.map_msg)
-        except MessageError as exc:
-            raise ConfigError('bag', f'{bag}: bad /vslam/map message: {exc}') from None
-        map_estimate = pts[np.argsort(ids, kind='stable')]
-
-    landmarks = None
-    if streams.landmarks_msg is not None:
-        try:
-            landmarks = point_cloud_to_arrays(streams.landmarks_msg)[1]   # in the order the landmark node has them
-        except MessageError as exc:
-            raise ConfigError('bag', f'{bag}: bad /ground_truth/landmarks message: {exc}') from None
+    latest_map = streams.latest('/vslam/map')
+    map_estimate = None if latest_map is None else latest_map[1][np.argsort(latest_map[0], kind='stable')]
+    latest_landmarks = streams.latest('/ground_truth/landmarks')
+    landmarks = None if latest_landmarks is None else latest_landmarks[1]    # in the order the landmark node has them
 
     scenario = custom.get(SCENARIO_KEY) or bag.resolve().name
     log = RunLog(
@@ -523,16 +823,13 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     try:
         log.validate()
     except ValueError as exc:
-        raise ConfigError('bag', f'{bag}: inconsistent run: {exc}') from None
-    if streams.unnamed_status:
-        warnings.append(f'{streams.unnamed_status} status messages without a '
-                        f'{tp.OBSERVER_STATUS}/{tp.CONTROLLER_STATUS} entry were ignored')
+        raise ConfigError('bag', f'{shown}: inconsistent run: {exc}') from None
     if recovered is not None:
         warnings.append(f"bag is damaged (no metadata.yaml or a truncated file): read the {recovered['messages']} "
                         "messages its MCAP file still holds; `vslam_replay --repair` makes it a complete bag again")
     info = {
         'recovered': recovered,
-        'bag': str(bag),
+        'bag': shown,
         'scenario': scenario,
         'scenario_from': 'custom_data' if custom.get(SCENARIO_KEY) else 'directory name',
         'custom_data': custom,
@@ -544,12 +841,18 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
         'samples': int(len(t_ns)),
         'dropped_leading_samples': int(first),
         'held_samples': held,
-        'observer_status_messages': len(streams.obs),
-        'controller_status_messages': len(streams.ctl),
+        'observer_status_messages': len(obs),
+        'controller_status_messages': len(ctl),
         'observer_jumps_reported': _int_or_none(_last_value(obs, 'jumps')),
         'controller_jumps_reported': _int_or_none(_last_value(ctl, 'jumps')),
+        'skipped_messages': {name: dict(sorted(r.items())) for name, r in sorted(streams.skipped.items())},
+        'conflicting_stamps': dict(sorted(streams.conflicting_stamps.items())),
+        'checks': {'base_frame': streams.base_frame, 'base_frame_from': streams.base_frame_from,
+                   'step_ns': streams.step_ns, 'joint_names_from': streams.joint_names_from},
         'warnings': warnings,
     }
+    if foreign is not None:
+        info['foreign_publishers'] = foreign
     return log, info
 
 
@@ -560,7 +863,8 @@ def _int_or_none(text: str | None) -> int | None:
         return None
 
 
-def _effort_limits(ctl: list[tuple[int, dict[str, str]]], names: list[str], warnings: list[str]) -> np.ndarray:
+def _effort_limits(ctl: list[tuple[int, dict[str, str]]], names: list[str], warnings: list[str],
+                   shown: str = 'bag') -> np.ndarray:
     """tau_max ordered like the effort columns; +inf (never saturated) with a warning if the status lacks it."""
     limits = parse_floats(_last_value(ctl, 'effort_limits') or '')
     status_names = [n.strip() for n in (_last_value(ctl, 'joint_names') or '').split(',') if n.strip()]
@@ -570,7 +874,7 @@ def _effort_limits(ctl: list[tuple[int, dict[str, str]]], names: list[str], warn
         return np.full(len(names), math.inf)
     if status_names and status_names != names:
         if sorted(status_names) != sorted(names):
-            raise ConfigError('bag', f'controller status joint_names {status_names} differ from the '
+            raise ConfigError('bag', f'{shown}: controller status joint_names {status_names} differ from the '
                               f'/effort_command joints {names}')
         limits = limits[[status_names.index(n) for n in names]]
     return limits

@@ -14,7 +14,8 @@ from .common import prepare_out_dir, run_tool, write_run_outputs
 
 #: Keys of the metrics.json ``run`` block taken from the read_run_log info (JSON-safe, short).
 _RUN_KEYS = ('bag', 'storage', 'version', 'scenario_from', 'samples', 'dropped_leading_samples', 'held_samples',
-             'observer_jumps_reported', 'controller_jumps_reported', 'message_counts', 'warnings')
+             'observer_jumps_reported', 'controller_jumps_reported', 'message_counts', 'skipped_messages',
+             'conflicting_stamps', 'foreign_publishers', 'checks', 'warnings')
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import yaml
 
-from ..config import BORROWED, SHARED, copy_value, load_scenario
+from ..config import BORROWED, SHARED, copy_value, load_scenario, trusted_publishers
 from ..errors import ConfigError
 from .common import run_tool
 
@@ -70,6 +70,7 @@ def fastdds_profile(own_ip: str | None = None, peers: tuple[str, ...] = ()) -> s
             <count>20</count>
             <period><sec>0</sec><nanosec>100000000</nanosec></period>
           </initialAnnouncements>
+          <leaseDuration><sec>3</sec><nanosec>0</nanosec></leaseDuration>
           <leaseAnnouncement><sec>0</sec><nanosec>500000000</nanosec></leaseAnnouncement>
         </discovery_config>
       </builtin>
@@ -115,6 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--netns', action='store_true',
                     help='two-host rehearsal: run observer_node and controller_node in a new network namespace '
                          'joined to this one by a veth pair, all DDS traffic between them over that link (root)')
+    ap.add_argument('--isolate', action=argparse.BooleanOptionalAction, default=None,
+                    help='run everything in a private network namespace (lo only) with its own /dev/shm, so that no '
+                         'process outside the run can discover or publish into it (default: isolated where the '
+                         'machine allows it, else one warning; not with --netns). See cli/isolate.py')
     return ap
 
 
@@ -265,6 +270,68 @@ def _die_with_parent() -> None:
         pass
 
 
+class IntrusionMonitor:
+    """vslam_run's own watch on the run's graph (every single-writer topic of the table, and /diagnostics), and the
+    intrusions the nodes report on /diagnostics (ros/intrusion.py). The recorder node is its graph view."""
+
+    def __init__(self, recorder, scn, sensor: str, sim_time_s):
+        from ..ros.intrusion import PublisherWatch
+        from ..ros.topics import allowed_publishers, topics_for
+
+        self.enabled = bool(scn.value(SHARED, 'intrusion_detection'))
+        self.grace_s = float(scn.value(SHARED, 'duplicate_publisher_grace_s'))
+        trusted = trusted_publishers(scn)
+        allowed = {t.name: frozenset('/' + n for n in allowed_publishers(t, sensor)) | trusted.get(t.name, frozenset())
+                   for t in topics_for(sensor)}
+        self.sim_time_s = sim_time_s
+        self.found: list[str] = []                        # one line per intrusion, in the order seen
+        self.first_seen_s: dict[tuple[str, str], float] = {}
+        self.watch = PublisherWatch(recorder, allowed, self.grace_s, self._found_by_graph)
+        self._next = 0.0
+
+    def _found_by_graph(self, intrusion) -> None:
+        self.first_seen_s.setdefault((intrusion.topic, intrusion.publisher), self.sim_time_s())
+        self._add(f'{intrusion.describe()} (seen by vslam_run)')
+
+    def _add(self, line: str) -> None:
+        if line not in self.found:
+            self.found.append(line)
+            print(f'\nvslam_run: intrusion: {line}', file=sys.stderr)
+
+    def on_diagnostics(self, raw: bytes) -> None:
+        """A node's report on /diagnostics (level ERROR with an intrusion_kind)."""
+        from rclpy.serialization import deserialize_message
+
+        from ..ros import messages as m
+        try:
+            msg = deserialize_message(raw, m.msg_class('DiagnosticArray'))
+        except Exception:                       # noqa: BLE001 - an undecodable report is itself not ours
+            return
+        for st in msg.status:
+            level = st.level[0] if isinstance(st.level, bytes) else int(st.level)
+            if level >= 2 and any(kv.key == 'intrusion_kind' for kv in st.values):
+                self._add(f'{st.name} reports {st.message}')
+
+    def poll(self, now: bool = False) -> None:
+        """Look at the graph (every 0.25 s, or ``now``)."""
+        if self.enabled and (now or time.monotonic() >= self._next):
+            self._next = time.monotonic() + 0.25
+            self.watch.check()
+
+    def restarted(self, name: str) -> None:
+        """A restart leaves the old endpoints in the graph until their lease expires (3 s in the run's profile)."""
+        self.watch.tolerate_duplicates('/' + name, self.grace_s)
+
+    def foreign_publishers(self) -> dict[str, list[dict]]:
+        out: dict[str, list[dict]] = {}
+        for topic, names in self.watch.foreign.items():
+            for name in names:
+                ns, _, node = name.rpartition('/')
+                out.setdefault(topic, []).append({'node': node, 'namespace': ns or '/',
+                                                  'first_seen_s': self.first_seen_s.get((topic, name))})
+        return out
+
+
 class Progress:
     def __init__(self, total_s: float):
         self.total = max(total_s, 1e-9)
@@ -288,10 +355,13 @@ class Progress:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return run_tool('vslam_run', lambda: _run(args))
+    from .isolate import run_isolated  # --isolate: private network and /dev/shm namespaces (issue 13)
+
+    return run_tool('vslam_run', lambda: run_isolated(args, lambda tag, note: _run(args, tag, note),
+                                                      program=argv is None))
 
 
-def _run(args) -> int:
+def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
     from ..ros.topics import pipeline_nodes
     from ..simulation import ClosedLoop
 
@@ -345,7 +415,7 @@ def _run(args) -> int:
             if link is not None:
                 node_envs = {n: {**env, 'FASTRTPS_DEFAULT_PROFILES_FILE': str(remote_profile)} for n in REMOTE_NODES}
             return _supervise(args, scn, bag, params, env, tmpdir, duration, stop_signal, lock.domain, faults,
-                              link, node_envs, nodes)
+                              link, node_envs, nodes, isolation, isolation_note)
         finally:
             if link is not None:
                 link.close()
@@ -356,7 +426,7 @@ def _run(args) -> int:
 
 def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, duration: float,
                stop_signal: list[int], domain: int, faults, link=None, node_envs=None,
-               nodes: tuple[str, ...] = ()) -> int:
+               nodes: tuple[str, ...] = (), isolation: str = '', isolation_note: str | None = None) -> int:
     import rclpy
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
@@ -368,10 +438,14 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     sensor = scn.value(SHARED, 'sensor')
     every = {t: args.image_every for t in IMAGE_TOPICS} if args.image_every > 1 else {}
+    monitor_box: list[IntrusionMonitor] = []
     recorder = BagRecorder(bag, topics_for(sensor), {'scenario': scn.name, 'mode': args.mode, 'sensor': sensor,
                                                      'composed': str(bool(args.composed)).lower(),
                                                      'domain_id': str(domain), 'image_every': str(args.image_every)},
-                           every=every, compress=sensor == 'camera')
+                           every=every, compress=sensor == 'camera',
+                           on_message={'/diagnostics': lambda raw: monitor_box[0].on_diagnostics(raw)})
+    monitor = IntrusionMonitor(recorder, scn, sensor, lambda: recorder.sim_time_ns * 1e-9)
+    monitor_box.append(monitor)
     # The parameter file the nodes ran with, beside the data: any node of the run can be started again from it
     # (without the run's own bookkeeping: its report files live in a temporary folder).
     kept = yaml.safe_load(params.read_text())
@@ -387,7 +461,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     else:
         cmds = [(name, [*(link.prefix() if link is not None and name in REMOTE_NODES else []), sys.executable,
                         '-m', NODE_MODULES[name], *ros_args]) for name in nodes]
-    log_dir = tmpdir / 'logs'
+    log_dir = bag / 'logs'                   # each node's log beside the data: what it said is part of the run
     log_dir.mkdir()
     sup = Supervisor(cmds, env, log_dir, node_envs)
     extra_report: dict = {}
@@ -398,8 +472,10 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     failure: str | None = None
     last_sim, last_advance = -1, time.monotonic()
     where = f', {"+".join(REMOTE_NODES)} in network namespace {link.namespace}' if link is not None else ''
+    if isolation_note:
+        print(isolation_note, file=sys.stderr)
     print(f'vslam_run: {scn.name}, {args.mode}{", composed" if args.composed else ""}, ROS_DOMAIN_ID={domain}'
-          f'{where}, recording to {bag}', file=sys.stderr)
+          f'{where}{isolation}, recording to {bag}', file=sys.stderr)
     try:
         while True:
             # Record for 20 ms, then supervise once: one round of checks (four waitpid calls among them) per
@@ -411,6 +487,10 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                 failure = f'stopped by {signal.Signals(stop_signal[0]).name}'
                 break
             t_ns = recorder.sim_time_ns
+            monitor.poll()
+            if monitor.found and args.mode == 'lockstep':
+                failure = f'intrusion at simulated t = {t_ns * 1e-9:.3f} s: {monitor.found[0]}'
+                break
             if link is not None and t_ns > 0 and 'network_namespaces' not in extra_report:
                 from .netns import net_namespace_of
 
@@ -434,9 +514,15 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                               f'{t_ns * 1e-9:.3f} s')
                 print(f'\nvslam_run: {events[-1]}', file=sys.stderr)
                 sup.restart(name, restart_extra.get(name, []))
+                monitor.restarted(name)
                 last_advance = time.monotonic()
             exited = sup.exited()
             if sim_name in exited and exited[sim_name] == 0 and len(exited) == 1:
+                break
+            if sim_name in exited and exited[sim_name] == 4:
+                _drain(executor, recorder)             # the simulator's /diagnostics report names the intruder
+                failure = (f'intrusion at simulated t = {t_ns * 1e-9:.3f} s: '
+                           f'{monitor.found[0] if monitor.found else "reported by " + sim_name}')
                 break
             bad = {n: c for n, c in exited.items() if not (n == sim_name and c == 0)}
             if bad:
@@ -444,6 +530,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                 failure = f'{name} exited with code {code} at simulated t = {t_ns * 1e-9:.3f} s: {sup.tail(name)}'
                 break
         _drain(executor, recorder)
+        monitor.poll(now=True)                     # who else is in the graph, for the report
     finally:
         progress.done()
         sup.stop(lambda: executor.spin_once(timeout_sec=0.02))
@@ -463,6 +550,8 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                                 **link.counters()}
         print(f"vslam_run: {extra_report['link']['rx_packets'] + extra_report['link']['tx_packets']} packets "
               f"crossed the veth link", file=sys.stderr)
+    extra_report['intrusions'] = list(monitor.found)
+    extra_report['foreign_publishers'] = monitor.foreign_publishers()
     extra_report['bag_bytes'] = sum(f.stat().st_size for f in bag.iterdir() if f.is_file())
     if every:
         extra_report['recorded_every'] = every
@@ -473,6 +562,9 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     print('vslam_run: CPU ' + _cpu_line(report), file=sys.stderr)
     if failure is None and not complete:
         failure = completeness
+    if failure is None and monitor.found:
+        # realtime ran to its end (the simulator held the arm with its safe torque): still not a clean run
+        failure = f"{len(monitor.found)} intrusion(s) during the run: {'; '.join(monitor.found)}"
     if failure is not None:
         print(f'vslam_run: error: {failure}', file=sys.stderr)
         return 130 if stop_signal and stop_signal[0] == signal.SIGINT else 1
@@ -480,8 +572,10 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
         from ..bag import read_run_log
         from ..metrics import compute_metrics, format_table
 
-        log, _ = read_run_log(bag)
+        log, info = read_run_log(bag)
         print(format_table(compute_metrics(log)))
+        for warning in info['warnings']:
+            print(f'vslam_run: warning: {warning}', file=sys.stderr)
         print(f'replay with: vslam_replay {bag} --out out/{bag.name}')
     return 0
 
@@ -525,7 +619,8 @@ def _check_completeness(report_dir: Path, recorded: dict[str, int], bag: Path,
         except (OSError, ValueError):
             continue
         nodes.append(rep.get('node', f.stem))
-        published.update(rep.get('published', {}))
+        for topic, n in rep.get('published', {}).items():
+            published[topic] = published.get(topic, 0) + n      # /diagnostics has several writers
         if 'cpu_s' in rep:
             proc = cpu.setdefault(str(rep.get('pid')), {'nodes': [], 'cpu_s': rep['cpu_s'], 'wall_s': rep['wall_s']})
             proc['nodes'].append(rep.get('node', f.stem))

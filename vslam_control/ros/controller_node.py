@@ -17,7 +17,7 @@ import numpy as np
 
 from ..simulation import build_controller, build_measurement_delay, build_robot
 from . import messages as m
-from .node_common import PipelineNode, StepClock, WallBound, digest, run_node
+from .node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
 from .topics import CONTROLLER_STATUS, OBSERVER_STATUS
 
 
@@ -74,11 +74,11 @@ class ControllerNode(PipelineNode):
 
     # ------------------------------------------------------------------ inputs
     def _window(self, last: int) -> tuple[int, int]:
-        """The steps an input may claim now: lockstep exactly the one being computed (any, before the first joint
-        state), realtime anything newer than ``last`` up to the wall clock's bound."""
+        """The steps an input may claim now: lockstep the one being computed and, held, up to HOLD_STEPS after it
+        (any, before the first joint state), realtime anything newer than ``last`` up to the wall clock's bound."""
         if self.mode == 'realtime':
             return last + 1, self.wall.hi()
-        return self.k_next, self.k_next if self.joined else 2 ** 62
+        return self.k_next, self.k_next + HOLD_STEPS if self.joined else 2 ** 62
 
     def _on_joints(self, msg) -> None:
         topic, gate = '/joint_states', self.gate
@@ -150,15 +150,18 @@ class ControllerNode(PipelineNode):
         n_meas = m.parse_float(vals.get('measurements', 'nan'))
         if not (math.isfinite(potential) and potential >= 0 and math.isfinite(n_meas) and n_meas >= 0):
             return gate.drop(topic, 'malformed', 'potential or measurements not a finite number')
-        if not gate.accept(topic, k, lo, hi, digest(np.array([potential, n_meas]))):
-            return
-        self.last_status_k = k
         report = (potential, int(n_meas))
         if self.mode == 'realtime':
+            # A realtime observer may correct two frames at one step (the twist for the next had not come): several
+            # statuses per step are legitimate here, so no ledger; future and stale stamps were dropped above.
+            self.last_status_k = k - 1
             self.wall.seen(k)
             if self.controller is not None:
                 self.controller.note_observer_report(*report)
             return
+        if not gate.accept(topic, k, lo, hi, digest(np.array([potential, n_meas]))):
+            return
+        self.last_status_k = k
         self.reports[k] = report
         self._advance()
 

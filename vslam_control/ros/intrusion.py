@@ -165,6 +165,12 @@ class SourceGuard(PublisherWatch):
         self._subs: dict[str, object] = {}
         self._verdict: dict[str, tuple[int, float, str]] = {}    # topic → (matched count, when, verdict)
 
+    def report(self, intrusion: Intrusion) -> None:
+        """With ``intrusion_detection`` off only the step checks' conflicts are intrusions (foreign publishers are
+        still noted, in :attr:`foreign`)."""
+        if self.enabled or intrusion.kind == CONFLICT:
+            super().report(intrusion)
+
     def watch(self, topic: str, subscription) -> None:
         if subscription is not None and topic in self.allowed:
             self._subs[topic] = subscription

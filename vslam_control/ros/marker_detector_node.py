@@ -28,7 +28,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from ..perception.detector import ImageError, MarkerDetector
 from ..simulation import build_marker_detector
 from . import messages as m
-from .node_common import PipelineNode, StepClock, WallBound, run_node
+from .node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, run_node
 from .topics import DETECTOR_STATUS
 
 HELD_IMAGES = 10          # images kept while no camera_info has arrived yet
@@ -105,13 +105,19 @@ class MarkerDetectorNode(PipelineNode):
         key = gate.step_of(topic, msg.header, self.camera_frame, grid=self.on_grid)
         if key is None or not self.source_ok(topic):
             return
+        # lockstep: newer than the last image, held at most HOLD_STEPS ahead (any before the first); realtime:
+        # newer, not ahead of the wall clock
+        lo = self.last_image + 1
         if self.on_grid:
-            lo = self.last_image + self.steps.every if self.last_image >= 0 else 0
-            hi = lo if self.last_image >= 0 else 2 ** 62
+            hi = self.last_image + HOLD_STEPS if self.last_image >= 0 else 2 ** 62
         else:
-            lo, hi = self.last_image + 1, self.wall.hi()
-        # digest None: a second image for one stamp is a conflict (hashing every image would cost ~1 ms)
-        if not gate.accept(topic, key, lo, hi, None):
+            hi = self.wall.hi()
+        if not gate.admit(topic, key, lo, hi):
+            return
+        # the digest samples every 997th byte: hashing every byte of a 1.2 MB image would cost ~0.6 ms
+        data = msg.data
+        if not gate.accept(topic, key, lo, hi, hash((msg.height, msg.width, msg.encoding, msg.step, len(data),
+                                                     bytes(data[::997])))):
             return
         self.last_image = key
         self.wall.seen(key)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 import sys
+import time
 from collections import deque
 from collections.abc import Callable
 
@@ -15,7 +17,7 @@ from ..config import BORROWED, SCHEMA, SHARED, Param, Scenario, build_scenario, 
 from ..errors import ConfigError
 from . import messages as m
 from .intrusion import CONFLICT, WATCH_PERIOD_S, Intrusion, SourceGuard, fqn
-from .topics import BY_NAME, TOPICS, Qos, Topic, allowed_publishers, topics_for
+from .topics import BY_NAME, DATA, TOPICS, Qos, Topic, allowed_publishers, topics_for
 
 _TYPES = {'float': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
           'bool': ParameterType.PARAMETER_BOOL, 'str': ParameterType.PARAMETER_STRING,
@@ -301,6 +303,7 @@ class InputGate:
     def __init__(self, node: Node):
         self.node = node
         self.drops: dict[str, int] = {}
+        self._next_warning: dict[str, float] = {}
         self._last_ns: dict[str, int] = {}
         self._ledger: dict[str, dict[int, tuple[int | None, int]]] = {}
         self.dt_ns = 1
@@ -321,9 +324,15 @@ class InputGate:
 
     def drop(self, topic: str, reason: str, detail: str = '') -> bool:
         key = f'{topic}:{reason}'
-        self.drops[key] = self.drops.get(key, 0) + 1
-        self.node.get_logger().warning(f'dropped {topic} ({reason}{": " + detail if detail else ""})',
-                                       throttle_duration_sec=1.0)
+        n = self.drops[key] = self.drops.get(key, 0) + 1
+        # At most one warning per topic:reason and second, throttled here: rclpy's own throttle costs 1.2 ms per
+        # suppressed call (it inspects the caller's frame), which turned a 200 Hz flood of bad messages into a
+        # stalled loop. A flood costs a counter increment per message.
+        now = time.monotonic()
+        if now >= self._next_warning.get(key, 0.0):
+            self._next_warning[key] = now + 1.0
+            self.node.get_logger().warning(f'dropped {topic} ({reason}{": " + detail if detail else ""}; '
+                                           f'{n} so far)')
         return False
 
     def stamp(self, topic: str, ns: int) -> bool:
@@ -398,8 +407,9 @@ class InputGate:
             if seen[1] != 0 and epoch != seen[1]:      # 0: written before the graph was first looked at
                 ledger[k] = (digest, epoch)
                 return self.drop(topic, 'replayed', f'step {k} again from a new publisher (restarted)')
-            self.on_conflict(topic, k)
-            return self.drop(topic, 'conflicting_message', f'a second, different message for step {k}')
+            self.drop(topic, 'conflicting_message', f'a second, different message for step {k}')
+            self.on_conflict(topic, k)          # after the count: a lockstep simulator ends the run at once
+            return False
         if k < lo:
             return self.drop(topic, 'stale', f'step {k} while waiting for step {lo}')
         ledger[k] = (digest, self.epoch(topic, False))
@@ -408,6 +418,11 @@ class InputGate:
         if len(ledger) > self.LEDGER_STEPS:
             del ledger[next(iter(ledger))]        # the oldest entry (steps arrive roughly in order)
         return True
+
+
+#: lockstep: how far ahead of the step being processed a node holds inputs (a restarted node catching up on the
+#: history of its inputs gets them in a burst, faster than it processes them); as deep as that history
+HOLD_STEPS = DATA.depth
 
 
 class WallBound:
@@ -607,6 +622,8 @@ class PipelineNode(Node):
         if not self.flush():
             self.get_logger().warning('not every published message was acknowledged before shutdown')
         self.get_logger().info('published ' + ', '.join(f'{t}={n}' for t, n in self.published.items()))
+        if self.gate.drops or self.intrusions:
+            self.get_logger().info(f'dropped {self.gate.summary() or "nothing"}; intrusions {self.intrusions}')
         path = self.get_parameter('report_file').value
         if path:
             t = os.times()
@@ -679,7 +696,11 @@ class FrameSensorNode(PipelineNode):
         if not gate.admit(topic, k, lo, hi):
             return
         pos, ori = msg.pose.position, msg.pose.orientation
-        if not gate.accept(topic, k, lo, hi, hash((pos.x, pos.y, pos.z, ori.x, ori.y, ori.z, ori.w))):
+        values = (pos.x, pos.y, pos.z, ori.x, ori.y, ori.z, ori.w)
+        if not all(map(math.isfinite, values)):       # checked on every step, also where the pose is not read
+            self.gate.drop(topic, 'malformed', 'pose not finite')
+            return
+        if not gate.accept(topic, k, lo, hi, hash(values)):
             return
         self.last_k = k
         self.wall.seen(k)

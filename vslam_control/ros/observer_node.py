@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..simulation import build_delayed_correction, build_measurement_delay, build_observer
 from . import messages as m
-from .node_common import PipelineNode, StepClock, WallBound, digest, run_node
+from .node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
 from .topics import OBSERVER_STATUS
 
 # Physically implausible inputs are dropped before they reach the filter state (a 1e300 twist is finite but
@@ -76,10 +76,10 @@ class ObserverNode(PipelineNode):
         k = gate.step_of(topic, msg.header, self.camera_frame)
         if k is None or not self.source_ok(topic):
             return
-        # lockstep: exactly the step being processed (any before the first twist); realtime: newer, not ahead
-        # of the wall clock
+        # lockstep: the step being processed and, held, up to HOLD_STEPS after it (any before the first twist);
+        # realtime: newer, not ahead of the wall clock
         lo = self.k_next
-        hi = self.wall.hi() if self.mode == 'realtime' else (self.k_next if self.joined else 2 ** 62)
+        hi = self.wall.hi() if self.mode == 'realtime' else (self.k_next + HOLD_STEPS if self.joined else 2 ** 62)
         if not gate.admit(topic, k, lo, hi):
             return
         try:
@@ -120,9 +120,12 @@ class ObserverNode(PipelineNode):
         if self.mode == 'realtime':
             lo, hi = self.last_frame_k + 1, self.wall.hi()
         else:
-            # lockstep: a frame is due (sensors.MeasurementDelay) at exactly the step being processed
+            # lockstep: frames are taken on camera steps only (one that is not would never be due: held for ever)
+            if not self.steps.is_camera_step(k):
+                return gate.drop(topic, 'not_camera_step', f'step {k} is not a camera step')
+            # a frame is due (sensors.MeasurementDelay) at exactly the step being processed
             due = self.delay.arrival(k)
-            if self.joined and due > self.k_next:
+            if self.joined and due > self.k_next + HOLD_STEPS:
                 return gate.drop(topic, 'future', f'frame of step {k} due at step {due}, processing {self.k_next}')
             lo, hi = (k if due >= self.k_next else k + 1), k
         if not gate.admit(topic, k, lo, hi):

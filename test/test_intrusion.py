@@ -1,0 +1,83 @@
+"""Outside participants (issue 13): the intrusion rows of the fault matrix (vslam_control.attacks), asserted.
+
+An independent rclpy process (vslam_control.ros.outsider) joins a run's domain at 2 s and publishes on every
+input topic: messages stamped in the future, stamped with the current step (well formed, other content), and
+malformed ones. The lockstep run must stop with exit 1 naming the intruder (never a stall); an impersonator with
+an expected node name is stopped by the step checks; with detection off, future-stamped and invalid messages
+move no state and the run equals the offline loop to 1e-9; in realtime no outsider torque reaches the arm.
+"""
+
+import numpy as np
+import pytest
+
+from vslam_control.attacks import ATTACKS, run_attack
+
+BY_NAME = {a.name: a for a in ATTACKS}
+
+
+@pytest.fixture(scope='module')
+def results(tmp_path_factory):
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            cache[name] = run_attack(BY_NAME[name], tmp_path_factory.mktemp(name))
+        return cache[name]
+    return get
+
+
+def test_lockstep_stops_with_the_named_intruder_never_a_stall(results):
+    r = results('outsider')
+    # (the outsider may be stopped before its first message: its publishers in the graph are enough)
+    assert r['exit_code'] == 1, r['stderr'][-3000:]
+    assert 'no progress' not in r['stderr']
+    assert 'intrusion' in r['error'] and "'/rogue'" in r['error'], r['error']
+    # each intrusion names the outsider, or is a second, different message for a step (which names no node)
+    assert r['intrusions'] and all("'/rogue'" in x or 'conflicting_message' in x for x in r['intrusions'])
+    assert any('unexpected_publisher' in x for x in r['intrusions'])
+    assert r['foreign_publishers'] and all(p['node'] == 'rogue' for ps in r['foreign_publishers'].values()
+                                           for p in ps), r['foreign_publishers']
+    # stopped within a second of simulated time after the attack began (at 2 s), long before the end at 8 s
+    assert r['attack_started_s'] >= 1.0 and r['time_to_stop_s'] < 1.0, (r['attack_started_s'], r['time_to_stop_s'])
+    assert r['outsider_torques_applied'] == 0
+    assert r['messages_lost'] == 0
+
+
+def test_an_impersonator_with_an_expected_name_is_stopped_by_the_step_checks(results):
+    r = results('impersonator')
+    assert r['exit_code'] == 1, r['stderr'][-3000:]
+    assert 'no progress' not in r['stderr']
+    assert 'intrusion' in r['error'] and '/effort_command' in r['error'], r['error']
+    assert any(k in r['error'] for k in ('conflicting_message', 'duplicate_publisher')), r['error']
+    assert r['time_to_stop_s'] < 6.0                     # at most the duplicate-name grace (5 s)
+
+
+def test_lockstep_without_detection_drops_future_and_invalid_messages_and_equals_the_offline_loop(results):
+    from vslam_control.config import load_scenario
+    from vslam_control.simulation import run_closed_loop
+
+    r = results('outsider_detection_off')
+    a = BY_NAME['outsider_detection_off']
+    assert r['exit_code'] == 0, r['stderr'][-3000:]
+    assert r['outsider_messages_sent'] > 100 and r['outsider_messages_in_bag'] > 100
+    off = run_closed_loop(load_scenario('paper.yaml', [f'simulator.duration_s={a.duration}'])).log
+    log = r['log']
+    assert len(log.t) == len(off.t)
+    for f in ('p_true', 'R_true', 'p_hat', 'R_hat', 'p_des', 'tau'):
+        diff = float(np.max(np.abs(getattr(log, f) - getattr(off, f))))
+        assert diff <= 1e-9, f'{f} differs by {diff}'
+    # the replay skipped what the outsider recorded into the bag, and said so
+    skipped = r['skipped_messages']
+    assert sum(sum(v.values()) for v in skipped.values()) > 100, skipped
+
+
+def test_realtime_applies_no_outsider_torque_and_holds_the_arm(results):
+    r = results('outsider_realtime')
+    assert r['outsider_rounds'] > 50
+    assert r['exit_code'] == 1 and 'intrusion' in r['error'], r['stderr'][-3000:]
+    assert r['outsider_torques_applied'] == 0
+    assert r['safe_hold_steps'] > 0
+    # The replayed poses and torques of a realtime bag are not the arm's here: the outsider's messages fill stamps
+    # the simulator never published (realtime skips steps), and the bag holds no publisher id to tell them apart.
+    # What the plant applied is in the simulator's own status and in the joint states' efforts, checked above.
+    assert int(r['report']['published']['/joint_states']) > 1000
