@@ -720,10 +720,9 @@ def test_fuzzed_landmark_node_drops_exactly_the_corrupt_poses(probe, landmark_no
         return (last + 1, last + 1) if last >= K0_POSE else (0, UNBOUNDED)
 
     def send(corrupt):
-        """A pose for the awaited step, or (``corrupt``) a bad one. The node's order: frame, stamp, window, ledger
-        (it reads the pose only on camera steps, once the gate took it: a malformed pose there uses up its step;
-        elsewhere it is not read, not counted). A pose is sent again only as an exact copy of a valid one: the
-        digest is a hash() of the raw floats, and a NaN's hash is its object's (see the report)."""
+        """A pose for the awaited step, or (``corrupt``) a bad one. The node's order: frame, stamp, window, content
+        (every pose, every step: a malformed one never uses up its step), ledger. A pose is sent again only as an
+        exact copy of a valid one."""
         nonlocal last
         k = last + 1
         msg, content, wrong = _pose(m, rng, k * MS, corrupt and rng.random() < 0.6, p=P0 + rng.normal(size=3) * 0.01)
@@ -737,8 +736,7 @@ def test_fuzzed_landmark_node_drops_exactly_the_corrupt_poses(probe, landmark_no
                 m.fill_stamp(msg.header.stamp, ns)
         k = _stamp(msg) // MS
         read = k % 10 == 0 and k >= 0                        # a camera step: the pose is read
-        reason = gate.send(topic, msg, faults, [window()], not wrong, 'malformed' if content and read else None,
-                           _raw(msg), read_after=True)
+        reason = gate.send(topic, msg, faults, [window()], not wrong, 'malformed' if content else None, _raw(msg))
         if gate.took:
             assert k == last + 1
             last = k
@@ -747,7 +745,7 @@ def test_fuzzed_landmark_node_drops_exactly_the_corrupt_poses(probe, landmark_no
                 if read:
                     frames.append(k * MS)
         if corrupt:
-            assert faults and (reason is not None or (content and not read))
+            assert faults and reason is not None
         else:
             assert reason is None
         return reason

@@ -595,11 +595,14 @@ def test_landmark_node_counts_each_dropped_pose(probe, landmark_node, idx, subte
     def lo():
         return (last[0] + 1) * MS
 
-    def between(**kw):
-        """A pose for the step after the last (not a camera step, after counts()): taken unread."""
-        last[0] += 1
-        assert last[0] % 10
-        pose(last[0] * MS, **kw)
+    def camera_step_bad_first(**kw):
+        """Valid poses up to the step before the next camera step, then a bad pose for the camera step (the valid
+        one follows in counts(), whose frame proves the step was still open)."""
+        c = (last[0] // 10 + 1) * 10
+        for j in range(last[0] + 1, c):
+            pose(j * MS)
+        last[0] = c - 1
+        pose(c * MS, **kw)
 
     cases = Cases(subtests, counts)
     nan_p = P0 + [np.nan, 0, 0]
@@ -621,10 +624,14 @@ def test_landmark_node_counts_each_dropped_pose(probe, landmark_node, idx, subte
               lambda: pose(lo() + AHEAD * MS, p=nan_p))
     cases.run('a NaN position before the first pose: stale first', f'{topic}:stale',
               lambda: pose(before_first, p=nan_p))
-    # The pose is read on camera steps only, after the gate took it: a malformed one uses up its step (no frame).
-    cases.run('a NaN position on a camera step', f'{topic}:malformed', lambda: up_to_camera(p=nan_p))
-    cases.run('a zero quaternion on a camera step', f'{topic}:malformed', lambda: up_to_camera(scale=0.0))
-    cases.run('a NaN position between camera steps: not read, not counted', None, lambda: between(p=nan_p))
+    # Every pose is checked before the ledger, on every step: a malformed one never uses up its step, so the valid
+    # pose that follows for the same step is still taken (and, on a camera step, its frame published).
+    cases.run('a NaN position on the awaited step: malformed, the step still open', f'{topic}:malformed',
+              lambda: pose(lo(), p=nan_p))
+    cases.run('a zero quaternion on the awaited step: malformed, the step still open', f'{topic}:malformed',
+              lambda: pose(lo(), scale=0.0))
+    cases.run('a NaN position on an awaited camera step: malformed, its frame still comes', f'{topic}:malformed',
+              lambda: camera_step_bad_first(p=nan_p))
 
     # Last: an intrusion is latched.
     cases.run('another pose for the last step: conflicting_message, an intrusion', f'{topic}:{CONFLICT}',

@@ -252,8 +252,10 @@ from vslam_control.cli.isolate import run_isolated
 if 'VSLAM_ISOLATED' not in os.environ:
     print('started', os.getpid(), len(os.listdir('/proc/self/task')), flush=True)
 
-def body():
-    print('vslam_run: paper, lockstep, ROS_DOMAIN_ID=7, recording to bags/x', file=sys.stderr)
+def body(tag, note):
+    if note:
+        print(note, file=sys.stderr)
+    print(f'vslam_run: paper, lockstep, ROS_DOMAIN_ID=7{{tag}}, recording to bags/x', file=sys.stderr)
     print(os.readlink('/proc/self/ns/net'), os.stat('/dev/shm').st_dev, os.getuid(),
           ','.join(n for _, n in socket.if_nameindex()), os.environ.get('VSLAM_ISOLATED'), os.getpid())
     return 0

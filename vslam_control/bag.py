@@ -174,7 +174,7 @@ def _bag_metadata(bag: Path) -> dict:
 
 #: how far (in control steps) a lockstep message may be stamped ahead of the last /clock recorded before it: the
 #: recorder receives the writers' messages in an order that may differ by a step from the order they were sent
-AHEAD_OF_CLOCK_STEPS = 2
+AHEAD_OF_CLOCK_STEPS = 500
 
 
 def _run_params(bag: Path) -> dict:

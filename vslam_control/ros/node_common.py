@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from collections import deque
@@ -695,21 +694,18 @@ class FrameSensorNode(PipelineNode):
         hi = self.wall.hi() if self.mode == 'realtime' else (lo if self.last_k >= 0 else 2 ** 62)
         if not gate.admit(topic, k, lo, hi):
             return
-        pos, ori = msg.pose.position, msg.pose.orientation
-        values = (pos.x, pos.y, pos.z, ori.x, ori.y, ori.z, ori.w)
-        if not all(map(math.isfinite, values)):       # checked on every step, also where the pose is not read
-            self.gate.drop(topic, 'malformed', 'pose not finite')
+        # The pose is checked on every step, before the ledger (also where the subclass does not need it): a bad
+        # one never uses up its step, so the real pose for it is still taken.
+        try:
+            R, p = m.pose_to_arrays(msg.pose)
+        except m.MessageError as exc:
+            self.gate.drop(topic, 'malformed', str(exc))
             return
-        if not gate.accept(topic, k, lo, hi, hash(values)):
+        if not gate.accept(topic, k, lo, hi, digest(R, p)):
             return
         self.last_k = k
         self.wall.seen(k)
         if self.needs_pose(k):
-            try:
-                R, p = m.pose_to_arrays(msg.pose)
-            except m.MessageError as exc:
-                self.gate.drop(topic, 'malformed', str(exc))
-                return
             self.observe(k, R, p)
             if self.steps.is_camera_step(k):
                 self.in_flight.append((k, self.delay.arrival(k), self.take_frame(k, R, p)))
