@@ -1,6 +1,6 @@
 """Outside participants (issue 13): the intrusion rows of the fault matrix (vslam_control.attacks), asserted.
 
-An independent rclpy process (vslam_control.ros.outsider) joins a run's domain at 2 s and publishes on every
+An independent rclpy process (vslam_control.ros.outsider) joins a run's domain at 25 % of the run and publishes on every
 input topic: messages stamped in the future, stamped with the current step (well formed, other content), and
 malformed ones. The lockstep run must stop with exit 1 naming the intruder (never a stall); an impersonator with
 an expected node name is stopped by the step checks; with detection off, future-stamped and invalid messages
@@ -37,7 +37,7 @@ def test_lockstep_stops_with_the_named_intruder_never_a_stall(results):
     assert any('unexpected_publisher' in x for x in r['intrusions'])
     assert r['foreign_publishers'] and all(p['node'] == 'rogue' for ps in r['foreign_publishers'].values()
                                            for p in ps), r['foreign_publishers']
-    # stopped within a second of simulated time after the attack began (at 2 s), long before the end at 8 s
+    # stopped within a second of simulated time after the attack began (at 1.25 s), long before the end at 5 s
     assert r['attack_started_s'] >= 1.0 and r['time_to_stop_s'] < 1.0, (r['attack_started_s'], r['time_to_stop_s'])
     assert r['outsider_torques_applied'] == 0
     assert r['messages_lost'] == 0

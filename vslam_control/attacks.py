@@ -36,18 +36,19 @@ class Attack:
     kinds: tuple[str, ...] = ('future', 'current', 'malformed')
     topics: tuple[str, ...] = INPUTS
     outsider: str = 'rogue'                 # the outsider's node name
-    duration: float = 8.0
+    duration: float = 5.0
     rate_hz: float = 200.0                  # rounds per second, one message per topic each
     run_args: tuple[str, ...] = ()
 
 
 ATTACKS: tuple[Attack, ...] = (
     Attack('outsider', 'an outside node publishes future-stamped, current-stamped well-formed and malformed messages '
-           'on every input topic at 200 Hz from 2 s', 'the run stops with exit 1 naming the intruder, never a stall'),
+           'on every input topic at 200 Hz from 1.25 s',
+           'the run stops with exit 1 naming the intruder, never a stall'),
     Attack('impersonator', 'a second node named controller_node publishes current-stamped torques on '
            '/effort_command from 2 s', 'stopped by the step checks: two different commands for one step',
-           kinds=('current',), topics=('/effort_command',), outsider='controller_node'),
-    Attack('outsider_detection_off', 'the outsider with far-future-stamped and invalid messages only (5 s ahead, '
+           kinds=('current',), topics=('/effort_command',), outsider='controller_node', duration=8.0),
+    Attack('outsider_detection_off', 'the outsider with far-future-stamped and invalid messages only (20 s ahead, '
            'off the step grid, negative, NaN, wrong frame), intrusion detection off',
            'every message dropped, no state moved: the run completes and equals the no-fault run to 1e-9',
            kinds=('far_future', 'off_grid', 'negative', 'malformed', 'frame'),

@@ -173,8 +173,9 @@ def _bag_metadata(bag: Path) -> dict:
 
 
 #: how far (in control steps) a lockstep message may be stamped ahead of the last /clock recorded before it: the
-#: recorder receives the writers' messages in an order that may differ by a step from the order they were sent
-AHEAD_OF_CLOCK_STEPS = 500
+#: recorder takes the topics' messages in an order that can differ from the order they were sent by hundreds of
+#: steps on a loaded machine (two runs at once: more than 500 measured), so only far-future stamps are refused
+AHEAD_OF_CLOCK_STEPS = 5000
 
 
 def _run_params(bag: Path) -> dict:

@@ -560,11 +560,13 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                                                          every)
     print(f'vslam_run: {completeness}', file=sys.stderr)
     print('vslam_run: CPU ' + _cpu_line(report), file=sys.stderr)
-    if failure is None and not complete:
-        failure = completeness
     if failure is None and monitor.found:
         # realtime ran to its end (the simulator held the arm with its safe torque): still not a clean run
         failure = f"{len(monitor.found)} intrusion(s) during the run: {'; '.join(monitor.found)}"
+        if not complete:
+            failure += f' ({completeness})'
+    if failure is None and not complete:
+        failure = completeness
     if failure is not None:
         print(f'vslam_run: error: {failure}', file=sys.stderr)
         return 130 if stop_signal and stop_signal[0] == signal.SIGINT else 1

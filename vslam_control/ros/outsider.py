@@ -8,11 +8,11 @@ by ``bench/flood.py``; never by the pipeline itself.
         [--rate 200] [--report FILE]
 
 Every ``1/rate`` s it publishes one message on each topic, cycling through the kinds, stamped from the run's
-/clock. Kinds: ``future`` (five steps ahead), ``far_future`` (5000 steps ahead: beyond the 1000 steps a lockstep
-node holds), ``current`` (the current step, well formed, other content: torques of 1e3 N m on every joint, a pose
-0.5 m off, ...), ``malformed`` (NaN content), ``frame`` (a wrong frame_id), ``off_grid`` (a stamp between steps),
-``negative`` (a negative stamp). Its /clock is the run's history first (transient local), so early "current"
-stamps are old steps.
+/clock. Kinds: ``future`` (five steps ahead), ``far_future`` (20000 steps ahead: beyond the 1000 steps a
+lockstep node holds and the replay's 5000), ``current`` (the current step, well formed, other content: torques of
+1e3 N m on every joint, a pose 0.5 m off, ...), ``malformed`` (NaN content), ``frame`` (a wrong frame_id),
+``off_grid`` (a stamp between steps), ``negative`` (a negative stamp). Its /clock is the run's history first
+(transient local), so early "current" stamps are old steps.
 It prints ``outsider: publishing`` once its publishers exist; on SIGINT/SIGTERM it writes the number of messages
 sent per topic and kind to ``--report`` and exits 0.
 """
@@ -72,7 +72,7 @@ class Outsider:
 
     def stamp(self, kind: str) -> int:
         c = self.clock_ns
-        return {'future': c + 5 * STEP_NS, 'far_future': c + 5000 * STEP_NS, 'off_grid': c + 5 * STEP_NS + 1,
+        return {'future': c + 5 * STEP_NS, 'far_future': c + 20000 * STEP_NS, 'off_grid': c + 5 * STEP_NS + 1,
                 'negative': -5 * STEP_NS}.get(kind, c)
 
     def message(self, topic: str, kind: str):
