@@ -21,6 +21,8 @@ from . import messages as m
 from .node_common import PipelineNode, StepClock, digest, request_stop, run_node
 from .topics import SIMULATOR_STATUS, topics_for
 
+TICK_HISTORY = 100_000     # realtime ticks kept for the final percentiles (100 s at 1 kHz, 1.6 MB)
+
 
 class SimulatorNode(PipelineNode):
     NODE_NAME = 'simulator_node'
@@ -63,6 +65,9 @@ class SimulatorNode(PipelineNode):
         self.stale_steps = 0
         # per tick, for the percentiles of the final status: how late it fired, the age of the command it used
         n_ticks = self.n_steps if self.mode == 'realtime' else 0
+        # The last TICK_HISTORY ticks only: a buffer as long as the run grew the resident memory by 16 bytes per
+        # tick (57 MB per simulated hour, measured by bench/soak.py) as its pages were first written.
+        n_ticks = min(n_ticks, TICK_HISTORY)
         self.tick_late_s = np.zeros(n_ticks)
         self.tick_age = np.zeros(n_ticks, dtype=np.int64)
         self.ticks = 0
@@ -196,8 +201,9 @@ class SimulatorNode(PipelineNode):
             age = k - k_cmd                        # 0: the answer to state k came before its tick (in-process)
             self.command_age_max = max(self.command_age_max, age + n - 1)
             self.stale_steps += (age > 1) + n - 1
-        if self.ticks < len(self.tick_late_s):
-            self.tick_late_s[self.ticks], self.tick_age[self.ticks] = late, age
+        if len(self.tick_late_s):
+            i = self.ticks % len(self.tick_late_s)          # a ring: the percentiles are over the last ticks
+            self.tick_late_s[i], self.tick_age[i] = late, age
             self.ticks += 1
         for _ in range(n - 1):
             self._advance(tau, publish=False)
@@ -221,7 +227,8 @@ class SimulatorNode(PipelineNode):
 
     def _tick_percentiles(self) -> dict:
         """p50/p99 of the command age (steps, ticks that had a command) and of the tick lateness (s)."""
-        late, age = self.tick_late_s[: self.ticks], self.tick_age[: self.ticks]
+        n = min(self.ticks, len(self.tick_late_s))
+        late, age = self.tick_late_s[:n], self.tick_age[:n]
         age = age[age >= 0]
         out = {'ticks': int(self.ticks)}
         for q in (50, 99):
