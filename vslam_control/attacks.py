@@ -53,8 +53,9 @@ ATTACKS: tuple[Attack, ...] = (
            'every message dropped, no state moved: the run completes and equals the no-fault run to 1e-9',
            kinds=('far_future', 'off_grid', 'negative', 'malformed', 'frame'),
            run_args=('--set', '/**.intrusion_detection=false')),
-    Attack('outsider_realtime', 'realtime: the outside node of the first row', 'no outsider torque reaches the arm: '
-           'the simulator holds it with its own safe torque; reported, exit 1', mode='realtime'),
+    Attack('outsider_realtime', 'realtime: the outside node of the first row, from 2 s',
+           'no outsider torque reaches the arm: the simulator holds it with its own safe torque; reported, exit 1',
+           mode='realtime', duration=8.0),
 )
 
 

@@ -395,6 +395,11 @@ class _Streams:
             conflicting: set[int] = set()
             for ns, frame, payload, raw in records:
                 try:
+                    # lockstep: the simulator publishes /clock k after the state of step k, so no message of the
+                    # pipeline is stamped after the last clock recorded (a run stopped by an intrusion leaves the
+                    # outsider's messages there)
+                    if self.clock_ns is not None and ns > self.clock_ns:
+                        raise _Skip('after_last_clock')
                     if topic in BASE_FRAME_TOPICS and frame != self.base_frame:
                         raise _Skip('wrong_frame')
                     if topic == '/effort_command':
