@@ -84,3 +84,22 @@ def test_upsilon_is_the_frobenius_projection(rng):
     for _ in range(5):
         y = lie.algebra_matrix(rng.normal(size=3), rng.normal(size=3), rng.normal(size=(3, n)))
         assert abs(np.sum((b - proj) * y)) < 1e-12
+
+
+def test_quaternion_from_a_row_major_matrix_does_not_leak():
+    """eigenpy's Quaternion(Matrix3) leaked 80 bytes per call for a C-order array (the observer's estimate): 16 MB
+    over these 200,000 calls before lie.quaternion_from_matrix passed it column-major (issue 13's soak)."""
+    import resource
+
+    import pinocchio as pin
+
+    from vslam_control.lie import quaternion_from_matrix
+
+    R = np.ascontiguousarray(pin.exp3(np.array([0.3, -0.2, 0.5])) @ np.eye(3))
+    for _ in range(10_000):                      # warm-up: allocator pools reach their size
+        quaternion_from_matrix(R)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    for _ in range(200_000):
+        quaternion_from_matrix(R)
+    grown_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before
+    assert grown_kb < 2000, f'{grown_kb} kB over 200,000 calls'

@@ -103,8 +103,13 @@ def rpy_matrix(rpy: FloatArray) -> FloatArray:
 
 # --------------------------------------------------------------------------- quaternions (the wire format)
 def quaternion_from_matrix(r: FloatArray) -> tuple[float, float, float, float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix, through Pinocchio (geometry_msgs order)."""
-    q = pin.Quaternion(np.asarray(r, dtype=float))
+    """Unit quaternion (x, y, z, w) of a rotation matrix, through Pinocchio (geometry_msgs order).
+
+    The matrix goes in column-major: eigenpy 3.13's Quaternion(Matrix3) leaks the temporary it converts a row-major
+    (numpy's default) array into, 80 bytes a call, and the observer's estimate is a numpy product: 80 B per published
+    pose, the observer_node growth of issue 13 (measured by bench/soak.py). A column-major array maps without that
+    copy; the quaternion is the same to the bit."""
+    q = pin.Quaternion(np.asfortranarray(r, dtype=float))
     q.normalize()
     return float(q.x), float(q.y), float(q.z), float(q.w)
 
