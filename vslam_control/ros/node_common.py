@@ -303,7 +303,6 @@ class InputGate:
         self.node = node
         self.drops: dict[str, int] = {}
         self._next_warning: dict[str, float] = {}
-        self._last_ns: dict[str, int] = {}
         self._ledger: dict[str, dict[int, tuple[int | None, int]]] = {}
         self.dt_ns = 1
         self.last_k = -1                 # the newest step accepted on any topic (stamps the node's reports)
@@ -334,27 +333,10 @@ class InputGate:
                                            f'{n} so far)')
         return False
 
-    def stamp(self, topic: str, ns: int) -> bool:
-        """Stamps must strictly increase per topic: a duplicate or an older message is dropped."""
-        if ns < 0:
-            return self.drop(topic, 'negative_stamp')
-        last = self._last_ns.get(topic)
-        if last is not None and ns <= last:
-            return self.drop(topic, 'duplicate_stamp' if ns == last else 'out_of_order')
-        self._last_ns[topic] = ns
-        return True
-
     def frame(self, topic: str, frame_id: str, expected: str) -> bool:
         if frame_id != expected:
             return self.drop(topic, 'wrong_frame', f"'{frame_id}' instead of '{expected}'")
         return True
-
-    def header(self, topic: str, header, frame: str | None = None) -> int | None:
-        """The stamp (ns) of a message that passes the frame (if given) and stamp checks, else None."""
-        if frame is not None and not self.frame(topic, header.frame_id, frame):
-            return None
-        ns = int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-        return ns if self.stamp(topic, ns) else None
 
     def step_of(self, topic: str, header, frame: str | None = None, grid: bool = True) -> int | None:
         """The control step a message claims (its stamp on the k·dt grid), or None if it is dropped: wrong frame,
