@@ -244,3 +244,53 @@ def test_landmark_column_lookup_is_vectorised_and_survives_restore(rng):
         obs.correct(0.03, np.array([20, 20]), lm[:2])
     assert column_index(np.array([2, 3, 4])) == slice(2, 5)
     assert isinstance(column_index(np.array([2, 4, 5])), np.ndarray) and len(column_index(np.array([], int))) == 0
+
+
+@pytest.mark.parametrize('n_anchors', [1, 2])
+def test_one_or_two_anchors_never_enable_the_jump(n_anchors):
+    """§6 needs λ₂ > 0: one anchor gives Q = 0, two give rank 1. Judged against tr Q, rounding noise in a zero Q
+    passed the rank test (for about a quarter of random single anchors) and δ_o came out ~1e-15: the observer
+    jumped on every frame (issue 14)."""
+    rng = np.random.default_rng(0)
+    enabled = [anchor_geometry(rng.uniform(-2, 2, size=(n_anchors, 3)), np.full(n_anchors, 5.0), np.zeros((0, 3)),
+                               np.zeros(0), 2 * math.pi / 3, 0.5).jump_enabled for _ in range(100)]
+    assert not any(enabled)
+    three = anchor_geometry(ANCHORS[:3] - ANCHORS.mean(0), np.full(3, 5.0), np.zeros((0, 3)), np.zeros(0),
+                            2 * math.pi / 3, 0.5)
+    assert three.jump_enabled and three.gap > three.delta_o > 0
+
+
+def _saddle_of(anchors):
+    q = anchors.T @ anchors - np.outer(anchors.sum(0), anchors.sum(0)) / len(anchors)
+    rs = lie.rot(math.pi, np.linalg.eigh(q)[1][:, 2])
+    return rs, (np.eye(3) - rs) @ anchors.mean(0)
+
+
+@pytest.mark.parametrize('dwell', [0.0, 0.1])
+def test_no_jump_until_a_new_anchor_set_has_dwelt(rng, dwell):
+    """After the visible anchor set changes, the jump test waits jump_dwell_s: the estimate is put at the saddle of
+    the new set (three anchors) right after the change; the jump comes at the first frame at least dwell later."""
+    lm = landmarks(rng, 8)
+    r_true, p_true = np.eye(3), np.array([2.8, 0.0, 1.2])
+    obs = VslamObserver(make_cfg(k_o=1.0, jump_dwell_s=dwell), r_true, p_true)
+    obs.correct(0.0, *frame(r_true, p_true, lm))                         # all four anchors: the first set
+    rs, ps = _saddle_of(ANCHORS[:3])
+    obs.state.R, obs.state.p = rs.T @ r_true, rs.T @ (p_true - ps)        # X̃ at the saddle of the 3-anchor set
+    obs.state.eta = rs.T @ (obs.state.eta - ps[:, None])
+    jumps_at = []
+    for k in range(1, 20):
+        rep = obs.correct(k * 0.02, *frame(r_true, p_true, lm, ANCHORS[:3], ANCHOR_IDS[:3]))
+        if rep.jumped:
+            jumps_at.append(k * 0.02)
+    assert jumps_at and jumps_at[0] == pytest.approx(0.02 + (0.0 if dwell == 0 else 0.1))
+    assert len(jumps_at) == 1
+
+
+def test_the_study_run_that_lost_its_estimate_keeps_it():
+    """Run 28 of the committed study (hybrid observer, printed controller): the arm turns until one anchor is left in
+    view; the observer jumped on every frame there (19 jumps with this code before the fix, 68 in the record) and
+    lost the estimate. Now: one jump (at the start) and the estimate converged."""
+    from vslam_control.study import StudySpec, run_one
+
+    r = run_one(StudySpec(), 'hybrid', 'paper', 'none', 28)
+    assert r.observer_jumps <= 3 and r.estimate_converged and r.steady_rms_estimation_m < 1e-3

@@ -197,6 +197,9 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('flow_step_target', 'float', 0.5, 'h·k_o·ρ aimed for per flow sub-step', min=0.0, max=2.0),
         _p('max_substeps', 'int', 50, 'most exact flow steps per camera frame', min=1, max=10000),
         _p('latency_compensation', 'bool', True, 'apply a late frame at its stamp and carry the correction to '
+        _p('jump_dwell_s', 'float', 0.1, 'after the visible anchor set changes, the observer does not jump until the '
+           'set has been unchanged this long (bounds the jumps when anchors flicker at the edge of the view) [s]',
+           min=0.0, max=1e3),
            'now (exact, spec §12); false: correct the current estimate (the latency error stays)'),
         _p('latency_horizon_s', 'float', 0.25, 'how far back poses are kept for late frames [s]', min=0.0, max=10.0),
         _p('initial_position', 'float[]', [3.6, 1.0, 0.0], 'initial position estimate p̂(0) [m]', length=3),

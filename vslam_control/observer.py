@@ -50,6 +50,7 @@ class ObserverConfig:
     directions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))         # (l,3), base frame, unit
     theta_o: float = 2.0 * math.pi / 3.0
     delta_fraction: float = 0.5      # δ_o = fraction · (1 − cos θ_o)(λ₁ + λ₂)  (§6)
+    jump_dwell_s: float = 0.1        # after the visible anchor set changes, no jump until it has been stable this long
     stability_margin: float = 1.0    # enforce h·k_o·ρ < margin per exact step (§4 says < 2, use < 1)
     flow_step_target: float = 0.5    # h·k_o·ρ aimed for per sub-step: the flow over one frame is split this finely
     max_substeps: int = 50
@@ -103,7 +104,11 @@ def anchor_geometry(a: np.ndarray, k_a: np.ndarray, d: np.ndarray, k_d: np.ndarr
     delta_o = delta_fraction * bound
     cand_r = np.stack([rot(theta_o, vecs[:, j]) for j in range(3)])
     cand_t = np.stack([(np.eye(3) - cand_r[j]) @ c for j in range(3)])
-    scale = max(float(np.trace(q)), 1e-300)
+    # Rank test for λ₂ > 0 (§6) against the size of the weighted second moment A₁ plus the weights (1 m as the unit
+    # length), not against tr Q: with one visible anchor Q is zero up to rounding, so a test relative to tr Q
+    # passed on rounding noise, δ_o came out ~1e-15, and the observer jumped on every frame (issue 14: the 5 lost
+    # estimates of the study, up to 73 jumps, were all a single anchor left in view).
+    scale = float(np.trace(a1)) + dsum + float(np.sum(k_d))
     enabled = bool(lam[1] > 1e-9 * scale)
     # Re-evaluate the gap numerically at each undesired critical point X̃* = (Rot(π,v_k), (I−R*)c) (§6).
     gap = math.inf
@@ -123,6 +128,9 @@ def anchor_geometry(a: np.ndarray, k_a: np.ndarray, d: np.ndarray, k_d: np.ndarr
         h += kl * bl.T @ bl
     w_isqrt = np.diag([1 / math.sqrt(2.0)] * 3 + [1.0] * 3)
     rho = float(np.linalg.eigvalsh(w_isqrt @ h @ w_isqrt)[-1]) if (len(a) or len(d)) else 0.0
+    # The synergy guarantee of §6 holds for this set only if the numerically evaluated gap exceeds δ_o > 0:
+    # a set that fails it (rank-deficient or nearly so) flows and never jumps.
+    enabled = enabled and delta_o > 0 and gap > delta_o
     return _AnchorGeometry(c, lam, cand_r, cand_t, delta_o, gap, enabled, rho)
 
 
@@ -155,6 +163,8 @@ def validate_observer_config(cfg: ObserverConfig) -> _AnchorGeometry | None:
         raise ConfigError(f'{_SECTION}.max_substeps', f'must be an integer in [1, 10000] (got {cfg.max_substeps})')
     if not 0.0 < cfg.theta_o <= math.pi:
         raise ConfigError(f'{_SECTION}.theta_o', f'must be in (0, π] (got {cfg.theta_o})')
+    if not (math.isfinite(cfg.jump_dwell_s) and cfg.jump_dwell_s >= 0):
+        raise ConfigError(f'{_SECTION}.jump_dwell_s', f'must be a finite number >= 0 (got {cfg.jump_dwell_s})')
     if not 0.0 < cfg.delta_fraction < 1.0:
         raise ConfigError(f'{_SECTION}.delta_fraction', f'must be in (0, 1) (got {cfg.delta_fraction})')
     a = np.asarray(cfg.anchor_positions, dtype=float).reshape(-1, 3)
@@ -249,6 +259,8 @@ class VslamObserver(SlamEstimator):
         self._paper_candidates = [rot(q * cfg.paper_jump_angle, axis / np.linalg.norm(axis))
                                   for q in range(1, cfg.paper_jump_count + 1)]
         self._t_last: float | None = None
+        self._jump_set: tuple | None = None       # the visible anchor ids and direction count of the last frame
+        self._jump_set_since = -math.inf          # when that set appeared (-inf: the first set needs no dwell)
         self.jumps = 0
         self.gain_clamps = 0
         self.last_report: CorrectionReport | None = None
@@ -264,11 +276,13 @@ class VslamObserver(SlamEstimator):
 
     def snapshot(self) -> tuple:
         """Everything :meth:`correct` may change, for :meth:`restore`."""
-        return (self.state.copy(), dict(self._columns), list(self._landmark_ids), self._t_last, self.jumps)
+        return (self.state.copy(), dict(self._columns), list(self._landmark_ids), self._t_last, self.jumps,
+                self._jump_set, self._jump_set_since)
 
     def restore(self, snap: tuple) -> None:
-        state, columns, ids, t_last, jumps = snap
+        state, columns, ids, t_last, jumps, jump_set, since = snap
         self.state, self._columns, self._landmark_ids, self._t_last, self.jumps = state, columns, ids, t_last, jumps
+        self._jump_set, self._jump_set_since = jump_set, since
 
     def design_geometry(self) -> _AnchorGeometry | None:
         """The §6 constants for the full anchor set (None for the paper variant)."""
@@ -318,7 +332,17 @@ class VslamObserver(SlamEstimator):
 
         u_before = self._potential(s, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
         jumped = False
-        if cfg.variant == 'hybrid' and geom is not None and geom.jump_enabled:
+        # Dwell on the set the jump test uses (issue 14): for a fixed set S, flows do not raise U_S and a jump
+        # lowers it by at least δ_o(S) (its gap is verified in anchor_geometry), so at most U_S/δ_o(S) jumps happen
+        # per set. An anchor flickering at the edge of the view would restart that count on every frame; requiring
+        # the set to be unchanged for jump_dwell_s bounds the jumps by the number of set epochs that last that long.
+        set_key = (tuple(sorted(int(i) for i in anchor_ids)), len(d))
+        if set_key != self._jump_set:
+            if self._jump_set is not None:
+                self._jump_set_since = t
+            self._jump_set = set_key
+        settled = t - self._jump_set_since >= cfg.jump_dwell_s - 1e-9      # frame stamps: 0.12 − 0.02 < 0.1
+        if cfg.variant == 'hybrid' and geom is not None and geom.jump_enabled and settled:
             jumped = self._hybrid_jump(u_before, geom, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
         elif cfg.variant == 'paper' and n_vis:
             jumped = self._paper_jump(u_before, cols, y, k_i)

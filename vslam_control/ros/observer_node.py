@@ -31,7 +31,8 @@ MAP_EVERY_FRAMES = 1      # the map changes only on camera frames: publish it on
 
 
 class ObserverNode(PipelineNode):
-    RUNTIME_PARAMETERS = frozenset({'k_o', 'k_map', 'k_anchor', 'k_direction', 'delta_fraction', 'flow_step_target',
+    RUNTIME_PARAMETERS = frozenset({'k_o', 'k_map', 'k_anchor', 'k_direction', 'delta_fraction', 'jump_dwell_s',
+                                    'flow_step_target',
                                     'max_substeps', 'inekf_twist_noise_angular', 'inekf_twist_noise_linear',
                                     'inekf_landmark_noise_m', 'inekf_anchor_noise_m', 'inekf_direction_noise'})
 
