@@ -63,6 +63,12 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('robot_file', 'str', 'robots/long_arm.urdf',
            'URDF of the arm; relative paths are looked up beside the scenario file, then in the package share'),
         _p('ee_frame', 'str', 'tool0', 'end-effector (flange) frame of the URDF that carries the camera'),
+        # Locked joints (issue 14): pin.buildReducedModel makes them fixed, so q, q0, the torques and the joint
+        # states have only the remaining joints (e.g. a gripper's fingers need no values anywhere else).
+        _p('locked_joints', 'str[]', [], 'URDF joints held fixed (e.g. gripper fingers): removed from the model, '
+           'q0 and every joint vector then have only the other joints'),
+        _p('locked_positions', 'float[]', [], 'position of each locked joint [rad or m] (empty: 0 for each, or '
+           'the middle of its limits when 0 is outside them)'),
         _p('camera_xyz', 'float[]', [0.0, 0.0, 0.0], 'hand-eye translation of the camera in ee_frame [m]', length=3),
         _p('camera_rpy', 'float[]', [0.0, 0.0, 0.0], 'hand-eye rotation of the camera in ee_frame (URDF rpy) [rad]',
            length=3),
@@ -191,15 +197,15 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('theta_o', 'float', 2 * PI / 3, 'rotation angle of the jump candidates (spec §6)', min=0.0, max=PI),
         _p('delta_fraction', 'float', 0.5, 'jump threshold δ_o as a fraction of the gap bound (spec §6)',
            min=0.0, max=1.0),
+        _p('jump_dwell_s', 'float', 0.1, 'after the visible anchor set changes, the observer does not jump until the '
+           'set has been unchanged this long (bounds the jumps when anchors flicker at the edge of the view) [s]',
+           min=0.0, max=1e3),
         _p('frame_origin', 'str', 'anchor_centroid', 'origin of the frame the correction is computed in',
            choices=('anchor_centroid', 'base')),
         _p('stability_margin', 'float', 1.0, 'bound on h·k_o·ρ per exact step (spec §4)', min=0.0, max=2.0),
         _p('flow_step_target', 'float', 0.5, 'h·k_o·ρ aimed for per flow sub-step', min=0.0, max=2.0),
         _p('max_substeps', 'int', 50, 'most exact flow steps per camera frame', min=1, max=10000),
         _p('latency_compensation', 'bool', True, 'apply a late frame at its stamp and carry the correction to '
-        _p('jump_dwell_s', 'float', 0.1, 'after the visible anchor set changes, the observer does not jump until the '
-           'set has been unchanged this long (bounds the jumps when anchors flicker at the edge of the view) [s]',
-           min=0.0, max=1e3),
            'now (exact, spec §12); false: correct the current estimate (the latency error stays)'),
         _p('latency_horizon_s', 'float', 0.25, 'how far back poses are kept for late frames [s]', min=0.0, max=10.0),
         _p('initial_position', 'float[]', [3.6, 1.0, 0.0], 'initial position estimate p̂(0) [m]', length=3),
@@ -247,6 +253,19 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('dls_threshold', 'float', 0.05, 'smallest singular value of J below which damping starts', min=0.0,
            max=1e3),
         _p('dls_lambda_max', 'float', 0.05, 'largest damped-least-squares damping λ', min=0.0, max=1e3),
+        # Null-space posture task (spec §8, issue 14): only for arms with more than 6 joints; a 6-joint arm has no
+        # null space and its torques do not change (the task is skipped, not multiplied by a zero projector).
+        _p('nullspace_stiffness', 'float', 25.0, 'redundant arms: stiffness k_p of the joint posture task '
+           'q̈₀ = k_p(q_posture − q) − k_d q̇, projected into the null space of J [1/s²] (0 with damping 0: off)',
+           min=0.0, max=1e6),
+        _p('nullspace_damping', 'float', -1.0, 'redundant arms: damping k_d of the posture task [1/s] '
+           '(negative: 2√nullspace_stiffness, critical damping)', min=-1.0, max=1e6),
+        _p('nullspace_posture', 'str', 'start', 'redundant arms: posture target: the joint configuration at the '
+           "controller's first step, or the centre of the joint limits", choices=('start', 'centre')),
+        _p('nullspace_projector', 'str', 'damped', 'redundant arms: damped: N = I − J⁺J with the damped '
+           'least-squares J⁺ (Euclidean); dynamic: N = I − J̄J with the dynamically consistent J̄ = M⁻¹Jᵀ(JM⁻¹Jᵀ)⁻¹ '
+           '(the posture then minimises an M-weighted error: unsuitable when joint inertias differ by orders of '
+           'magnitude, as on long_arm_7dof; see README)', choices=('damped', 'dynamic')),
         _p('friction_viscous', 'float[]', [], 'nominal viscous friction (empty: the URDF values)'),
         _p('friction_coulomb', 'float[]', [], 'nominal Coulomb friction (empty: the URDF values)'),
         _p('friction_velocity_scale', 'float', 0.05, 'tanh smoothing speed of the nominal Coulomb model [rad/s]',
@@ -452,7 +471,10 @@ def load_scenario(path: str | Path | None = None, overrides: list[str] | tuple[s
         raise ConfigError('--config', f'{path}: invalid YAML{where}') from exc
     except OSError as exc:
         raise ConfigError('--config', f'{path}: {exc.strerror}') from exc
-    return build_scenario(raw or {}, path.stem, path, overrides)
+    if raw is None:       # yaml.safe_load of an empty or all-comments file; running on the defaults would hide it
+        raise ConfigError('--config', f'{path}: the file is empty (or only comments): a scenario needs at least '
+                          'one node section')
+    return build_scenario(raw, path.stem, path, overrides)
 
 
 def build_scenario(raw: dict, name: str, path: Path | None = None, overrides=()) -> Scenario:

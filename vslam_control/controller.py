@@ -1,9 +1,10 @@
 """Computed-torque task-space controller: the hybrid law of spec §7 mapped to joint torques (spec §8).
 
 τ = M(q) q̈* + C(q, q̇)q̇ + g(q) + F̂(q̇) with q̈* = J⁺(a_cmd − J̇q̇), evaluated as one RNEA call. J⁺ is a damped
-least-squares inverse that is exact away from singularities. The pose used by the law is the observer's
-estimate; the twist is z = J(q)q̇ from the encoders (spec §12). Before the observer has converged the
-controller can hold the start pose in joint space (start-up hold), so that an unconverged estimate cannot
+least-squares inverse that is exact away from singularities. For an arm with more than 6 joints a joint posture
+task acts in the null space of J (q̈* += N q̈₀, spec §8); with 6 joints it is skipped. The pose used by the law is
+the observer's estimate; the twist is z = J(q)q̇ from the encoders (spec §12). Before the observer has converged
+the controller can hold the start pose in joint space (start-up hold), so that an unconverged estimate cannot
 swing the camera away from the landmarks.
 
 Non-finite values are counted where they arise, on the raw computed torque of every branch (law, hold, safe
@@ -51,6 +52,11 @@ class ControllerConfig:
     hold_bandwidth: float = 5.0
     estimate_timeout_s: float = 0.05
     rehold_potential: float = 0.1
+    # Null-space posture task of redundant arms (nv > 6; spec §8): q̈₀ = k_p(q_posture − q) − k_d q̇.
+    nullspace_stiffness: float = 25.0
+    nullspace_damping: float = -1.0          # negative: 2√k_p (critical damping)
+    nullspace_posture: str = 'start'         # 'start': q at the first step; 'centre': the middle of the limits
+    nullspace_projector: str = 'damped'      # 'damped': N = I − J⁺J; 'dynamic': N = I − J̄J, J̄ = M⁻¹Jᵀ(JM⁻¹Jᵀ)⁻¹
 
 
 @dataclass
@@ -118,6 +124,13 @@ class TaskSpaceController:
         self.zero_torque_count = 0        # of those, steps with no finite fallback either (q not finite): zeros sent
         self.saturated_steps = 0
         self.observer_potential: float | None = None
+        # Null-space posture task (spec §8). Only an arm with more joints than the 6 task dimensions has a null
+        # space: for nv ≤ 6 the task is not evaluated at all (rather than multiplied by a projector that is zero
+        # only up to rounding), so a 6-joint arm's torques are bit-identical with or without these parameters.
+        kp = cfg.nullspace_stiffness
+        kd = cfg.nullspace_damping if cfg.nullspace_damping >= 0 else 2.0 * math.sqrt(kp)
+        self.nullspace_gains: tuple[float, float] | None = (kp, kd) if robot.nv > 6 and (kp > 0 or kd > 0) else None
+        self.q_posture: np.ndarray | None = (robot.q_centre.copy() if cfg.nullspace_posture == 'centre' else None)
 
     def note_observer_report(self, potential: float, n_measurements: int) -> None:
         """Record the observer's potential U; a frame without measurements says nothing about convergence."""
@@ -127,6 +140,43 @@ class TaskSpaceController:
     def _fallback(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """What is sent when the law cannot give a finite torque: :func:`safe_hold_torque`."""
         return safe_hold_torque(self.robot, q, dq, self.cfg.hold_bandwidth)
+
+    def _nullspace_acceleration(self, q: np.ndarray, dq: np.ndarray, J: np.ndarray, s_min: float) -> np.ndarray:
+        """N q̈₀ for a redundant arm (spec §8): the posture task q̈₀ = k_p(q_posture − q) − k_d q̇ projected onto
+        the null space of J, so that J N q̈₀ = 0 and the camera's commanded acceleration a_cmd is unchanged.
+
+        Without it the minimum-norm q̈* = J⁺(a − J̇q̇) leaves the null-space motion uncontrolled: the joints drift
+        (the self-motion is neither damped nor pulled back) while the camera tracks perfectly.
+
+        ``damped`` (default): N = I − J⁺J with the same damped least-squares J⁺ as the task: N q̈₀ is the
+        null-space acceleration closest to q̈₀ in the Euclidean metric, and at rest the posture settles where
+        q − q_posture is orthogonal to the self-motion (the closest configuration along it).
+        ``dynamic``: N = I − J̄J with J̄ = M⁻¹Jᵀ(JM⁻¹Jᵀ)⁻¹, the inertia-weighted pseudo-inverse; the torque of
+        the posture task, M N q̈₀ = (I − JᵀJ̄ᵀ) M q̈₀, is Khatib's dynamically consistent null-space torque.
+        Why it is not the default: with computed torque on an exact model every N with JN = 0 leaves the camera
+        acceleration unchanged, so the projector only chooses which null-space acceleration is taken, and the
+        dynamic one takes the closest in the metric ‖·‖_M. The posture then settles where nᵀM(q − q_posture) = 0
+        (n: the self-motion). On long_arm_7dof nᵀMn = 0.42 kg m² but nᵀM has 33 kg m² on the slew: the settling
+        point moves 80 rad along n per rad of slew, and the 0.18 rad of slew along the square drove the rotator to
+        its 1.6 rad limit, with joint speeds up to 1.8 rad/s (velocity and position limits hit: 6.9 mm RMS
+        tracking against 6 µm with ``damped``; README, Redundant arms).
+        Near a singularity (σ_min < dls_threshold) JM⁻¹Jᵀ is regularised like JJᵀ in the task solve, with λ²
+        scaled by tr(JM⁻¹Jᵀ)/tr(JJᵀ) to its units; N is then only approximately a null-space projector, as the
+        damped task solve is only approximately exact.
+        """
+        cfg = self.cfg
+        kp, kd = self.nullspace_gains
+        ddq0 = kp * (self.q_posture - q) - kd * dq
+        task = J @ ddq0
+        if cfg.nullspace_projector == 'damped':
+            back, _ = damped_pinv_solve(J, task, cfg.dls_threshold, cfg.dls_lambda_max)
+            return ddq0 - back                                    # (I − J⁺J) q̈₀
+        minv_jt = np.linalg.solve(self.robot.mass_matrix(q), J.T)   # M⁻¹Jᵀ
+        lam_inv = J @ minv_jt                                     # JM⁻¹Jᵀ = Λ⁻¹, the inverse task-space inertia
+        if s_min < cfg.dls_threshold:
+            lam2 = cfg.dls_lambda_max**2 * (1.0 - (s_min / cfg.dls_threshold) ** 2)
+            lam_inv = lam_inv + (lam2 * np.trace(lam_inv) / np.sum(J * J)) * np.eye(J.shape[0])
+        return ddq0 - minv_jt @ np.linalg.solve(lam_inv, task)    # (I − J̄J) q̈₀
 
     def step(self, t: float, q: np.ndarray, dq: np.ndarray, R_hat: np.ndarray, p_hat: np.ndarray,
              dt: float, kin: Kinematics | None = None, estimate_age_s: float = 0.0,
@@ -139,6 +189,8 @@ class TaskSpaceController:
         cfg = self.cfg
         if self.q_hold is None:
             self.q_hold = np.array(q, dtype=float)
+        if self.q_posture is None:
+            self.q_posture = np.array(q, dtype=float)     # nullspace_posture = start: the first step's q
         if self.hold_started is None:
             self.hold_started = t          # hold_max_s counts from the first step, not from t = 0 (mid-run start)
         ref = self.trajectory.sample(t)
@@ -174,7 +226,10 @@ class TaskSpaceController:
             law_state = (law.mode, law.theta)
             out = law.step(R_hat, p_hat, kin.z, ref.R, ref.p, ref.z, ref.z_dot, dt)
             try:
-                ddq, _ = damped_pinv_solve(kin.J, out.a_cmd - kin.jdot_dq, cfg.dls_threshold, cfg.dls_lambda_max)
+                ddq, s_min = damped_pinv_solve(kin.J, out.a_cmd - kin.jdot_dq, cfg.dls_threshold,
+                                               cfg.dls_lambda_max)
+                if self.nullspace_gains is not None:
+                    ddq = ddq + self._nullspace_acceleration(q, dq, kin.J, s_min)
             except np.linalg.LinAlgError:  # a non-finite J (q not finite): the eigenvalues do not converge
                 ddq = np.full(len(q), math.nan)
             # A non-finite a_cmd or q̈* reaches τ (0·NaN = NaN in every product): τ is the one value to check.

@@ -119,7 +119,9 @@ def build_robot(scn: Scenario) -> RobotModel:
     path = scn.resolve(s['robot_file'])
     try:
         return RobotModel(path, s['ee_frame'], s['camera_xyz'], s['camera_rpy'], s['camera_frame'],
-                          velocity_scale=scn.value('simulator_node', 'friction_velocity_scale'))
+                          velocity_scale=scn.value('simulator_node', 'friction_velocity_scale'),
+                          locked_joints=s['locked_joints'], locked_positions=s['locked_positions'],
+                          base_frame=s['base_frame'])
     except ConfigError as exc:
         raise ConfigError(f'{SHARED}.{exc.param}', exc.message) from None
 
@@ -141,7 +143,8 @@ def _joint_vector(robot: RobotModel, section: str, key: str, values: list, defau
     if not values and default is not None:
         return np.full(robot.nv, default)
     if len(values) != robot.nv:
-        raise ConfigError(f'{section}.{key}', f'needs {robot.nv} values for joints {robot.joint_names} '
+        locked = f' (locked, not part of q: {list(robot.locked)})' if robot.locked else ''
+        raise ConfigError(f'{section}.{key}', f'needs {robot.nv} values for joints {robot.joint_names}{locked} '
                           f'(got {len(values)})')
     return np.asarray(values, dtype=float)
 
@@ -385,7 +388,9 @@ def build_controller(scn: Scenario, robot: RobotModel, q_start: np.ndarray) -> T
     cfg = ControllerConfig(law=law.cfg, dls_threshold=v['dls_threshold'], dls_lambda_max=v['dls_lambda_max'],
                            startup_hold=v['startup_hold'], hold_release_potential=v['hold_release_potential'],
                            hold_max_s=v['hold_max_s'], hold_bandwidth=v['hold_bandwidth'],
-                           estimate_timeout_s=v['estimate_timeout_s'], rehold_potential=v['rehold_potential'])
+                           estimate_timeout_s=v['estimate_timeout_s'], rehold_potential=v['rehold_potential'],
+                           nullspace_stiffness=v['nullspace_stiffness'], nullspace_damping=v['nullspace_damping'],
+                           nullspace_posture=v['nullspace_posture'], nullspace_projector=v['nullspace_projector'])
     return TaskSpaceController(robot, law, traj, cfg, _friction(robot, 'controller_node', v))
 
 
