@@ -274,3 +274,69 @@ def _study_scatter(path: Path, groups: list[tuple[str, list[dict]]], x_key: str,
     ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8)
     return _save(fig, path)
+
+
+# --------------------------------------------------------------------------- near-critical family (study.py)
+CRITICAL_FIGURE_NAME = 'critical_time_vs_epsilon.png'
+_CRITICAL_PANELS = (('observer', 'estimator', 'observer family: time for the estimate to converge'),
+                    ('controller', 'controller', 'controller family: time for the tracking to converge'))
+
+
+def critical_figure(results: list[dict], out_dir: str | Path, times: dict | None = None) -> Path:
+    """Time to converge against ε (log axis, smaller ε to the right), one panel per family, both laws of each.
+
+    ``times`` maps (family, estimator, controller, noise, run) to the run's time to converge under its cell's
+    criterion (None: did not converge within the run: drawn as a triangle at the run's duration, *censored*);
+    without it the fixed criterion of the records is used. Filled markers: no noise (the line joins the medians);
+    hollow: realistic noise.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(1, 2, figsize=(11.0, 4.2), squeeze=False)
+    for ax, (family, key, title) in zip(axes[0], _CRITICAL_PANELS):
+        rs = [r for r in results if r['family'] == family]
+        laws = sorted({r[key] for r in rs}, key=['hybrid', 'warped', 'continuous', 'smooth'].index)
+        top = max([r['duration_s'] for r in rs], default=1.0)
+        for k, law in enumerate(laws):
+            color = f'C{k}'
+            for noise, filled in (('none', True), ('realistic', False)):
+                sub = [r for r in rs if r[key] == law and r['noise'] == noise]
+                if not sub:
+                    continue
+                shift = 1.12 ** (k - 0.5 + (0.0 if filled else 0.35))     # side by side, not on top of each other
+                t = [_critical_time(r, times) for r in sub]
+                eps = np.array([r['epsilon'] * shift for r in sub])
+                done = np.array([x is not None for x in t])
+                tv = np.array([x if x is not None else top for x in t], dtype=float)
+                face = color if filled else 'none'
+                label = f"{law}{'' if filled else ' (noise)'}"
+                ax.scatter(eps[done], tv[done], s=16, marker='o', facecolors=face, edgecolors=color, linewidths=0.8,
+                           label=label)
+                if (~done).any():
+                    ax.scatter(eps[~done], tv[~done], s=30, marker='^', facecolors=face, edgecolors=color,
+                               linewidths=0.8, label=f'{label}: censored (≥ {top:g} s)')
+                if filled:
+                    levels = sorted({r['epsilon'] for r in sub}, reverse=True)
+                    med = []
+                    for e in levels:
+                        v = np.array([x if x is not None else np.inf for x, r in zip(t, sub) if r['epsilon'] == e])
+                        med.append(float(np.median(v)))
+                    med = np.minimum(np.array(med), top)
+                    ax.plot(levels, med, color=color, lw=1.0, alpha=0.8)
+        ax.set_xscale('log')
+        ax.invert_xaxis()
+        ax.set_xlabel('ε: perturbation from the critical point [rad]')
+        ax.set_ylabel('time to converge [s]')
+        ax.set_ylim(bottom=0.0)
+        ax.grid(True, which='both', alpha=0.3)
+        ax.set_title(title, fontsize=10)
+        ax.legend(fontsize=7)
+    fig.suptitle('Near-critical starts: time to converge against ε (1 mm, 0.05° without noise; relative with noise)',
+                 fontsize=10)
+    return _save(fig, out / CRITICAL_FIGURE_NAME)
+
+
+def _critical_time(r: dict, times: dict | None) -> float | None:
+    if times is not None:
+        return times.get((r['family'], r['estimator'], r['controller'], r['noise'], r['run']))
+    return r['t_converge_s'] if r['converged'] else None

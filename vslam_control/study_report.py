@@ -1,11 +1,13 @@
 """The results page (docs/results.md) of a finished study: the paper's claims next to the measured numbers.
 
 Generated from ``study.json`` and ``runs.jsonl`` only (``vslam_study --from DIR --page PATH``), so every number on
-the page comes from the study command the page names.
+the page comes from the study command the page names. A near-critical study (``--starts critical``) beside the
+random one (``study_critical/``, or ``--critical-from DIR``) adds its section; alone it makes a page of its own.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -33,12 +35,17 @@ def _command(spec: dict, out_rel: str, page_rel: str) -> str:
     parts += ['--seed', str(spec['seed']), '--duration', f"{spec['duration_s']:g}", '--square-start',
               f"{spec['square_start_s']:g}", '--estimators', ','.join(spec['estimators']), '--controllers',
               ','.join(spec['controllers']), '--noise', ','.join(spec['noise'])]
+    if spec.get('relative_factor', 3.0) != 3.0:
+        parts += ['--relative-factor', f"{spec['relative_factor']:g}"]
     for o in spec.get('overrides', []):
         parts += ['--set', o]
     return ' '.join(parts + ['--out', out_rel, '--page', page_rel])
 
 
-def results_page(study: dict, runs: list[dict], out: Path, page: Path) -> str:
+def results_page(study: dict, runs: list[dict], out: Path, page: Path,
+                 critical: tuple[dict, list[dict], Path] | None = None) -> str:
+    """The page of a random study; ``critical`` = (study, runs, directory) of a near-critical study adds its
+    section."""
     spec, cells = study['spec'], study['cells']
     out_rel = os.path.relpath(out, Path.cwd())
     page_rel = os.path.relpath(page, Path.cwd())
@@ -95,6 +102,8 @@ def results_page(study: dict, runs: list[dict], out: Path, page: Path) -> str:
                      f"{_num(hw['steady_rms_estimation_m'], 1e3, '.4f')} mm = "
                      f"{_num(hw['steady_rms_estimation_m'] / side, 100, '.4f')} % of the side "
                      f"without noise" + _noisy(cells, 'steady_rms_estimation_m', side) + ' |')
+    if critical is not None:
+        lines.append(_critical_claim(critical[0]))
     po = _cell(cells, 'paper', 'warped', 'none')
     if po:
         lines.append(f"| the observer of eq. (20) (landmarks only) converges | `paper` observer: "
@@ -115,12 +124,23 @@ def results_page(study: dict, runs: list[dict], out: Path, page: Path) -> str:
               'steady RMS tracking [mm] | steady RMS estimation [mm] | jumps / run (obs + ctl) | µs per update |',
               '|---|---|---|---|---|---|---|---|---|---|---|---|']
     for c in cells:
+        conv, t50, t95 = c['converged_fraction'], c['t_converge_median_s'], c['t_converge_p95_s']
+        mark = ''
+        if c['noise'] != 'none' and 'relative_converged_fraction' in c:
+            conv, t50, t95 = (c['relative_converged_fraction'], c['relative_t_converge_median_s'],
+                              c['relative_t_converge_p95_s'])
+            mark = ' ʳ'
         lines.append(
-            f"| {c['estimator']} | {c['controller']} | {c['noise']} | {c['runs']} | {_pct(c['converged_fraction'])} "
-            f"| {_pct(c['estimate_converged_fraction'])} | {_num(c['t_converge_median_s'])} | "
-            f"{_num(c['t_converge_p95_s'])} | {_num(c['steady_rms_position_m'], 1e3, '.3f')} | "
+            f"| {c['estimator']} | {c['controller']} | {c['noise']} | {c['runs']} | {_pct(conv)}{mark} "
+            f"| {_pct(c['estimate_converged_fraction'])} | {_num(t50)}{mark} | "
+            f"{_num(t95)}{mark} | {_num(c['steady_rms_position_m'], 1e3, '.3f')} | "
             f"{_num(c['steady_rms_estimation_m'], 1e3, '.3f')} | {c['observer_jumps_mean']:.2f} + "
             f"{c['controller_jumps_mean']:.2f} | {c['cost_us_per_update']:.0f} |")
+    factor = spec.get('relative_factor', 3.0)
+    lines += ['', f"ʳ with noise: the relative criterion (below), not the fixed {spec['threshold_m'] * 1e3:g} mm / "
+              f"{spec['threshold_deg']:g}°. Without noise every number is by the fixed criterion."]
+    lines += _noise_section(cells, spec, factor)
+    lines += _jump_section(cells, runs)
     lines += ['', '## Observer against the invariant EKF, by initial attitude error', '',
               'Fraction of runs whose **estimate** converged (1 mm, 0.05°) by the end, controller `warped`, no noise, '
               'same seeds:', '']
@@ -140,14 +160,17 @@ def results_page(study: dict, runs: list[dict], out: Path, page: Path) -> str:
     lines += ['', '## Reading the numbers', '',
               '* *Converged* is judged on the true pose, so it needs both a converged estimate and a controller at '
               'the right equilibrium; *estimate converged* is the observer or filter alone.',
-              '* With noise the 1 mm / 0.05° criterion sits at the noise floor: the converged fraction there is the '
-              'share of runs that happened to be under it at the last sample. Compare the steady-state RMS columns '
-              f"(RMS over the last {spec['steady_window_s']:g} s, median over the runs).",
+              '* With noise the fixed 1 mm / 0.05° criterion sits at the noise floor (the share of runs that happened '
+              'to be under it at the last sample), so noisy cells are judged by the relative criterion: within the '
+              f'grid thresholds at or just below {factor:g}× the cell\'s median steady-state RMS (RMS over the last '
+              f"{spec['steady_window_s']:g} s, position and orientation).",
               '* `continuous` (no jumps) and `smooth` (one mode) stall only from starts near their critical points '
               '(rotations by π about particular axes), which random draws almost never hit; where they agree with '
-              '`hybrid` and `warped` that is why. The stall itself is shown by '
-              '`test_observer.py::test_hybrid_jumps_from_the_saddle_where_continuous_stalls` and the controller '
-              'tests.',
+              '`hybrid` and `warped` that is why. '
+              + ('The near-critical section below measures the difference where it exists.' if critical is not None
+                 else 'The stall itself is shown by '
+                 '`test_observer.py::test_hybrid_jumps_from_the_saddle_where_continuous_stalls` and the controller '
+                 'tests; `vslam_study --starts critical` measures it against the distance to the critical point.'),
               '* `auxiliary` with its default `aux_k_theta` lets the orientation error decay slowly: its estimate '
               'converges as in the other cells, its tracking is often not within 0.05° by the end of the run.',
               '* The InEKF is the textbook right-invariant filter (`vslam_control/inekf.py`) with noise levels tuned '
@@ -157,7 +180,66 @@ def results_page(study: dict, runs: list[dict], out: Path, page: Path) -> str:
               '* `µs per update` is the wall time of one camera correction (with its flow sub-steps for the '
               'observers), measured inside the runs while the other worker ran: a cost indication, not a benchmark.',
               '']
+    if critical is not None:
+        lines += critical_section(*critical, page)
     return '\n'.join(lines)
+
+
+def _noise_section(cells: list[dict], spec: dict, factor: float) -> list[str]:
+    noisy = [c for c in cells if c['noise'] != 'none']
+    if not noisy:
+        return []
+    lines = ['', '## Convergence under noise: the relative criterion', '',
+             f'With noise a run *converged* when its true camera pose stays within thresholds set by its own cell: '
+             f'the grid thresholds (R10 series, ratio ≈ 1.26) at or just below {factor:g}× the cell\'s median '
+             f"steady-state RMS of the position and of the orientation tracking error (last {spec['steady_window_s']:g}"
+             ' s). The time to converge is the first time from which both stay below; each run records its settle '
+             'times on the whole grid, so the thresholds are picked after the cell is complete.', '',
+             '| estimator | controller | noise | runs | steady RMS [mm] | steady RMS [°] | threshold [mm] | '
+             'threshold [°] | converged | t50 [s] | t95 [s] | converged by 1 mm / 0.05° |',
+             '|---|---|---|---|---|---|---|---|---|---|---|---|']
+    for c in noisy:
+        if 'relative_converged_fraction' not in c:
+            lines.append(f"| {c['estimator']} | {c['controller']} | {c['noise']} | {c['runs']} | "
+                         f"{_num(c['steady_rms_position_m'], 1e3, '.3f')} | - | - | - | - | - | - | "
+                         f"{_pct(c['converged_fraction'])} |")
+            continue
+        lines.append(
+            f"| {c['estimator']} | {c['controller']} | {c['noise']} | {c['runs']} | "
+            f"{_num(c['steady_rms_position_m'], 1e3, '.3f')} | {_num(c.get('steady_rms_orientation_deg'), 1, '.4f')} | "
+            f"{_num(c['relative_threshold_m'], 1e3, '.4g')} | {c['relative_threshold_deg']:.4g} | "
+            f"{_pct(c['relative_converged_fraction'])} | {_num(c['relative_t_converge_median_s'])} | "
+            f"{_num(c['relative_t_converge_p95_s'])} | {_pct(c['converged_fraction'])} |")
+    if any('relative_converged_fraction' not in c for c in noisy):
+        lines += ['', 'Cells without thresholds: records without the settle-time grids (made before they existed), '
+                  'or a steady RMS below the grid.']
+    return lines
+
+
+def _jump_section(cells: list[dict], runs: list[dict]) -> list[str]:
+    """The whole-study maximum of observer jumps per run, and the runs above MANY_JUMPS per cell (from the runs)."""
+    from .study import MANY_JUMPS
+
+    if not runs:
+        return []
+    worst = max(runs, key=lambda r: r['observer_jumps'])
+    rows = []
+    for c in cells:
+        rs = [r for r in runs if (r['estimator'], r['controller'], r['noise'])
+              == (c['estimator'], c['controller'], c['noise'])]
+        ids = sorted(r['run'] for r in rs if r['observer_jumps'] > MANY_JUMPS)
+        if ids:
+            rows.append(f"| {c['estimator']} | {c['controller']} | {c['noise']} | {len(ids)} of {len(rs)} | "
+                        f"{max(r['observer_jumps'] for r in rs)} | {', '.join(map(str, ids[:20]))}"
+                        f"{' …' if len(ids) > 20 else ''} |")
+    lines = ['', '## Observer jumps per run', '',
+             f"Whole-study maximum: {worst['observer_jumps']} observer jumps in one run ({worst['estimator']} / "
+             f"{worst['controller']} / {worst['noise']}, run {worst['run']}). Runs with more than {MANY_JUMPS} "
+             'observer jumps, per cell: ' + ('none.' if not rows else '')]
+    if rows:
+        lines += ['', f'| estimator | controller | noise | runs > {MANY_JUMPS} jumps | max jumps in a run | runs |',
+                  '|---|---|---|---|---|---|', *rows]
+    return lines
 
 
 def _noisy(cells: list[dict], key: str, side: float) -> str:
@@ -165,3 +247,236 @@ def _noisy(cells: list[dict], key: str, side: float) -> str:
     if c is None:
         return ''
     return f"; {_num(c[key], 1e3, '.3f')} mm = {_num(c[key] / side, 100, '.3f')} % with realistic noise"
+
+
+# --------------------------------------------------------------------------- the near-critical family
+_FAMILY_TEXT = {'observer': ('hybrid', 'continuous'), 'controller': ('warped', 'smooth')}
+
+
+def critical_command(spec: dict, out_rel: str) -> str:
+    parts = ['vslam_study', '--starts', 'critical', '--config', spec['config'], '--runs', str(spec['runs'])]
+    if spec.get('noisy_runs') is not None:
+        parts += ['--noisy-runs', str(spec['noisy_runs'])]
+    parts += ['--seed', str(spec['seed']), '--duration', f"{spec['duration_s']:g}", '--observer-duration',
+              f"{spec['observer_duration_s']:g}", '--epsilons', ','.join(f'{e:g}' for e in spec['epsilons']),
+              '--noise', ','.join(spec['noise'])]
+    if spec.get('relative_factor', 3.0) != 3.0:
+        parts += ['--relative-factor', f"{spec['relative_factor']:g}"]
+    for o in spec.get('overrides', []):
+        parts += ['--set', o]
+    return ' '.join(parts + ['--workers', '2', '--out', out_rel])
+
+
+def _ccell(cells: list[dict], family: str, law: str, noise: str) -> dict | None:
+    return next((c for c in cells if (c['family'], c['law'], c['noise']) == (family, law, noise)), None)
+
+
+def _t_text(b: dict, duration: float) -> str:
+    """Median (min–max) of a group of runs; censored runs count as ≥ the duration."""
+    if b['t_median_s'] is None:
+        return f"≥ {duration:g} ({b['censored']}/{b['runs']} censored)"
+    lo, hi = b['t_min_s'], b['t_max_s']
+    rng = f"{lo:.2f}–{hi:.2f}" if hi is not None else f"{lo:.2f}–≥{duration:g}"
+    cens = f", {b['censored']} censored" if b['censored'] else ''
+    return f"{b['t_median_s']:.2f} ({rng}{cens})"
+
+
+def _at(cell: dict | None, eps: float) -> dict | None:
+    return None if cell is None else next((b for b in cell['by_epsilon'] if b['epsilon'] == eps), None)
+
+
+def _critical_claim(study: dict) -> str:
+    cells, eps = study['cells'], min(study['spec']['epsilons'])
+    parts = []
+    for fam, (hyb, smooth) in _FAMILY_TEXT.items():
+        h, c = _ccell(cells, fam, hyb, 'none'), _ccell(cells, fam, smooth, 'none')
+        bh, bc = _at(h, eps), _at(c, eps)
+        if bh and bc:
+            parts.append(f"{fam}s: {hyb} {_num(bh['t_median_s'])} s against {smooth} {_num(bc['t_median_s'])} s "
+                         f"(ε = {eps:g}; slope {_num(h['slope_s_per_decade'], 1, '.3f')} against "
+                         f"{_num(c['slope_s_per_decade'], 1, '.3f')} s per decade of 1/ε)")
+    return ('| hybrid laws ⇒ global and uniform convergence (the jumps matter near the undesired critical points) | '
+            'near-critical starts, median time to converge: ' + '; '.join(parts) + ' (section below) |')
+
+
+def critical_page(study: dict, runs: list[dict], out: Path, page: Path) -> str:
+    """The page of a near-critical study alone."""
+    return '\n'.join(['# Near-critical starts, measured', '',
+                      '<!-- generated by vslam_study (vslam_control/study_report.py); do not edit by hand -->', '',
+                      *critical_section(study, runs, out, page)[1:]]) + '\n'
+
+
+def critical_section(study: dict, runs: list[dict], out: Path, page: Path) -> list[str]:
+    """The near-critical section: the time to converge against ε, hybrid against smooth laws, both families."""
+    spec, cells = study['spec'], study['cells']
+    out_rel = os.path.relpath(out, Path.cwd())
+    fig_rel = os.path.relpath(out, page.parent)
+    eps_list = list(spec['epsilons'])
+    lines = ['', '## Near the undesired critical points: hybrid against smooth laws', '',
+             'Random draws never come near an undesired critical point, so there `continuous` and `hybrid` (and '
+             '`smooth` and `warped`) give the same numbers. This family starts at those points, perturbed by a '
+             'rotation of ε about a seeded random axis (the same axis for every ε, law and noise level), and measures '
+             'the time to converge against ε. Records: '
+             f'`{out_rel}/runs.jsonl`, `{out_rel}/study.json`, made by', '', '```bash',
+             critical_command(spec, out_rel), '```', '',
+             'and rendered into this page by the page command of the random study, which reads '
+             '`study_critical/` beside its `--from` directory when it exists (`--critical-from DIR` names another).',
+             '']
+    m = study.get('machine', {})
+    ex = study.get('execution')
+    if ex:
+        lines += [f"Made in {ex['elapsed_s'] / 60:.1f} min wall with {ex['workers']} workers "
+                  f"({ex['runs_executed']} runs; {m.get('cpus', '?')} CPUs"
+                  + (f"; code at commit `{m['commit'][:12]}`" if m.get('commit') else '') + ').', '']
+    obs = [r for r in runs if r['family'] == 'observer']
+    lines += ['### The starts', '']
+    if obs:
+        axes = sorted({r['axis'] for r in obs})
+        per = {a: next(r for r in obs if r['axis'] == a) for a in axes}
+        lines.append(
+            f"* **Observer family** (`hybrid` and `continuous` observers, `warped` controller, "
+            f"{spec['observer_duration_s']:g} s runs): the estimate error X̃ = X X̂⁻¹ starts at "
+            'R̃ = Rot(ε, w) Rot(π, v_k), p̃ = (I − R̃)c, a rotation about the centroid c of the anchors seen from the '
+            f"start ({per[axes[0]]['anchors_seen']}), v_k the eigenvectors of Q (spec §6). Critical values "
+            'U_k = 2(tr Q − λ_k): ' + ', '.join(f"k = {a + 1}: λ = {per[a]['eigenvalue']:.3f}, "
+                                              f"U = {per[a]['potential_critical']:.3f}" for a in axes)
+            + '. The arm is held (start-up hold) until the estimate has converged, so only the observer moves. '
+            'Time to converge: of the estimate (‖p − p̂‖ and the angle of R̂ᵀR).')
+    ctl = [r for r in runs if r['family'] == 'controller']
+    if ctl:
+        lines.append(
+            f"* **Controller family** (`warped` and `smooth` controllers, `hybrid` observer started exact, "
+            f"{spec['duration_s']:g} s runs): the tracking error X_e = X_d⁻¹X starts at a critical point of the "
+            'potential the law starts in, times Rot(ε, w): `smooth` Rot(π, v_m), `warped` (mode 1) '
+            'Rot(−k_h s, u)Rot(π, v_m) with s the fixed point of spec §7.3 (ii). The reference is the camera pose '
+            'of q0 turned about the optical axis by half the way the law will turn (from the law on an ideal rigid '
+            'body), the arm starts at the pose X_d·X_e (inverse kinematics): the wrist roll then travels '
+            'symmetrically about the middle of its ±178° range. The start-up hold is off (the estimate is exact). '
+            'Time to converge: of the true camera pose to the reference (tracking).')
+        reach = study.get('reachability', [])
+        bad = [x for x in reach if not x['used']]
+        if bad:
+            lines.append(
+                '* Critical points of the controller the family leaves out: '
+                + '; '.join(f"{x['controller']} m = {x['axis'] + 1} (v = ({', '.join(f'{v:.0f}' for v in x['v'])}), "
+                            f"{x['angle_deg']:.0f}°): inverse kinematics residual {x['ik_residual']:.2g}, joint "
+                            f"margin {x['joint_margin_rad']:+.2f} rad" for x in bad)
+                + '. A half turn about a camera axis across the optical axis points the camera backwards: no '
+                'configuration within the joint limits (±115° wrist yaw and pitch) has that pose. Only the half turn '
+                'about the optical axis (the wrist roll) is tested.')
+    dev = {}
+    for r in runs:
+        if r['noise'] != 'none':
+            continue                 # with noise the first frame's U is off by the noise
+        x = abs(r['potential_0'] - r['potential_critical']) / r['potential_critical']
+        dev[r['epsilon']] = max(dev.get(r['epsilon'], 0.0), x)
+    jumps0 = [r for r in runs if r['family'] == 'observer' and r['estimator'] == 'hybrid' and r['noise'] == 'none']
+    jumpsc = [r for r in runs if r['family'] == 'controller' and r['controller'] == 'warped' and r['noise'] == 'none']
+    cont = [r for r in runs if r['family'] == 'observer' and r['estimator'] == 'continuous']
+    lines += [
+        '* The starts are at the critical points: U measured at t = 0 (observer: from the first frame, before any '
+        'jump; controller: U_h of the starting mode) differs from the critical value, without noise, by at most '
+        + ', '.join(f'{dev[e]:.1e} (ε = {e:g})' for e in eps_list if e in dev)
+        + ' relative, i.e. by O(ε²).',
+        f"* Jumps at t = 0: the hybrid observer in {sum(r['observer_jump_times_s'][:1] == [0.0] for r in jumps0)} of "
+        f"{len(jumps0)} noise-free runs, the warped controller in "
+        f"{sum(r['controller_jump_times_s'][:1] == [0.0] for r in jumpsc)} of {len(jumpsc)}; the continuous observer "
+        f"never jumps ({sum(r['observer_jumps'] for r in cont)} jumps in {len(cont)} runs).",
+        f"* Runs whose arm touched a joint limit: {sum(r['joint_limit_steps'] > 0 for r in runs)} of {len(runs)}.",
+        '',
+    ]
+    for noise, title in (('none', 'Without noise'), ('realistic', 'With realistic noise')):
+        rows = [c for c in cells if c['noise'] == noise]
+        if not rows:
+            continue
+        crit = ('converged: within 1 mm and 0.05° from then on' if noise == 'none' else
+                'converged: the relative criterion (within the thresholds of each cell, column *thresholds*)')
+        lines += [f'### {title}: time to converge [s] against ε', '',
+                  f'Median over the runs (min–max) for each ε, pooled over the critical points and seeds; {crit}. '
+                  'A run that did not converge within its duration is *censored* (counted as ≥ the duration). '
+                  '*slope*: least-squares fit of the converged runs\' times against log₁₀(1/ε); *escape*: median '
+                  'time until the attitude error first falls below 90°.', '',
+                  '| family | law | runs | ' + ' | '.join(f'ε = {e:g}' for e in eps_list)
+                  + ' | slope [s/decade] | escape [s] | observer jumps / run (mean, max) | thresholds |',
+                  '|---|---|---|' + '---|' * len(eps_list) + '---|---|---|---|']
+        for c in rows:
+            ts = [(_t_text(b, c['duration_s']) if (b := _at(c, e)) else '-') for e in eps_list]
+            thr = (f"{c['threshold_m'] * 1e3:.4g} mm, {c['threshold_deg']:.4g}°" if c['threshold_m'] is not None
+                   else '-')
+            lines.append(f"| {c['family']} | {c['law']} | {c['runs']} | " + ' | '.join(ts)
+                         + f" | {_num(c['slope_s_per_decade'], 1, '.3f')} | {_num(c['t_escape_median_s'])} | "
+                         f"{c['observer_jumps_mean']:.2f}, {c['observer_jumps_max']} | {thr} |")
+        if noise == 'none':
+            lines += ['', 'By critical point (median time to converge [s]):', '',
+                      '| family | law | critical point | U* | rotation angle at ε = min | '
+                      + ' | '.join(f'ε = {e:g}' for e in eps_list) + ' |',
+                      '|---|---|---|---|---|' + '---|' * len(eps_list)]
+            for c in rows:
+                for a in c['by_axis']:
+                    ts = [_num(b['t_median_s']) if b['t_median_s'] is not None else f"≥ {c['duration_s']:g}"
+                          for e in eps_list for b in a['by_epsilon'] if b['epsilon'] == e]
+                    lines.append(f"| {c['family']} | {c['law']} | {'k' if c['family'] == 'observer' else 'm'} = "
+                                 f"{a['axis'] + 1} | {a['potential_critical']:.2f} | {a['start_angle_deg']:.2f}° | "
+                                 + ' | '.join(ts) + ' |')
+        lines.append('')
+    lines += ['### What differs', '']
+    lines += _critical_findings(cells, eps_list)
+    lines += ['', 'Figure (from the same runs):', '']
+    for name in study.get('figures', []):
+        lines.append(f'![{name}]({fig_rel}/{name})')
+    lines.append('')
+    return lines
+
+
+def _critical_findings(cells: list[dict], eps_list: list[float]) -> list[str]:
+    """Sentences with the numbers that show where the hybrid and the smooth laws differ (or that they do not); the
+    wording follows the numbers (a slope is called a slow-down only when it is well above the hybrid law's)."""
+    out = []
+    lo, hi = max(eps_list), min(eps_list)
+    nxt = sorted(eps_list)[1] if len(eps_list) > 1 else hi
+    for fam, (hyb, smooth) in _FAMILY_TEXT.items():
+        h, c = _ccell(cells, fam, hyb, 'none'), _ccell(cells, fam, smooth, 'none')
+        if not (h and c):
+            continue
+        bh_lo, bh_hi, bc_lo, bc_hi = _at(h, lo), _at(h, hi), _at(c, lo), _at(c, hi)
+        sh, sc = h['slope_s_per_decade'], c['slope_s_per_decade']
+        grows = sc is not None and sc > 0.005 and sc > 3.0 * abs(sh or 0.0)
+        spread = ([b['t_median_s'] for b in h['by_epsilon']] if all(b['t_median_s'] is not None
+                                                                    for b in h['by_epsilon']) else None)
+        bounded = spread is not None and max(spread) - min(spread) < 0.1 * max(max(spread), 1e-9) + 0.02
+        at_start = h['first_jump_at_start'] == h['runs']
+        ratio = (f", {bc_hi['t_median_s'] / bh_hi['t_median_s']:.1f}× the `{hyb}` time"
+                 if bc_hi['t_median_s'] and bh_hi['t_median_s'] else '')
+        out.append(
+            f"* **{fam.capitalize()} family, no noise.** `{smooth}`: median {_num(bc_lo['t_median_s'])} s at "
+            f"ε = {lo:g}, {_num(bc_hi['t_median_s'])} s at ε = {hi:g}{ratio} ({bc_hi['censored']} of "
+            f"{bc_hi['runs']} censored), {_num(sc, 1, '.3f')} s per decade of 1/ε"
+            + (f": it slows down like log(1/ε) (escape {_num(bc_hi['t_escape_median_s'])} s at ε = {hi:g}; the "
+               f"slope is an escape rate of {math.log(10.0) / sc:.1f} s⁻¹ from the critical point, and from the "
+               'exact point it would not leave at all)' if grows else ': no measurable slow-down')
+            + f". `{hyb}`: {_num(bh_lo['t_median_s'])} s and {_num(bh_hi['t_median_s'])} s ({bh_hi['censored']} "
+            f"censored), {_num(sh, 1, '.3f')} s per decade"
+            + (': bounded in ε' if bounded else ': not bounded in ε')
+            + (f"; it jumped at t = 0 in all {h['runs']} runs." if at_start else
+               f"; it jumped at t = 0 in {h['first_jump_at_start']} of {h['runs']} runs."))
+        hn, cn = _ccell(cells, fam, hyb, 'realistic'), _ccell(cells, fam, smooth, 'realistic')
+        if not (hn and cn):
+            continue
+        t_hi, t_nxt = _at(cn, hi)['t_median_s'], _at(cn, nxt)['t_median_s']
+        c_hi, c_nxt = bc_hi['t_median_s'], _at(c, nxt)['t_median_s']
+        kicked = (None not in (t_hi, t_nxt, c_hi, c_nxt) and c_hi - c_nxt > 0
+                  and t_hi - t_nxt < 0.25 * (c_hi - c_nxt))      # noise-free it still grows, noisy it does not
+        out.append(
+            f"* **{fam.capitalize()} family, realistic noise.** `{smooth}`: median "
+            f"{_num(_at(cn, lo)['t_median_s'])} s at ε = {lo:g}, {_num(t_nxt)} s at ε = {nxt:g} and {_num(t_hi)} s "
+            f"at ε = {hi:g} ({cn['censored']} of {cn['runs']} runs censored); without noise "
+            f"{_num(c_nxt)} s and {_num(c_hi)} s. "
+            + ('The noise alone moves it off the critical point: below ε ≈ '
+               f'{nxt:g} the time no longer grows (escape at ε = {hi:g} after '
+               f"{_num(_at(cn, hi)['t_escape_median_s'])} s against {_num(bc_hi['t_escape_median_s'])} s without "
+               'noise). ' if kicked else 'The noise does not measurably shorten the stall. ')
+            + f"`{hyb}`: {_num(_at(hn, lo)['t_median_s'])} s and {_num(_at(hn, hi)['t_median_s'])} s "
+            f"({hn['censored']} censored). Observer jumps per run with noise: {hn['observer_jumps_mean']:.2f} mean, "
+            f"{hn['observer_jumps_max']} max (`{hyb}` cell), {cn['observer_jumps_mean']:.2f} mean, "
+            f"{cn['observer_jumps_max']} max (`{smooth}` cell).")
+    return out
