@@ -33,7 +33,7 @@ setup(
         'opencv-python-headless>=4.8',
     ],
     extras_require={
-        'test': ['pytest>=7', 'ruff>=0.4', 'example-robot-data', 'colcon-core', 'colcon-ros',
+        'test': ['pytest>=7', 'pytest-xdist>=3', 'ruff>=0.4', 'example-robot-data', 'colcon-core', 'colcon-ros',
                  'colcon-python-setup-py'],
     },
     zip_safe=True,

@@ -1,10 +1,12 @@
 """Shared test helpers: the dense matrix exponential (from dense_observer), a random landmark scene, a ROS domain of
 the test's own, child processes a test can wait on (a line, never a fixed time), and the probe node."""
 
+import fcntl
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from contextlib import contextmanager
@@ -17,6 +19,41 @@ from vslam_control.dense_observer import expm_dense  # noqa: F401  (re-exported 
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = str(ROOT / "config" / "paper.yaml")
+
+
+# --------------------------------------------------------------------------- sharing the machine
+#: One lock for every test of every suite on this machine: a test marked ``realtime`` (it judges a loop that runs on
+#: the wall clock) holds it exclusively, every other test shared. Under pytest-xdist (the test command runs two
+#: workers) the other worker therefore idles while a realtime test runs, and two lockstep tests share the cores,
+#: whose results do not depend on the load. Held over the whole protocol of a test (setup, call, teardown), so a
+#: module fixture's runs are covered by the test that sets them up.
+MACHINE_LOCK = Path(tempfile.gettempdir()) / 'vslam_control_tests.lock'
+#: Taken first by both kinds: a realtime test waiting for the machine lock holds it, so no new shared holder can
+#: slip in ahead of it (no starvation).
+TURNSTILE = Path(tempfile.gettempdir()) / 'vslam_control_tests.turnstile'
+
+
+def pytest_configure(config):
+    config.addinivalue_line('markers', 'realtime: judges a wall-clock loop; runs while no other test of any suite on '
+                                       'this machine runs')
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    exclusive = item.get_closest_marker('realtime') is not None
+    with open(TURNSTILE, 'a') as gate, open(MACHINE_LOCK, 'a') as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        finally:
+            if not exclusive:
+                fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+            if exclusive:
+                fcntl.flock(gate, fcntl.LOCK_UN)
 
 
 @pytest.fixture

@@ -71,6 +71,7 @@ def test_lockstep_without_detection_drops_future_and_invalid_messages_and_equals
     assert sum(sum(v.values()) for v in skipped.values()) > 100, skipped
 
 
+@pytest.mark.realtime
 def test_realtime_applies_no_outsider_torque_and_holds_the_arm(results):
     r = results('outsider_realtime')
     assert r['outsider_rounds'] > 50

@@ -157,6 +157,7 @@ def test_replay_metrics_and_figures_equal_the_offline_tool(composed_bag, tmp_pat
         assert np.mean(np.any(ia != ib, axis=-1)) < 1e-4, x.name
 
 
+@pytest.mark.realtime
 def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
     """Properties of a realtime run that hold at any speed of the machine (no threshold on misses or samples)."""
     from rosbags.highlevel import AnyReader
