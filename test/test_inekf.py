@@ -132,3 +132,74 @@ def test_invalid_noise_is_a_config_error():
     with pytest.raises(ConfigError):
         load_scenario('paper.yaml', ['observer_node.inekf_initial_position_std_m=-1'])
     assert inekf_config(load_scenario('paper.yaml')).landmark_noise_m > 0
+
+
+def _gauge_free_run(monkeypatch, guard: bool, frames: int = 1000):
+    """No anchors (the map's gauge is never measured) and the largest initial covariance config.py allows."""
+    if not guard:
+        monkeypatch.setattr(InvariantEKF, '_keep_positive_definite', lambda self, floor: None)
+    rng = np.random.default_rng(0)
+    eta = rng.uniform([4.5, -1.5, 0.3], [6.2, 1.5, 2.7], size=(20, 3))
+    R, p = np.eye(3), np.array([0.0, 0.0, 1.0])
+    cfg = InekfConfig(initial_rotation_std_rad=10.0, initial_position_std_m=1e3, landmark_noise_m=0.003,
+                      twist_noise_angular=0.05, twist_noise_linear=0.05)
+    ekf = InvariantEKF(cfg, exp_so3(np.array([0.0, 0.0, 0.5])), p + [0.5, -0.3, 0.2])
+    indefinite, min_eig, err = 0, 0.0, 0.0
+    for k in range(frames):
+        y_true = (eta - p) @ R
+        ekf.correct(k * 0.01, np.arange(20), y_true + rng.normal(scale=0.002, size=eta.shape))
+        for _ in range(10):
+            ekf.propagate(np.zeros(6), 1e-3)
+        try:
+            np.linalg.cholesky(ekf.P)
+        except np.linalg.LinAlgError:
+            indefinite += 1
+        if k % 4 == 0:
+            min_eig = min(min_eig, float(np.min(np.linalg.eigvalsh(ekf.P))))
+        if k >= frames - 100:
+            # the gauge is free, the geometry relative to the camera is not: the landmarks as the filter predicts
+            s = ekf.state
+            err = max(err, float(np.max(np.abs((s.eta.T - s.p) @ s.R - y_true))))
+    return ekf, indefinite, min_eig, err
+
+
+def test_a_huge_initial_covariance_on_an_unmeasured_gauge_keeps_p_positive_definite(monkeypatch):
+    """P keeps ~(1 km)² along the unmeasured gauge; the Joseph form's round-off, ε·dim·max|P| ≈ 3e-7, exceeds the
+    smallest eigenvalues (the well-measured relative directions, ~1e-9). Unguarded, P turned indefinite (down to
+    −1.6e-4, far beyond the landmark noise 9e-6) and the relative estimate then jumped by up to 0.2 m over the last
+    second; the guard projects P back onto the SPD cone whenever that round-off is not negligible."""
+    with monkeypatch.context() as m:
+        _, indefinite, min_eig, err = _gauge_free_run(m, guard=False)
+    assert indefinite > 100 and min_eig < -1e-5 and err > 0.05          # the failure the guard is for
+    ekf, indefinite, min_eig, err = _gauge_free_run(monkeypatch, guard=True)
+    assert indefinite == 0 and ekf.covariance_repairs > 0 and ekf.is_finite()
+    assert min_eig > -1e-8 and err < 5e-3             # eigvalsh's own round-off is ~ε·max|P| ≈ 5e-9
+
+
+def test_the_covariance_guard_is_never_reached_on_the_default_path(monkeypatch):
+    """With the defaults (and with anchors even at the largest initial covariance) P is bit-identical to the
+    unguarded update: the round-off check does not fire, or finds P positive definite."""
+    def boom(self, floor):
+        raise AssertionError('guard reached')
+    scn = load_scenario('paper.yaml', SMALL_START)
+    loop = ClosedLoop(scn)
+    R, p = loop.robot.camera_pose(loop.sim.q)
+    with monkeypatch.context() as m:
+        m.setattr(InvariantEKF, '_keep_positive_definite', boom)
+        ekf = build_observer(scn, (R, p))
+        for k in range(100):
+            ekf.correct(k * 1e-2, *loop.camera.measure(R, p, k * 1e-2))
+            ekf.propagate(np.zeros(6), 1e-2)
+    big = build_observer(load_scenario('paper.yaml', [*SMALL_START, 'observer_node.inekf_initial_rotation_std_rad=10',
+                                                      'observer_node.inekf_initial_position_std_m=1000']), (R, p))
+    for k in range(100):
+        big.correct(k * 1e-2, *loop.camera.measure(R, p, k * 1e-2))
+        big.propagate(np.zeros(6), 1e-2)
+    assert big.covariance_repairs == 0 and np.all(np.linalg.eigvalsh(big.P) > 0)
+
+
+def test_integer_initial_stds_give_a_float_covariance():
+    ekf = InvariantEKF(InekfConfig(initial_rotation_std_rad=1, initial_position_std_m=2), np.eye(3), np.zeros(3))
+    assert ekf.P.dtype == float
+    ekf.correct(0.0, np.arange(3), np.eye(3))                     # the landmark block is added in place
+    assert ekf.dimension == 15 and np.all(np.isfinite(ekf.P))

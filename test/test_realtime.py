@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from conftest import PARAMS, domain_lock
 
-pytestmark = pytest.mark.realtime       # wall-clock ticks: nothing else of the suite runs meanwhile
-
 from vslam_control.config import load_scenario
 from vslam_control.simulation import build_robot, build_simulator
+
+pytestmark = pytest.mark.realtime       # wall-clock ticks: nothing else of the suite runs meanwhile
 
 
 @pytest.fixture

@@ -217,13 +217,18 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('paper_jump_axis', 'float[]', [0.0, 0.0, 1.0], 'paper variant: ℓ', length=3),
         _p('paper_jump_count', 'int', 3, 'paper variant: number of candidates q = 1..N', min=1, max=100),
         _p('paper_delta', 'float', 1.0, 'paper variant: jump threshold δ', min=0.0, max=1e9),
-        # Defaults from a sweep on realistic.yaml (twist {0.002, 0.01, 0.05} x landmark {0.003, 0.01}, best RMS
-        # tracking): inflated twist noise absorbs the velocity bias the filter does not model.
-        _p('inekf_twist_noise_angular', 'float', 0.05, 'inekf: assumed std of the measured ω per control sample '
+        # inekf_* defaults: the InEKF at its best on the study's seeded draws, docs/study/inekf_sweep.json (page
+        # docs/inekf_sweep.md), made by `.venv/bin/python bench/inekf_sweep.py --runs 12 --noisy-runs 15
+        # --confirm-runs 40 --confirm-noisy-runs 15` (rule and grids in the record). The initial covariance has no
+        # effect (0.1-10 rad x 0.1-10 m: the first anchor update collapses P whatever it was); what matters is
+        # trusting the anchors over the self-initialised map (landmark 0.1 m) and forgetting fast (twist 0.5,
+        # which also absorbs the unmodelled velocity bias). Noise-free, estimate converged 5 % -> 100 %;
+        # realistic, median steady RMS tracking 20.9 -> 1.3 mm (old: twist 0.05, landmark 0.003).
+        _p('inekf_twist_noise_angular', 'float', 0.5, 'inekf: assumed std of the measured ω per control sample '
            '[rad/s]', min=0.0, max=10.0),
-        _p('inekf_twist_noise_linear', 'float', 0.05, 'inekf: assumed std of the measured v per control sample '
+        _p('inekf_twist_noise_linear', 'float', 0.5, 'inekf: assumed std of the measured v per control sample '
            '[m/s]', min=0.0, max=10.0),
-        _p('inekf_landmark_noise_m', 'float', 0.003, 'inekf: assumed std per axis of a landmark measurement [m]',
+        _p('inekf_landmark_noise_m', 'float', 0.1, 'inekf: assumed std per axis of a landmark measurement [m]',
            min=1e-9, max=10.0),
         _p('inekf_anchor_noise_m', 'float', 0.003, 'inekf: assumed std per axis of an anchor measurement [m]',
            min=1e-9, max=10.0),

@@ -18,7 +18,9 @@ body-frame measurements are linear in ξ with state-independent Jacobians:
 Update: K = P Hᵀ(H P Hᵀ + N)⁻¹, X̂ ← exp(−Kz) X̂ (a left multiplication, as the observer's corrections, so
 latency.DelayedCorrection applies to it), P ← (I − KH) P (I − KH)ᵀ + K N Kᵀ. A landmark seen for the first time
 is initialised at p̂ + R̂y with ξ_new = ξ_p + R̂v (its cross-covariances copied from ξ_p) and not used again in
-that frame.
+that frame. The Joseph form is SPD only in exact arithmetic: when its round-off is not negligible (a huge initial
+covariance along a direction no measurement reaches, e.g. the map's gauge without anchors) an indefinite P is
+projected back (InvariantEKF._keep_positive_definite; never reached with the defaults).
 
 The process-noise integral is accumulated in O(1) per control step (∫p̂ and ∫p̂p̂ᵀ; η̂ only changes at
 corrections) and added to P when a frame arrives, so propagation costs the same as the observer's.
@@ -37,6 +39,7 @@ from .lie import exp_so3, hat, left_jacobian_so3, se3_exp
 from .observer import CorrectionReport, measurement_potential
 
 _SECTION = 'observer_node'
+_EPS = float(np.finfo(float).eps)
 
 
 @dataclass(frozen=True)
@@ -44,12 +47,14 @@ class InekfConfig:
     anchor_ids: tuple[int, ...] = ()
     anchor_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     directions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
-    twist_noise_angular: float = 0.05      # assumed std of the measured ω per control sample [rad/s]
-    twist_noise_linear: float = 0.05       # assumed std of the measured v per control sample [m/s]
-    landmark_noise_m: float = 0.003        # assumed std per axis of a landmark measurement
+    # Defaults = config.py's inekf_* (docs/study/inekf_sweep.json, `bench/inekf_sweep.py --runs 12 --noisy-runs 15
+    # --confirm-runs 40 --confirm-noisy-runs 15`): the InEKF at its best on the study's draws.
+    twist_noise_angular: float = 0.5       # assumed std of the measured ω per control sample [rad/s]
+    twist_noise_linear: float = 0.5        # assumed std of the measured v per control sample [m/s]
+    landmark_noise_m: float = 0.1          # assumed std per axis of a landmark measurement
     anchor_noise_m: float = 0.003
     direction_noise: float = 0.01
-    initial_rotation_std_rad: float = 1.0
+    initial_rotation_std_rad: float = 1.0  # (the sweep: no effect from 0.1 to 10 rad and 0.1 to 10 m)
     initial_position_std_m: float = 1.0
     # weights of the reported measurement potential U (the same U as the observer's, for the controller's hold)
     k_map: float = 20.0
@@ -78,10 +83,12 @@ class InvariantEKF(SlamEstimator):
         self.cfg = cfg
         super().__init__(R0, p0, {int(i): np.asarray(a, dtype=float) for i, a in
                                   zip(cfg.anchor_ids, np.asarray(cfg.anchor_positions).reshape(-1, 3))}, cfg.directions)
-        self.P = np.diag([cfg.initial_rotation_std_rad ** 2] * 3 + [cfg.initial_position_std_m ** 2] * 3)
+        self.P = np.diag(np.array([cfg.initial_rotation_std_rad ** 2] * 3 + [cfg.initial_position_std_m ** 2] * 3,
+                                  dtype=float))      # float even for integer stds (P is updated in place)
         self._acc = (0.0, np.zeros(3), np.zeros((3, 3)))     # Σdt², Σdt² p̂, Σdt² p̂p̂ᵀ since the last frame
         self.jumps = 0                     # an EKF never jumps; kept for the common interface
         self.gain_clamps = 0
+        self.covariance_repairs = 0        # updates whose round-off made P indefinite (_keep_positive_definite)
         self.last_report: CorrectionReport | None = None
 
     # ------------------------------------------------------------------ the common estimator interface
@@ -199,8 +206,11 @@ class InvariantEKF(SlamEstimator):
             gain = np.linalg.solve(innov, ph.T).T                   # K = P Hᵀ S⁻¹ (S symmetric)
             self._apply(-(gain @ z))
             ikh = np.eye(dim) - gain @ h
-            self.P = ikh @ self.P @ ikh.T + (gain * noise) @ gain.T   # Joseph form: stays SPD
+            roundoff = _EPS * dim * float(np.max(np.abs(self.P)))       # the products' round-off scale
+            self.P = ikh @ self.P @ ikh.T + (gain * noise) @ gain.T   # Joseph form: SPD in exact arithmetic
             self.P = 0.5 * (self.P + self.P.T)
+            if roundoff > 1e-6 * float(np.min(noise)):
+                self._keep_positive_definite(roundoff)
 
         if new:
             self._add_landmarks(map_ids[~known], y[~known])
@@ -209,6 +219,23 @@ class InvariantEKF(SlamEstimator):
                                   gain_scale=1.0, substeps=1)
         self.last_report = report
         return report
+
+    def _keep_positive_definite(self, floor: float) -> None:
+        """Round-off guard of the update. With a large covariance along directions no measurement reaches (no
+        anchors: the map's gauge, ~initial_position_std_m² forever) the Joseph form cancels catastrophically: its
+        round-off, ε·dim·max|P|, exceeds the smallest eigenvalues (the well-measured relative directions) and P
+        loses definiteness. Checked only when that round-off is not negligible against the measurement noise
+        (never with the defaults: P is bit-identical there); an indefinite P is projected back onto the SPD
+        cone, its eigenvalues clamped to ``floor``, the round-off scale (conservative: never smaller)."""
+        try:
+            np.linalg.cholesky(self.P)
+            return
+        except np.linalg.LinAlgError:
+            pass
+        w, v = np.linalg.eigh(self.P)
+        self.P = (v * np.maximum(w, floor)) @ v.T
+        self.P = 0.5 * (self.P + self.P.T)
+        self.covariance_repairs += 1
 
     def _apply(self, xi: np.ndarray) -> None:
         """X̂ ← exp(ξ) X̂ on SE_{1+n}(3): rotation exp(ξ_R), translations J_l(ξ_R)ξ_p and J_l(ξ_R)ξ_i."""
