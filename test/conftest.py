@@ -22,25 +22,26 @@ PARAMS = str(ROOT / "config" / "paper.yaml")
 
 
 # --------------------------------------------------------------------------- sharing the machine
-#: One lock for every test of every suite on this machine: a test marked ``realtime`` (it judges a loop that runs on
-#: the wall clock) holds it exclusively, every other test shared. Under pytest-xdist (the test command runs two
-#: workers) the other worker therefore idles while a realtime test runs, and two lockstep tests share the cores,
-#: whose results do not depend on the load. Held over the whole protocol of a test (setup, call, teardown), so a
+#: One lock for every test of every suite on this machine: a test marked ``alone`` holds it exclusively, every other
+#: test shared. Under pytest-xdist (the test command runs two workers) the other worker therefore idles while an
+#: ``alone`` test runs. Marked so: the pipeline runs (vslam_run records a lockstep loop that does not wait for its
+#: recorder, and takes kill times from the recorder's clock: with two pipelines on two cores the recorder fell
+#: behind and lost messages) and the wall-clock loops. The offline tests, CPU-bound and load-independent, share. Held over the whole protocol of a test (setup, call, teardown), so a
 #: module fixture's runs are covered by the test that sets them up.
 MACHINE_LOCK = Path(tempfile.gettempdir()) / 'vslam_control_tests.lock'
-#: Taken first by both kinds: a realtime test waiting for the machine lock holds it, so no new shared holder can
+#: Taken first by both kinds: an ``alone`` test waiting for the machine lock holds it, so no new shared holder can
 #: slip in ahead of it (no starvation).
 TURNSTILE = Path(tempfile.gettempdir()) / 'vslam_control_tests.turnstile'
 
 
 def pytest_configure(config):
-    config.addinivalue_line('markers', 'realtime: judges a wall-clock loop; runs while no other test of any suite on '
-                                       'this machine runs')
+    config.addinivalue_line('markers', 'alone: a pipeline run or a wall-clock loop; runs while no other test of any '
+                                       'suite on this machine runs')
 
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_protocol(item, nextitem):
-    exclusive = item.get_closest_marker('realtime') is not None
+    exclusive = item.get_closest_marker('alone') is not None
     with open(TURNSTILE, 'a') as gate, open(MACHINE_LOCK, 'a') as lock:
         fcntl.flock(gate, fcntl.LOCK_EX)
         try:

@@ -19,6 +19,10 @@ from vslam_control.bag import read_run_log
 from vslam_control.config import load_scenario
 from vslam_control.simulation import build_camera_sensor, run_closed_loop
 
+# Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
+# must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
+pytestmark = pytest.mark.alone
+
 ROOT = Path(__file__).resolve().parents[1]
 RUN = [sys.executable, '-m', 'vslam_control.cli.run']
 CAMERA = str(ROOT / 'config' / 'camera.yaml')

@@ -29,6 +29,10 @@ from vslam_control.faults import (
 )
 from vslam_control.metrics import error_series, recovery_metrics, relative_rotation_angles
 
+# Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
+# must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
+pytestmark = pytest.mark.alone
+
 FAULT = {f.name: f for f in FAULTS}
 
 

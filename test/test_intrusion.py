@@ -12,6 +12,10 @@ import pytest
 
 from vslam_control.attacks import ATTACKS, run_attack
 
+# Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
+# must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
+pytestmark = pytest.mark.alone
+
 BY_NAME = {a.name: a for a in ATTACKS}
 
 
@@ -71,7 +75,6 @@ def test_lockstep_without_detection_drops_future_and_invalid_messages_and_equals
     assert sum(sum(v.values()) for v in skipped.values()) > 100, skipped
 
 
-@pytest.mark.realtime
 def test_realtime_applies_no_outsider_torque_and_holds_the_arm(results):
     r = results('outsider_realtime')
     assert r['outsider_rounds'] > 50

@@ -12,6 +12,10 @@ import pytest
 from conftest import Proc
 from test_pipeline import ROOT, RUN, assert_bag_complete, assert_matches_offline
 
+# Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
+# must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
+pytestmark = pytest.mark.alone
+
 ISOLATED = 'isolated (private network namespace'
 NOT_ISOLATED = 'vslam_run: not isolated: '
 DURATION = 2.0

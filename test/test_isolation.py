@@ -10,6 +10,10 @@ from pathlib import Path
 import pytest
 from test_pipeline import ROOT, RUN, assert_bag_complete, assert_matches_offline
 
+# Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
+# must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
+pytestmark = pytest.mark.alone
+
 
 def test_two_runs_at_once_are_isolated(tmp_path):
     bags = [tmp_path / 'a', tmp_path / 'b']

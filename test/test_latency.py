@@ -15,6 +15,10 @@ from vslam_control.lie import se3_exp
 from vslam_control.sensors import MeasurementDelay
 from vslam_control.simulation import ClosedLoop, build_measurement_delay, build_observer, run_closed_loop
 
+# Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
+# must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
+pytestmark = pytest.mark.alone
+
 ROOT = Path(__file__).resolve().parents[1]
 LATE = ['/**.latency_s=0.03', '/**.latency_jitter_s=0.025']
 

@@ -19,6 +19,10 @@ from vslam_control.config import load_scenario
 from vslam_control.ros.topics import OBSERVER_STATUS
 from vslam_control.simulation import run_closed_loop
 
+# Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
+# must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
+pytestmark = pytest.mark.alone
+
 RUN = [sys.executable, '-m', 'vslam_control.cli.run']
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -157,7 +161,6 @@ def test_replay_metrics_and_figures_equal_the_offline_tool(composed_bag, tmp_pat
         assert np.mean(np.any(ia != ib, axis=-1)) < 1e-4, x.name
 
 
-@pytest.mark.realtime
 def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
     """Properties of a realtime run that hold at any speed of the machine (no threshold on misses or samples)."""
     from rosbags.highlevel import AnyReader

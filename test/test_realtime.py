@@ -7,7 +7,7 @@ from conftest import PARAMS, domain_lock
 from vslam_control.config import load_scenario
 from vslam_control.simulation import build_robot, build_simulator
 
-pytestmark = pytest.mark.realtime       # wall-clock ticks: nothing else of the suite runs meanwhile
+pytestmark = pytest.mark.alone          # wall-clock ticks: nothing else of the suite runs meanwhile
 
 
 @pytest.fixture

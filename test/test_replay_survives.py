@@ -27,6 +27,10 @@ from vslam_control.metrics import compute_metrics
 from vslam_control.ros import topics as tp
 from vslam_control.ros.messages import POINT_DTYPE
 
+# Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
+# must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
+pytestmark = pytest.mark.alone
+
 ROOT = Path(__file__).resolve().parents[1]
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types
