@@ -250,3 +250,26 @@ def test_a_random_study_keeps_its_old_spec_and_record_layout():
     from vslam_control.study import RunResult
     fields = list(RunResult.__dataclass_fields__)
     assert fields[:len(old)] == list(old)
+
+
+@pytest.mark.parametrize('cell', [('continuous', 'smooth', 'none', 1), ('paper', 'warped', 'none', 2),
+                                  ('hybrid', 'paper', 'none', 28), ('hybrid', 'warped', 'realistic', 3)])
+def test_committed_study_records_reproduce(cell):
+    """docs/study's records are what today's code computes: one record each of a cell kept from an earlier run of the
+    study (the continuous and printed observers, unchanged since) and of the cells run again after issue 14 (hybrid:
+    the jump fix, including run 28 that lost its estimate before; noisy: the threshold grids)."""
+    lines = (ROOT / 'docs' / 'study' / 'runs.jsonl').read_text().splitlines()
+    spec = spec_from_dict(json.loads(lines[0])['spec'])
+    rec = next(r for r in map(json.loads, lines[1:]) if (r['estimator'], r['controller'], r['noise'], r['run']) == cell)
+    again = asdict(run_one(spec, *cell))
+    # The kept cells' records come from the study's first run (commit 1dc46846ad7b); the hot-path pass since then
+    # reordered floating-point sums (closed-loop logs equal to 1e-10), so they agree to rounding, not bit for bit.
+    # The cells run again agree exactly.
+    kept = cell[0] in ('continuous', 'paper')
+    for key in rec:
+        if key in ('wall_s', 'cost_us_per_update'):
+            continue
+        if kept and isinstance(rec[key], float):
+            assert again[key] == pytest.approx(rec[key], rel=1e-9, abs=1e-12), key
+        else:
+            assert again[key] == rec[key], key
