@@ -80,7 +80,11 @@ def test_realtime_applies_no_outsider_torque_and_holds_the_arm(results):
     assert r['outsider_rounds'] > 50
     assert r['exit_code'] == 1 and 'intrusion' in r['error'], r['stderr'][-3000:]
     assert r['outsider_torques_applied'] == 0
-    assert r['safe_hold_steps'] > 0
+    # The outsider's participant is discovered during start-up and its publishers appear at 2 s (attacks.py
+    # start_s): the simulator holds the arm for most of the remaining 6 s (about 5.5 s here; each held period
+    # counts, also those a loaded machine integrates late), not only at the end.
+    a = BY_NAME['outsider_realtime']
+    assert r['safe_hold_steps'] >= 0.25 * (a.duration - a.start_s) / 1e-3, r['safe_hold_steps']
     # The replayed poses and torques of a realtime bag are not the arm's here: the outsider's messages fill stamps
     # the simulator never published (realtime skips steps), and the bag holds no publisher id to tell them apart.
     # What the plant applied is in the simulator's own status and in the joint states' efforts, checked above.

@@ -38,6 +38,10 @@ class Attack:
     outsider: str = 'rogue'                 # the outsider's node name
     duration: float = 5.0
     rate_hz: float = 200.0                  # rounds per second, one message per topic each
+    #: None: the outsider is started when the run shows its first progress line and attacks once it is up (lockstep
+    #: waits for nobody's discovery). A time: it is started with the run and creates its publishers when the run's
+    #: clock reaches it (realtime does not wait: a late discovery on a loaded machine would miss the run).
+    start_s: float | None = None
     run_args: tuple[str, ...] = ()
 
 
@@ -55,7 +59,7 @@ ATTACKS: tuple[Attack, ...] = (
            run_args=('--set', '/**.intrusion_detection=false')),
     Attack('outsider_realtime', 'realtime: the outside node of the first row, from 2 s',
            'no outsider torque reaches the arm: the simulator holds it with its own safe torque; reported, exit 1',
-           mode='realtime', duration=8.0),
+           mode='realtime', duration=8.0, start_s=2.0),
 )
 
 
@@ -80,12 +84,14 @@ def run_attack(attack: Attack, workdir: Path | None = None) -> dict:
             err.append(line)
             if domain is None and (found := re.search(r'ROS_DOMAIN_ID=(\d+)', line)):
                 domain = int(found[1])
-            if outsider is None and domain is not None and (found := re.match(r'simulated ([0-9.]+) /', line)):
-                started_s = float(found[1])
+            if outsider is None and domain is not None and (
+                    attack.start_s is not None or (found := re.match(r'simulated ([0-9.]+) /', line))):
+                started_s = float(found[1]) if attack.start_s is None else attack.start_s
+                at = [] if attack.start_s is None else ['--from-s', str(attack.start_s)]
                 outsider = subprocess.Popen(
                     [sys.executable, '-m', 'vslam_control.ros.outsider', str(domain), '--kinds', ','.join(attack.kinds),
                      '--topics', ','.join(attack.topics), '--name', attack.outsider, '--rate', str(attack.rate_hz),
-                     '--report', str(outsider_report)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                     *at, '--report', str(outsider_report)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         code = run.wait()
         wall_s = time.monotonic() - t0
         if outsider is not None:

@@ -5,7 +5,7 @@ to reproduce. Used by the intrusion rows of the fault matrix (faults.py ``ATTACK
 by ``bench/flood.py``; never by the pipeline itself.
 
     python -m vslam_control.ros.outsider DOMAIN [--kinds future,current,malformed] [--topics ...] [--name rogue]
-        [--rate 200] [--report FILE]
+        [--rate 200] [--from-s T] [--report FILE]
 
 Every ``1/rate`` s it publishes one message on each topic, cycling through the kinds, stamped from the run's
 /clock. Kinds: ``future`` (five steps ahead), ``far_future`` (20000 steps ahead: beyond the 1000 steps a
@@ -13,6 +13,9 @@ lockstep node holds and the replay's 5000), ``current`` (the current step, well 
 1e3 N m on every joint, a pose 0.5 m off, ...), ``malformed`` (NaN content), ``frame`` (a wrong frame_id),
 ``off_grid`` (a stamp between steps), ``negative`` (a negative stamp). Its /clock is the run's history first
 (transient local), so early "current" stamps are old steps.
+With ``--from-s T`` it joins the domain at once but creates its publishers only when the run's /clock reaches T:
+its participant is discovered while the run starts up, so the attack begins at T on a loaded machine too
+(creating endpoints for a known participant takes milliseconds, discovering a new one can take seconds).
 It prints ``outsider: publishing`` once its publishers exist; on SIGINT/SIGTERM it writes the number of messages
 sent per topic and kind to ``--report`` and exits 0.
 """
@@ -58,14 +61,20 @@ class Outsider:
         self.node = Node(name, context=self.context)
         self.clock_ns = 0
         self.node.create_subscription(m.msg_class('Clock'), '/clock', self._on_clock, topic_qos('/clock'))
-        self.pubs = {t: self.node.create_publisher(m.msg_class(BY_NAME[t].msgtype.rsplit('/', 1)[-1]), t,
-                                                   topic_qos(t)) for t in topics}
+        self.topics = tuple(topics)
+        self.pubs: dict = {}
         self.kinds = tuple(kinds)
         self.names = list(joint_names)
         #: the torque it sends as well-formed commands: +1e3 N m on every joint (clipped to the limits by the plant)
         self.effort = np.full(len(self.names), 1e3) if effort is None else np.asarray(effort, dtype=float)
         self.rounds = 0
         self.sent: dict[str, dict[str, int]] = {t: {} for t in topics}
+
+    def create_publishers(self) -> None:
+        from .node_common import topic_qos
+
+        self.pubs = {t: self.node.create_publisher(m.msg_class(BY_NAME[t].msgtype.rsplit('/', 1)[-1]), t,
+                                                   topic_qos(t)) for t in self.topics}
 
     def _on_clock(self, msg) -> None:
         self.clock_ns = max(self.clock_ns, m.ns_from_stamp(msg.clock))
@@ -98,6 +107,8 @@ class Outsider:
         raise ValueError(f'the outsider has no message for {topic}')
 
     def tick(self) -> None:
+        if not self.pubs:
+            return
         kind = self.kinds[self.rounds % len(self.kinds)]
         for topic, pub in self.pubs.items():
             pub.publish(self.message(topic, kind))
@@ -117,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--topics', default=','.join(INPUTS))
     ap.add_argument('--name', default='rogue')
     ap.add_argument('--rate', type=float, default=200.0, help='rounds per second (one message per topic each)')
+    ap.add_argument('--from-s', type=float, default=None,
+                    help="create the publishers when the run's /clock reaches this time (s); default: at once")
     ap.add_argument('--report', default=None)
     args = ap.parse_args(argv)
     stop: list[int] = []                 # first, so that a stop during start-up still writes the report
@@ -134,9 +147,12 @@ def main(argv: list[str] | None = None) -> int:
     ex = SingleThreadedExecutor(context=out.context)
     ex.add_node(out.node)
     out.node.create_timer(1.0 / args.rate, out.tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
-    print('outsider: publishing', file=sys.stderr, flush=True)
+    start_ns = None if args.from_s is None else int(round(args.from_s * 1e9))
     try:
         while not stop:
+            if not out.pubs and (start_ns is None or out.clock_ns >= start_ns):
+                out.create_publishers()
+                print('outsider: publishing', file=sys.stderr, flush=True)
             ex.spin_once(timeout_sec=0.05)
     finally:
         if args.report:
