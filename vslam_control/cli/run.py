@@ -102,6 +102,12 @@ def build_parser() -> argparse.ArgumentParser:
                          '(camera_node renders images, marker_detector_node measures the markers)')
     ap.add_argument('--image-every', type=int, default=1, metavar='K',
                     help='record every K-th image of /camera/image_raw and /camera/detections (default: all)')
+    ap.add_argument('--tf-every', type=int, default=10, metavar='K',
+                    help='derived /tf in the bag every K-th control step (default 10: 100 Hz at 1 kHz)')
+    ap.add_argument('--path-rate', type=float, default=10.0, metavar='HZ',
+                    help='samples per second of the derived paths, map markers and /evaluation/errors (default 10)')
+    ap.add_argument('--no-viz', action='store_true',
+                    help='record the pipeline topics only: no derived robot description, TF, markers or paths')
     ap.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
                     help='override a parameter (repeatable), as for vslam_sim')
     ap.add_argument('--stall-timeout', type=float, default=60.0,
@@ -372,6 +378,10 @@ def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
         overrides.append(f'/**.sensor={args.sensor}')
     if args.image_every < 1:
         raise ConfigError('--image-every', f'must be a positive integer (got {args.image_every})')
+    if args.tf_every < 1:
+        raise ConfigError('--tf-every', f'must be a positive integer (got {args.tf_every})')
+    if not args.path_rate > 0:
+        raise ConfigError('--path-rate', f'must be > 0 (got {args.path_rate})')
     scn = load_scenario(args.config, overrides)
     ClosedLoop(scn)                                      # validate every section before anything starts
     nodes = pipeline_nodes(scn.value(SHARED, 'sensor'))
@@ -439,11 +449,24 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     sensor = scn.value(SHARED, 'sensor')
     every = {t: args.image_every for t in IMAGE_TOPICS} if args.image_every > 1 else {}
     monitor_box: list[IntrusionMonitor] = []
+    derived = None
+    if not args.no_viz:
+        from ..visualization import DerivedTopics, VizConfig
+
+        # TF, markers and paths for RViz / Foxglove, computed in the recorder's callbacks (ros/recorder.py)
+        derived = DerivedTopics.from_scenario(scn, VizConfig(tf_every=args.tf_every, path_rate_hz=args.path_rate))
     recorder = BagRecorder(bag, topics_for(sensor), {'scenario': scn.name, 'mode': args.mode, 'sensor': sensor,
                                                      'composed': str(bool(args.composed)).lower(),
-                                                     'domain_id': str(domain), 'image_every': str(args.image_every)},
+                                                     'domain_id': str(domain), 'image_every': str(args.image_every),
+                                                     'tf_every': str(args.tf_every),
+                                                     'path_rate_hz': repr(float(args.path_rate)),
+                                                     'derived_topics': str(derived is not None).lower()},
                            every=every, compress=sensor == 'camera',
-                           on_message={'/diagnostics': lambda raw: monitor_box[0].on_diagnostics(raw)})
+                           on_message={'/diagnostics': lambda raw: monitor_box[0].on_diagnostics(raw)},
+                           derived=derived)
+    if recorder.bag_only:
+        print(f"vslam_run: {', '.join(recorder.bag_only)}: in the bag only, not published live (their message "
+              'package is not installed; a full ROS 2 install has it)', file=sys.stderr)
     monitor = IntrusionMonitor(recorder, scn, sensor, lambda: recorder.sim_time_ns * 1e-9)
     monitor_box.append(monitor)
     # The parameter file the nodes ran with, beside the data: any node of the run can be started again from it
@@ -540,11 +563,17 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
         recorder.destroy_node()
         rclpy.try_shutdown()
     counts = dict(recorder.counts)
+    derived_counts = {k: v for k, v in recorder.derived_counts.items() if v}
     t = os.times()
     extra_report['recorder_cpu'] = {'cpu_s': t.user + t.system, 'wall_s': time.monotonic() - t_supervise,
                                     'cpu_fraction': (t.user + t.system) / max(time.monotonic() - t_supervise, 1e-9)}
     print(f'vslam_run: recorded {sum(counts.values())} messages on {sum(1 for v in counts.values() if v)} topics '
           f'to {bag}', file=sys.stderr)
+    if derived_counts:
+        print(f'vslam_run: derived {sum(derived_counts.values())} messages on {len(derived_counts)} topics (robot '
+              'description, TF, markers, paths, errors) from them', file=sys.stderr)
+        extra_report['derived'] = derived_counts
+        extra_report['derived_live'] = sorted(recorder.live)
     if link is not None:
         extra_report['link'] = {'namespace': link.namespace, 'host_ip': link.host_ip, 'remote_ip': link.remote_ip,
                                 **link.counters()}

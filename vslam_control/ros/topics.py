@@ -113,8 +113,46 @@ def allowed_publishers(topic: Topic, sensor: str) -> frozenset[str]:
     return frozenset((topic.publisher,))
 
 
+# Derived topics for the ROS tools (RViz, Foxglove, tf2): the robot model, TF, markers, paths and the true errors.
+# They are computed from the pipeline's own topics by vslam_control/visualization.py in the recorder
+# (ros/recorder.py), which writes them into every bag at the log time of the message they come from, and also
+# publishes them live where their message package is importable (tf2_msgs is not in the PyPI wheels: /tf and
+# /tf_static are then in the bag only). No pipeline node publishes or reads them, so the simulator does not wait
+# for them and vslam_run's completeness check does not count them. QoS as the ROS tools publish them: /tf_static
+# and /robot_description transient-local depth 1 (tf2's StaticTransformBroadcaster, robot_state_publisher), /tf
+# volatile depth 100 (TransformBroadcaster); what is published once or is a whole history (the scene markers,
+# the paths) transient-local depth 1, so a viewer that joins later still gets the latest.
+RECORDER = 'vslam_recorder'
+LATCHED = Qos('reliable', 'transient_local', 1)
+VIZ_TOPICS: tuple[Topic, ...] = (
+    Topic('/robot_description', 'std_msgs/msg/String', RECORDER, (), LATCHED,
+          'the URDF text of robot_file, as loaded (locked joints are held fixed on /tf_static)'),
+    Topic('/tf_static', 'tf2_msgs/msg/TFMessage', RECORDER, (), LATCHED,
+          'world -> base link, fixed and locked joints, the camera mount on ee_frame (once)'),
+    Topic('/tf', 'tf2_msgs/msg/TFMessage', RECORDER, (), Qos('reliable', 'volatile', 100),
+          'every actuated joint from /joint_states, vslam/camera from /vslam/pose, controller/desired from '
+          '/controller/desired_pose (every tf_every-th control step)'),
+    Topic('/visualization/anchors', 'visualization_msgs/msg/MarkerArray', RECORDER, (), LATCHED,
+          'the calibrated anchors (spheres) with their ids (text), base frame, once'),
+    Topic('/visualization/landmarks', 'visualization_msgs/msg/MarkerArray', RECORDER, (), LATCHED,
+          'the true landmark points of /ground_truth/landmarks, base frame, once'),
+    Topic('/visualization/map', 'visualization_msgs/msg/MarkerArray', RECORDER, (), Qos('reliable', 'volatile', 10),
+          'the estimated map of /vslam/map (spheres and ids), base frame, at the path rate'),
+    Topic('/visualization/camera_fov', 'visualization_msgs/msg/MarkerArray', RECORDER, (), LATCHED,
+          'the field of view of the camera (LINE_LIST frustum) in the camera frame and in vslam/camera, once'),
+    Topic('/visualization/path/desired', 'nav_msgs/msg/Path', RECORDER, (), LATCHED,
+          'the desired camera trajectory (/controller/desired_pose at the path rate)'),
+    Topic('/visualization/path/true', 'nav_msgs/msg/Path', RECORDER, (), LATCHED,
+          'the true camera trajectory (/ground_truth/ee_pose at the path rate)'),
+    Topic('/visualization/path/estimated', 'nav_msgs/msg/Path', RECORDER, (), LATCHED,
+          'the estimated camera trajectory (/vslam/pose at the path rate)'),
+    Topic('/evaluation/errors', 'diagnostic_msgs/msg/DiagnosticArray', RECORDER, (), Qos('reliable', 'volatile', 100),
+          'true tracking (true vs desired) and estimation (estimate vs true) errors, position [m] and rotation '
+          '[deg], at the path rate (evaluation only: it reads the ground truth)'),
+)
+
 #: every topic either pipeline has (QoS lookup, bag repair); a name has the same type and QoS in both
-BY_NAME = {t.name: t for t in TOPICS + CAMERA_TOPICS}
+BY_NAME = {t.name: t for t in TOPICS + CAMERA_TOPICS + VIZ_TOPICS}
 DETECTOR_STATUS = 'vslam_marker_detector'
 
 # DiagnosticStatus names and KeyValue keys written by the nodes and read by the replay.
