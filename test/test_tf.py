@@ -324,3 +324,94 @@ def test_the_recorder_publishes_the_derived_topics_live_where_their_types_exist(
         ex.shutdown()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def test_the_viewer_configs_name_what_the_bag_holds(run):
+    """config/foxglove_layout.json and config/vslam.rviz: every topic they name is in the bag, every plotted status
+    key is in its topic's messages, and RViz asks for each topic's QoS."""
+    import re
+
+    from vslam_control.ros.topics import BY_NAME
+
+    _, msgs, _ = run
+    layout = json.loads((ROOT / 'config' / 'foxglove_layout.json').read_text())
+    named, plotted = set(), []
+    for cfg in layout['configById'].values():
+        named |= set(cfg.get('topics', {}))
+        named |= {layer['topic'] for layer in cfg.get('layers', {}).values() if layer.get('sourceType') == 'topic'}
+        named |= {cfg['topicPath']} if 'topicPath' in cfg else set()
+        for series in cfg.get('paths', []):
+            topic, key = re.fullmatch(r'(/[\w/]+)\.status\[0\]\.values\[:\]\{key=="(\w+)"\}\.value',
+                                      series['value']).groups()
+            named.add(topic)
+            plotted.append((topic, key))
+    assert named <= set(msgs), named - set(msgs)
+    assert len(plotted) == 4
+    for topic, key in plotted:
+        assert any(kv.key == key for kv in last(msgs, topic).status[0].values), (topic, key)
+    assert any(layer['layerId'] == 'foxglove.Urdf' for cfg in layout['configById'].values()
+               for layer in cfg.get('layers', {}).values())
+
+    rviz = yaml.safe_load((ROOT / 'config' / 'vslam.rviz').read_text())['Visualization Manager']
+    assert rviz['Global Options']['Fixed Frame'] == WORLD
+    displays = {d['Class'].split('/')[-1] for d in rviz['Displays']}
+    assert {'RobotModel', 'TF', 'MarkerArray', 'Path'} <= displays
+    topics = [d[k] for d in rviz['Displays'] for k in ('Topic', 'Description Topic') if k in d]
+    assert {t['Value'] for t in topics} <= set(msgs)
+    for t in topics:
+        assert t['Durability Policy'].lower().replace(' ', '_') == BY_NAME[t['Value']].qos.durability, t
+
+
+# --------------------------------------------------------------------------- other robots (no ROS run)
+def composed_camera(robot_tf, q):
+    """T_root_camera from RobotTf's transforms, by matrix products here."""
+    tree = {t.child: (t.parent, t.R, t.p) for t in robot_tf.static_transforms + robot_tf.moving_transforms(q)}
+    T, frame = np.eye(4), robot_tf.camera_frame
+    while frame in tree and frame != robot_tf.root_link:
+        parent, R, p = tree[frame]
+        T_pc = np.eye(4)
+        T_pc[:3, :3], T_pc[:3, 3] = R, p
+        T, frame = T_pc @ T, parent
+    return T, frame
+
+
+def check_robot(overrides, config='paper.yaml', n=20):
+    from vslam_control.config import load_scenario
+    from vslam_control.simulation import build_robot
+    from vslam_control.tf_tree import RobotTf
+
+    scn = load_scenario(config, overrides)
+    robot = build_robot(scn)
+    robot_tf = RobotTf(robot, scn.resolve(scn.sections['/**']['robot_file']).read_text(), 'camera')
+    rng = np.random.default_rng(7)
+    for _ in range(n):
+        q = rng.uniform(robot.q_lower, robot.q_upper)
+        T, root = composed_camera(robot_tf, q)
+        R, p = robot.camera_pose(q)
+        assert root == robot_tf.root_link
+        assert np.abs(T[:3, :3] - R).max() < 1e-12 and np.abs(T[:3, 3] - p).max() < 1e-12
+    return robot_tf
+
+
+def test_locked_joints_are_static_at_their_locked_position():
+    robot_tf = check_robot(['locked_joints=[telescope_roll]', 'locked_positions=[0.3]',
+                            'simulator.q0=[0.0, -0.9, 1.2, 0.0, -0.3, 0.0]'], config='redundant.yaml')
+    static = {t.child: t for t in robot_tf.static_transforms}
+    assert static['rotator_link'].parent == 'telescope'
+    assert 'telescope_roll' not in [j.name for j in robot_tf.moving_joints]
+    t = static['rotator_link']                                       # origin 1.2 m along x, axis x: a roll of 0.3
+    c, s = math.cos(0.3), math.sin(0.3)
+    assert np.allclose(t.R, [[1, 0, 0], [0, c, -s], [0, s, c]], atol=1e-14) and np.allclose(t.p, [1.2, 0, 0])
+
+
+def test_a_urdf_with_its_own_world_link_gets_no_second_one():
+    import sysconfig
+
+    urdf = (Path(sysconfig.get_paths()['purelib']) / 'cmeel.prefix' / 'share' / 'example-robot-data' / 'robots'
+            / 'ur_description' / 'urdf' / 'ur5_robot.urdf')
+    if not urdf.is_file():
+        pytest.skip('example-robot-data is not installed')
+    robot_tf = check_robot([f'robot_file={urdf}', 'ee_frame=tool0', 'camera_rpy=[0, 0, -1.5707963]',
+                            'simulator.q0=[0, -1.2, 1.6, -0.4, 1.5708, 0]'])
+    assert robot_tf.root_link == WORLD
+    assert [t.child for t in robot_tf.static_transforms].count(BASE) == 1     # the URDF's world_joint only

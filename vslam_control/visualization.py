@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import lie
+from .bag import _typestore
 from .ros import topics as tp
 from .ros.messages import joint_vector, point_cloud_to_arrays, quaternion_to_rotation
 from .tf_tree import WORLD_FRAME, RobotTf, Transform
@@ -47,11 +48,9 @@ EVALUATION_STATUS = 'vslam_evaluation'
 Output = tuple[str, bytes]          # (derived topic, CDR bytes)
 
 
-@functools.cache
 def typestore():
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_JAZZY)
+    """The Jazzy typestore, shared with bag.py (building one takes ~0.1 s)."""
+    return _typestore()
 
 
 _STAMP = struct.Struct('<iI')
@@ -286,6 +285,9 @@ class DerivedTopics:
         self._map_ns = -1
         self._tf_last: dict[str, int] = {}
         self.counts = {t.name: 0 for t in tp.VIZ_TOPICS}
+        #: the 1 kHz topics (feed()'s fast path) and the grid every derived stamp is on
+        self._fast = {'/joint_states': None, **self.paths}
+        self._grid_ns = math.gcd(self.tf_ns, self.path_ns)
         self._handlers = {'/joint_states': self._on_joint_state, '/vslam/map': self._on_map,
                           '/ground_truth/landmarks': self._on_true_landmarks,
                           **{topic: functools.partial(self._on_pose, topic) for topic in PATH_TOPICS}}
@@ -341,12 +343,23 @@ class DerivedTopics:
 
     # ------------------------------------------------------------------ per message
     def feed(self, topic: str, raw: bytes) -> list[Output]:
-        """The derived messages due with this message of ``topic`` (mostly none)."""
-        handler = self._handlers.get(topic)
-        if handler is None:
-            return []
+        """The derived messages due with this message of ``topic`` (mostly none).
+
+        The 1 kHz topics stop at the first test unless their stamp is on the TF or path grid: a stamp read and a
+        modulo, in this one call (a chain of calls per message cost five times as much in the busy recorder)."""
         try:
-            return handler(raw)
+            if topic in self._fast:
+                if raw[1] != 1:
+                    return []
+                sec, nsec = _STAMP.unpack_from(raw, 4)
+                ns = sec * NS + nsec
+                state = self._fast[topic]
+                if state is not None and ns > state.newest_ns:
+                    state.newest_ns, state.newest_raw = ns, raw
+                if ns % self._grid_ns:
+                    return []
+            handler = self._handlers.get(topic)
+            return handler(raw) if handler is not None else []
         except Exception:       # noqa: BLE001 - not a message the pipeline sends (corrupted, an outsider's): skip it
             return []
 
@@ -372,7 +385,7 @@ class DerivedTopics:
         if ns is None:
             return []
         state = self.paths[topic]
-        if ns > state.newest_ns:
+        if ns > state.newest_ns:                         # (feed() has done it already)
             state.newest_ns, state.newest_raw = ns, raw
         tf_due = topic in TF_FRAMES and self._tf_due(topic, ns)
         path_due = ns % self.path_ns == 0 and ns > state.last_ns

@@ -574,6 +574,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
               'description, TF, markers, paths, errors) from them', file=sys.stderr)
         extra_report['derived'] = derived_counts
         extra_report['derived_live'] = sorted(recorder.live)
+        extra_report['derived_s'] = recorder.derived_s
     if link is not None:
         extra_report['link'] = {'namespace': link.namespace, 'host_ip': link.host_ip, 'remote_ip': link.remote_ip,
                                 **link.counters()}

@@ -44,6 +44,7 @@ class BagRecorder(Node):
         #: derived messages written per topic (not recorded ones: vslam_run's completeness check never sees them)
         self.derived_counts = {t.name: 0 for t in derived_topics}
         self.live = {}
+        self.derived_s = 0.0            # CPU time spent deriving, writing and publishing them
         self.every = dict(every or {})
         self.sim_time_ns = 0
         for t in self.topics:
@@ -99,13 +100,17 @@ class BagRecorder(Node):
         if feed is not None:
             emit = self._emit
 
+            clock = time.thread_time
+
             def derive(raw: bytes) -> None:        # a source of derived topics: they share its log time
                 now = time.time_ns()
                 write(name, now, raw)
                 counts[name] += 1
+                t0 = clock()
                 out = feed(name, raw)
                 if out:
                     emit(now, out)
+                self.derived_s += clock() - t0
             callback = derive
         hook = self.on_message.get(name)
         if hook is not None:
@@ -120,7 +125,9 @@ class BagRecorder(Node):
         derived, self.derived = self.derived, None
         try:
             if derived is not None:
+                t0 = time.thread_time()
                 self._emit(time.time_ns(), derived.finish())
+                self.derived_s += time.thread_time() - t0
         finally:
             self.writer.close()
 
