@@ -14,6 +14,10 @@
   <depend>nav_msgs</depend>
   <depend>rosgraph_msgs</depend>
   <depend>diagnostic_msgs</depend>
+  <depend>visualization_msgs</depend>
+  <exec_depend>tf2_msgs</exec_depend>
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <depend>python3-numpy</depend>
   <depend>pinocchio</depend>
   <depend>python3-matplotlib</depend>

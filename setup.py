@@ -13,7 +13,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/config', glob('config/*.yaml') + glob('config/*.rviz') + glob('config/*.json')),
+        ('share/' + package_name + '/launch', glob('launch/*.launch.py')),
         ('share/' + package_name + '/config/robots', glob('config/robots/*.urdf')),
     ],
     package_data={package_name: ['data/*.yaml', 'data/robots/*.urdf']},
@@ -55,6 +56,7 @@ setup(
             'marker_detector_node = vslam_control.ros.marker_detector_node:main',
             'observer_node = vslam_control.ros.observer_node:main',
             'controller_node = vslam_control.ros.controller_node:main',
+            'vslam_composed = vslam_control.ros.composed:main',
         ],
     },
 )

@@ -12,7 +12,7 @@ from conftest import Proc, node_ready_line, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = ('simulator_node', 'landmark_node', 'camera_node', 'marker_detector_node', 'observer_node',
-               'controller_node', 'vslam_run', 'vslam_replay', 'vslam_sim', 'vslam_markers')
+               'controller_node', 'vslam_composed', 'vslam_run', 'vslam_replay', 'vslam_sim', 'vslam_markers')
 
 
 @pytest.fixture(scope='module')
@@ -37,7 +37,8 @@ def test_executables_and_share_files_are_where_ros2_run_looks(install):
         assert os.access(lib / exe, os.X_OK), exe
     share = install / 'share' / 'vslam_control'
     for rel in ('package.xml', 'config/paper.yaml', 'config/realistic.yaml', 'config/camera.yaml',
-                'config/robots/long_arm.urdf'):
+                'config/robots/long_arm.urdf', 'config/vslam.rviz', 'config/foxglove_layout.json',
+                'launch/vslam.launch.py'):
         assert (share / rel).is_file(), rel
     assert (install / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'vslam_control').is_file()
 
