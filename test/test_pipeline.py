@@ -289,7 +289,11 @@ def test_a_signal_stops_the_run_cleanly_and_the_bag_is_complete(tmp_path, sig, c
     report = assert_bag_complete(bag)          # 4 nodes reported; per topic published == in metadata; lost == {}
     assert sorted(report['reporting_nodes']) == ['controller_node', 'landmark_node', 'observer_node',
                                                  'simulator_node']
-    assert messages_in_file(bag) == {t: n for t, n in report['published'].items() if n}    # and in the file
+    in_file = messages_in_file(bag)                 # and in the file; besides them, what the recorder derived
+    derived = report.get('derived', {})
+    assert {t: n for t, n in in_file.items() if t not in derived} == {t: n for t, n in report['published'].items()
+                                                                      if n}
+    assert {t: n for t, n in in_file.items() if t in derived} == derived
     log, info = read_run_log(bag)
     n = report['published']['/ground_truth/ee_pose']
     assert n > 100 and info['message_counts']['/ground_truth/ee_pose'] == n

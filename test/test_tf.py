@@ -415,3 +415,29 @@ def test_a_urdf_with_its_own_world_link_gets_no_second_one():
                             'simulator.q0=[0, -1.2, 1.6, -0.4, 1.5708, 0]'])
     assert robot_tf.root_link == WORLD
     assert [t.child for t in robot_tf.static_transforms].count(BASE) == 1     # the URDF's world_joint only
+
+
+def test_an_outsiders_messages_neither_crash_nor_starve_the_derived_topics():
+    """A far-future stamp, garbage bytes and a replayed step: later real messages are still derived, once each."""
+    from vslam_control.config import load_scenario
+    from vslam_control.visualization import DerivedTopics, serialize, typestore
+
+    T = typestore().types
+    derived = DerivedTopics.from_scenario(load_scenario('paper.yaml'))
+    names = derived.robot_tf.joint_names
+
+    def joint_state(ns):
+        return serialize(T['sensor_msgs/msg/JointState'](
+            header=T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=ns // 10**9,
+                                                                                  nanosec=ns % 10**9), frame_id=''),
+            name=names, position=np.array([0.0, -0.9, 1.2, 0.0, -0.3, 0.0]), velocity=np.zeros(6),
+            effort=np.zeros(6)), 'sensor_msgs/msg/JointState')
+
+    assert len(derived.feed('/joint_states', joint_state(10**15))) == 1          # far future, on the grid
+    for garbage in (b'', b'\x00\x01\x00\x00', b'\x00\x01\x00\x00' + bytes(range(40)), b'\x00' * 100):
+        for topic in ('/joint_states', '/vslam/pose', '/vslam/map', '/ground_truth/landmarks'):
+            assert derived.feed(topic, garbage) == []
+    assert len(derived.feed('/joint_states', joint_state(10_000_000))) == 1
+    assert derived.feed('/joint_states', joint_state(10_000_000)) == []          # the same step again
+    assert derived.feed('/joint_states', joint_state(11_000_000)) == []          # off the TF grid
+    assert len(derived.feed('/joint_states', joint_state(20_000_000))) == 1

@@ -259,12 +259,30 @@ def deserialize(raw: bytes, msgtype: str):
 
 
 # --------------------------------------------------------------------------- the derived topics of a run
+class _Seen:
+    """The last ``n`` stamps derived from one topic: a stamp is derived once (a restarted node replays older steps),
+    and no stamp, not even an outsider's far-future one, keeps later ones from being derived."""
+
+    def __init__(self, n: int = 256):
+        self._set: set[int] = set()
+        self._order: deque[int] = deque()
+        self._n = n
+
+    def add(self, ns: int) -> bool:
+        """True if ``ns`` is new (and remember it)."""
+        if ns in self._set:
+            return False
+        self._set.add(ns)
+        self._order.append(ns)
+        if len(self._order) > self._n:
+            self._set.discard(self._order.popleft())
+        return True
+
+
 @dataclass
 class _PathState:
-    poses: deque = field(default_factory=deque)       # rosbags PoseStamped, by stamp
-    last_ns: int = -1                                   # stamp of the newest pose in the path
-    newest_raw: bytes | None = None                     # the newest message received (for the final pose)
-    newest_ns: int = -1
+    poses: dict[int, object] = field(default_factory=dict)    # stamp → rosbags PoseStamped (sorted when published)
+    last_raw: bytes | None = None                              # the last message received (the final pose)
 
 
 class DerivedTopics:
@@ -279,11 +297,11 @@ class DerivedTopics:
         path_every = max(1, int(round(1e9 / config.path_rate_hz / self.step_ns)))
         self.path_ns = path_every * self.step_ns
         self.publish_ns = max(1, int(round(config.path_publish_s * 1e9 / self.path_ns))) * self.path_ns
-        self.paths = {topic: _PathState(deque(maxlen=config.path_max_poses)) for topic in PATH_TOPICS}
+        self.paths = {topic: _PathState() for topic in PATH_TOPICS}
         self._pending: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {}     # errors: stamp → poses
-        self._newest_map: tuple[int, bytes] | None = None
-        self._map_ns = -1
-        self._tf_last: dict[str, int] = {}
+        self._last_map: tuple[int, bytes] | None = None          # the last /vslam/map received
+        self._map_seen = _Seen()
+        self._tf_seen = {topic: _Seen() for topic in ('/joint_states', *TF_FRAMES)}
         self.counts = {t.name: 0 for t in tp.VIZ_TOPICS}
         #: the 1 kHz topics (feed()'s fast path) and the grid every derived stamp is on
         self._fast = {'/joint_states': None, **self.paths}
@@ -354,8 +372,8 @@ class DerivedTopics:
                 sec, nsec = _STAMP.unpack_from(raw, 4)
                 ns = sec * NS + nsec
                 state = self._fast[topic]
-                if state is not None and ns > state.newest_ns:
-                    state.newest_ns, state.newest_raw = ns, raw
+                if state is not None:
+                    state.last_raw = raw
                 if ns % self._grid_ns:
                     return []
             handler = self._handlers.get(topic)
@@ -365,10 +383,7 @@ class DerivedTopics:
 
     def _tf_due(self, topic: str, ns: int) -> bool:
         """On the TF grid and newer than the last TF from ``topic`` (a restarted node replays older steps)."""
-        if ns % self.tf_ns or ns <= self._tf_last.get(topic, -1):
-            return False
-        self._tf_last[topic] = ns
-        return True
+        return ns % self.tf_ns == 0 and self._tf_seen[topic].add(ns)
 
     def _on_joint_state(self, raw: bytes) -> list[Output]:
         ns = stamp_ns(raw)
@@ -385,10 +400,9 @@ class DerivedTopics:
         if ns is None:
             return []
         state = self.paths[topic]
-        if ns > state.newest_ns:                         # (feed() has done it already)
-            state.newest_ns, state.newest_raw = ns, raw
+        state.last_raw = raw                             # (feed() has done it already)
         tf_due = topic in TF_FRAMES and self._tf_due(topic, ns)
-        path_due = ns % self.path_ns == 0 and ns > state.last_ns
+        path_due = ns % self.path_ns == 0 and ns not in state.poses
         if not (tf_due or path_due):
             return []
         _, frame, values = pose_from_cdr(raw)
@@ -398,16 +412,22 @@ class DerivedTopics:
             self.counts['/tf'] += 1
             out.append(('/tf', tf_cdr(ns, [(self.scene.base_frame, TF_FRAMES[topic], values)])))
         if path_due:
-            state.poses.append(_pose_stamped(ns, frame, values))
-            state.last_ns = ns
+            self._add_pose(state, ns, frame, values)
             if ns % self.publish_ns == 0:
-                out.append(self._path(topic, ns))
+                out.append(self._path(topic))
             out += self._errors(topic, ns, rotation, np.array(values[:3]))
         return out
 
-    def _path(self, topic: str, ns: int) -> Output:
-        path = typestore().types['nav_msgs/msg/Path'](header=_header(ns, self.scene.base_frame),
-                                                      poses=list(self.paths[topic].poses))
+    def _add_pose(self, state: _PathState, ns: int, frame: str, values: tuple[float, ...]) -> None:
+        state.poses[ns] = _pose_stamped(ns, frame, values)
+        if len(state.poses) > self.config.path_max_poses:
+            del state.poses[min(state.poses)]
+
+    def _path(self, topic: str) -> Output:
+        poses = self.paths[topic].poses
+        stamps = sorted(poses)
+        path = typestore().types['nav_msgs/msg/Path'](header=_header(stamps[-1], self.scene.base_frame),
+                                                      poses=[poses[ns] for ns in stamps])
         return self._out(PATH_TOPICS[topic], path, 'nav_msgs/msg/Path')
 
     def _errors(self, topic: str, ns: int, rotation: np.ndarray, position: np.ndarray) -> list[Output]:
@@ -436,11 +456,9 @@ class DerivedTopics:
         ns = stamp_ns(raw)
         if ns is None:
             return []
-        if self._newest_map is None or ns > self._newest_map[0]:
-            self._newest_map = (ns, raw)
-        if ns % self.path_ns or ns <= self._map_ns:
+        self._last_map = (ns, raw)
+        if ns % self.path_ns or not self._map_seen.add(ns):
             return []
-        self._map_ns = ns
         return [self._map(ns, raw)]
 
     def _map(self, ns: int, raw: bytes) -> Output:
@@ -464,24 +482,22 @@ class DerivedTopics:
 
     # ------------------------------------------------------------------ at the end
     def finish(self) -> list[Output]:
-        """Each path with its newest pose (the run's last, also off the path grid) and the newest map."""
+        """Each path with the last pose received (the run's last step, also off the path grid), and the last map."""
         out = []
         for topic, state in self.paths.items():
-            if state.newest_raw is None:
-                continue
-            if state.newest_ns > state.last_ns:
+            if state.last_raw is not None:
                 try:
-                    ns, frame, values = pose_from_cdr(state.newest_raw)
+                    ns, frame, values = pose_from_cdr(state.last_raw)
                     quaternion_to_rotation(*values[3:])
-                    state.poses.append(_pose_stamped(ns, frame, values))
-                    state.last_ns = ns
+                    if ns not in state.poses:
+                        self._add_pose(state, ns, frame, values)
                 except Exception:       # noqa: BLE001 - as in feed()
                     pass
             if state.poses:
-                out.append(self._path(topic, state.last_ns))
-        if self._newest_map is not None and self._newest_map[0] > self._map_ns:
+                out.append(self._path(topic))
+        if self._last_map is not None and self._map_seen.add(self._last_map[0]):
             try:
-                out.append(self._map(*self._newest_map))
+                out.append(self._map(*self._last_map))
             except Exception:           # noqa: BLE001 - as in feed()
                 pass
         return out
