@@ -57,6 +57,7 @@ setup(
             'observer_node = vslam_control.ros.observer_node:main',
             'controller_node = vslam_control.ros.controller_node:main',
             'vslam_composed = vslam_control.ros.composed:main',
+            'vslam_viz = vslam_control.ros.viz_node:main',
         ],
     },
 )

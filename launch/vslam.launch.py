@@ -1,14 +1,15 @@
 """The pipeline under `ros2 launch` (a full ROS 2 install: `launch` and `launch_ros` are not on the package index).
 
     ros2 launch vslam_control vslam.launch.py [config:=paper.yaml] [mode:=lockstep|realtime]
-        [use_composition:=false|true] [sensor:=ideal|camera]
+        [use_composition:=false|true] [sensor:=ideal|camera] [viz:=true|false]
 
 ``config``: a scenario in the package's config/ or an absolute path (the nodes' --params-file); ``mode``: every
 node's ``mode``; ``use_composition:=true`` starts the nodes composed in one process (``vslam_composed``, one
 EventsExecutor, in-process hand-off) instead of one process each; ``sensor`` must be the config's ``/**.sensor``
-(camera: camera_node + marker_detector_node instead of landmark_node). The run ends when the simulator does.
-Record it with ``ros2 bag record -a -s mcap``; unlike ``vslam_run`` this does not derive TF, markers and paths
-(see README, "Viewing a run").
+(camera: camera_node + marker_detector_node instead of landmark_node); ``viz:=true`` (default) also starts
+``vslam_viz``, which publishes the robot description, TF, markers and paths live (what vslam_run's recorder writes
+into its bags; README, "Viewing a run"). The run ends when the simulator does. Record it with
+``ros2 bag record -a -s mcap``.
 """
 
 from launch import LaunchDescription
@@ -25,7 +26,8 @@ def generate_launch_description():
     composed = LaunchConfiguration('use_composition')
     sensor = LaunchConfiguration('sensor')
     # os.path.join semantics: an absolute config replaces the share directory
-    params = [PathJoinSubstitution([FindPackageShare('vslam_control'), 'config', config]), {'mode': mode}]
+    scenario = PathJoinSubstitution([FindPackageShare('vslam_control'), 'config', config])
+    params = [scenario, {'mode': mode}]
     separate = UnlessCondition(composed)
 
     def only(which):
@@ -40,6 +42,8 @@ def generate_launch_description():
                               description='true: the nodes composed in one process (vslam_composed)'),
         DeclareLaunchArgument('sensor', default_value='ideal', choices=['ideal', 'camera'],
                               description="the config's /**.sensor: ideal (landmark_node) or camera"),
+        DeclareLaunchArgument('viz', default_value='true', choices=['true', 'false'],
+                              description='also start vslam_viz: robot description, TF, markers and paths live'),
         Node(package='vslam_control', executable='simulator_node', parameters=params, output='screen',
              condition=separate, on_exit=Shutdown()),
         Node(package='vslam_control', executable='landmark_node', parameters=params, output='screen',
@@ -54,4 +58,6 @@ def generate_launch_description():
              condition=separate),
         Node(package='vslam_control', executable='vslam_composed', arguments=['--sensor', sensor],
              parameters=params, output='screen', condition=IfCondition(composed), on_exit=Shutdown()),
+        Node(package='vslam_control', executable='vslam_viz', parameters=[{'scenario': scenario}], output='screen',
+             condition=IfCondition(LaunchConfiguration('viz'))),
     ])

@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = ROOT / 'launch' / 'vslam.launch.py'
 FOUR = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node')
-ARGUMENTS = {'config', 'mode', 'use_composition', 'sensor'}
+ARGUMENTS = {'config', 'mode', 'use_composition', 'sensor', 'viz'}
 
 
 def console_scripts() -> set[str]:
@@ -42,6 +42,7 @@ def test_the_launch_file_parses_and_starts_executables_setup_py_declares():
     assert 'vslam_composed' in executables                          # use_composition:=true
     assert all(ast.literal_eval(keyword(c, 'package')) == 'vslam_control' for c in calls(tree, 'Node'))
     assert all(keyword(c, 'parameters') is not None for c in calls(tree, 'Node'))    # the params file
+    assert 'vslam_viz' in executables                               # viz:=true
     declared = {ast.literal_eval(c.args[0]) for c in calls(tree, 'DeclareLaunchArgument')}
     assert declared == ARGUMENTS
     assert any(isinstance(n, ast.FunctionDef) and n.name == 'generate_launch_description' for n in tree.body)
@@ -86,10 +87,11 @@ def test_the_generated_description_has_the_arguments_and_nodes():
             ctx.launch_configurations[name] = values.get(name, perform_substitutions(ctx, arg.default_value))
         return sorted(executable(n, ctx) for n in nodes if n.condition is None or n.condition.evaluate(ctx))
 
-    assert started() == sorted(FOUR)
-    assert started(use_composition='true') == ['vslam_composed']
-    assert started(sensor='camera') == sorted(('simulator_node', 'camera_node', 'marker_detector_node',
-                                               'observer_node', 'controller_node'))
+    assert started(viz='false') == sorted(FOUR)
+    assert started() == sorted((*FOUR, 'vslam_viz'))
+    assert started(use_composition='true', viz='false') == ['vslam_composed']
+    assert started(sensor='camera', viz='false') == sorted(('simulator_node', 'camera_node', 'marker_detector_node',
+                                                            'observer_node', 'controller_node'))
 
 
 @pytest.mark.parametrize('executable', ['vslam_composed', 'simulator_node'])

@@ -441,3 +441,59 @@ def test_an_outsiders_messages_neither_crash_nor_starve_the_derived_topics():
     assert derived.feed('/joint_states', joint_state(10_000_000)) == []          # the same step again
     assert derived.feed('/joint_states', joint_state(11_000_000)) == []          # off the TF grid
     assert len(derived.feed('/joint_states', joint_state(20_000_000))) == 1
+
+
+def test_vslam_viz_publishes_the_derived_topics_of_a_launched_pipeline(ros_domain, tmp_path):
+    """vslam_viz (started by the launch file) fed a pose as the simulator sends it: the robot description, the
+    anchors and the true path arrive at a viewer that joins later (transient-local)."""
+    import signal
+    import time
+
+    import rclpy
+    from conftest import Proc, node_ready_line, ros_env
+    from nav_msgs.msg import Path as PathMsg
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from std_msgs.msg import String
+    from visualization_msgs.msg import MarkerArray
+
+    from vslam_control.ros import messages as m
+    from vslam_control.ros.node_common import qos_profile
+    from vslam_control.ros.topics import BY_NAME
+
+    exe = Path(sys.executable).parent / 'vslam_viz'
+    if not exe.exists():
+        pytest.skip('vslam_viz is not installed in this environment (pip install -e .)')
+    proc = Proc([str(exe), '--ros-args', '-p', 'scenario:=paper.yaml'], env=ros_env(ros_domain), cwd=tmp_path)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain)
+    try:
+        proc.wait_for_line(node_ready_line('vslam_viz'))
+        node = Node('viewer', context=ctx)
+        pub = node.create_publisher(m.msg_class('PoseStamped'), '/ground_truth/ee_pose',
+                                    qos_profile(BY_NAME['/ground_truth/ee_pose'].qos))
+        got = {'/robot_description': [], '/visualization/anchors': [], '/visualization/path/true': []}
+        for name, cls in zip(got, (String, MarkerArray, PathMsg)):
+            node.create_subscription(cls, name, got[name].append, qos_profile(BY_NAME[name].qos))
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and pub.get_subscription_count() < 1:
+            ex.spin_once(timeout_sec=0.05)
+        pub.publish(m.make_pose_stamped(0, BASE, np.eye(3), np.array([1.0, 2.0, 3.0])))
+        while time.monotonic() < deadline and not all(got.values()):
+            ex.spin_once(timeout_sec=0.05)
+        assert got['/robot_description'][0].data == (ROOT / 'config' / 'robots' / 'long_arm.urdf').read_text()
+        assert len([mk for mk in got['/visualization/anchors'][0].markers if mk.ns == 'anchors']) == 4
+        (pose,) = got['/visualization/path/true'][-1].poses
+        assert (pose.pose.position.x, pose.pose.position.y, pose.pose.position.z) == (1.0, 2.0, 3.0)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        assert proc.returncode == 0 and 'Traceback' not in err, err
+        from vslam_control.ros.recorder import _message_class
+        if _message_class('tf2_msgs/msg/TFMessage') is None:           # the PyPI wheels: said, not hidden
+            assert 'not published (message package not installed): /tf_static, /tf' in err
+    finally:
+        proc.kill()
+        rclpy.try_shutdown(context=ctx)

@@ -117,7 +117,8 @@ def allowed_publishers(topic: Topic, sensor: str) -> frozenset[str]:
 # They are computed from the pipeline's own topics by vslam_control/visualization.py in the recorder
 # (ros/recorder.py), which writes them into every bag at the log time of the message they come from, and also
 # publishes them live where their message package is importable (tf2_msgs is not in the PyPI wheels: /tf and
-# /tf_static are then in the bag only). No pipeline node publishes or reads them, so the simulator does not wait
+# /tf_static are then in the bag only); without vslam_run (ros2 launch) vslam_viz (ros/viz_node.py) publishes them
+# live. No pipeline node publishes or reads them, so the simulator does not wait
 # for them and vslam_run's completeness check does not count them. QoS as the ROS tools publish them: /tf_static
 # and /robot_description transient-local depth 1 (tf2's StaticTransformBroadcaster, robot_state_publisher), /tf
 # volatile depth 100 (TransformBroadcaster); what is published once or is a whole history (the scene markers,
