@@ -282,6 +282,7 @@ def landmark_node(probe):
     ctx = probe.node.context
     node = LandmarkNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'use_sim_time:=false',
                                                '-p', f'trusted_publishers:={PROBE_TRUSTED}'])
+    node.start()
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     thread = threading.Thread(target=ex.spin, daemon=True)

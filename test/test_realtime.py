@@ -22,6 +22,7 @@ def realtime_simulator(monkeypatch):
         rclpy.init(context=ctx, domain_id=domain)
         node = sn.SimulatorNode(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'mode:=realtime',
                                                        '-p', 'use_sim_time:=false'])
+        node.start()
         wall = [1000.0]
         monkeypatch.setattr(sn.time, 'monotonic', lambda: wall[0])
         node._t0 = wall[0]                   # as when the graph is connected and the timer starts

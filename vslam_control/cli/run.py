@@ -12,6 +12,7 @@ import datetime as _dt
 import fcntl
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -119,6 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help='supervision: start NODE again whenever it dies (reported, not fatal)')
     ap.add_argument('--restart-set', action='append', default=[], metavar='NODE.PARAM=VALUE',
                     help='parameter overrides for restarted nodes, e.g. observer_node.initial_position=[4,1,0]')
+    ap.add_argument('--node-set', action='append', default=[], metavar='NODE.PARAM=VALUE',
+                    help="a parameter for one node's process only, as a launch file's per-node parameters; not "
+                         "checked by vslam_run but by the node when it is configured (a node that refuses it is "
+                         'named with its reason, exit 2)')
     ap.add_argument('--netns', action='store_true',
                     help='two-host rehearsal: run observer_node and controller_node in a new network namespace '
                          'joined to this one by a veth pair, all DDS traffic between them over that link (root)')
@@ -143,18 +148,24 @@ def _parse_faults(args, nodes: tuple[str, ...]) -> tuple[list[tuple[str, float]]
             raise ConfigError('--kill/--restart', f"unknown node '{name}' (known: {', '.join(sorted(nodes))})")
     if (kills or args.restart) and args.composed:
         raise ConfigError('--composed', 'cannot kill or restart single nodes of a composed run')
+    return kills, set(args.restart), _node_parameters(args.restart_set, nodes, '--restart-set')
+
+
+def _node_parameters(texts: list[str], nodes, option: str) -> dict[str, list[str]]:
+    """NODE.PARAM=VALUE items → per-node ``-p NODE:PARAM:=VALUE`` arguments (validated by the node itself)."""
     extra: dict[str, list[str]] = {}
-    for text in args.restart_set:
+    for text in texts:
         lhs, eq, rhs = text.partition('=')
         node, dot, param = lhs.partition('.')
         if not (eq and dot) or node not in nodes:
-            raise ConfigError('--restart-set', f"expected NODE.PARAM=VALUE (got '{text}')")
+            raise ConfigError(option, f"expected NODE.PARAM=VALUE with NODE one of {', '.join(sorted(nodes))} "
+                                      f"(got '{text}')")
         try:
             value = yaml.safe_load(rhs)
         except yaml.YAMLError as exc:
-            raise ConfigError('--restart-set', f"cannot parse value {rhs!r}: {exc.__class__.__name__}") from None
+            raise ConfigError(option, f"cannot parse value {rhs!r}: {exc.__class__.__name__}") from None
         extra.setdefault(node, []).extend(['-p', f'{node}:{param}:={_ros_value(value)}'])
-    return kills, set(args.restart), extra
+    return extra
 
 
 def _ros_value(v) -> str:
@@ -386,6 +397,7 @@ def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
     ClosedLoop(scn)                                      # validate every section before anything starts
     nodes = pipeline_nodes(scn.value(SHARED, 'sensor'))
     faults = _parse_faults(args, nodes)
+    args.node_params = _node_parameters(args.node_set, nodes, '--node-set')
     bag = Path(args.bag) if args.bag else Path('bags') / f"{scn.name}_{_dt.datetime.now():%Y%m%d_%H%M%S}"
     if bag.exists():
         raise ConfigError('--bag', f'{bag} exists already; not overwriting a recording')
@@ -441,6 +453,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
+    from ..ros.lifecycle_manager import LifecycleManager
     from ..ros.recorder import BagRecorder
     from ..ros.topics import topics_for
 
@@ -478,15 +491,22 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     (bag / 'params.yaml').write_text(yaml.safe_dump(kept, sort_keys=False))
     executor = EventsExecutor()
     executor.add_node(recorder)
-    ros_args = ['--ros-args', '--params-file', str(params)]
+    # The nodes wait, unconfigured, for this process to drive their lifecycle (ros/lifecycle_manager.py).
+    ros_args = ['--ros-args', '--params-file', str(params), '-p', 'autostart:=false']
+    own = args.node_params
     if args.composed:
-        cmds = [('composed', [sys.executable, '-m', COMPOSED_MODULE, '--sensor', sensor, *ros_args])]
+        cmds = [('composed', [sys.executable, '-m', COMPOSED_MODULE, '--sensor', sensor, *ros_args,
+                              *(a for name in nodes for a in own.get(name, []))])]
     else:
         cmds = [(name, [*(link.prefix() if link is not None and name in REMOTE_NODES else []), sys.executable,
-                        '-m', NODE_MODULES[name], *ros_args]) for name in nodes]
+                        '-m', NODE_MODULES[name], *ros_args, *own.get(name, [])]) for name in nodes]
     log_dir = bag / 'logs'                   # each node's log beside the data: what it said is part of the run
     log_dir.mkdir()
     sup = Supervisor(cmds, env, log_dir, node_envs)
+    lifecycle = LifecycleManager(recorder)
+    for name in nodes:
+        lifecycle.bring_up(name)
+    configure_failed, failure_node = False, ''
     extra_report: dict = {}
     sim_name = 'composed' if args.composed else 'simulator_node'
     kills, restartable, restart_extra = faults
@@ -508,6 +528,14 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                 executor.spin_once(timeout_sec=left)
             if stop_signal:
                 failure = f'stopped by {signal.Signals(stop_signal[0]).name}'
+                break
+            failed = lifecycle.poll()
+            if failed:
+                f = failed[0]
+                log = 'composed' if args.composed else f.node
+                failure = f'{f.node} failed to {f.transition}: {_transition_reason(sup.logs[log], f.node)}'
+                configure_failed = f.transition == 'configure'
+                failure_node = f.node
                 break
             t_ns = recorder.sim_time_ns
             monitor.poll()
@@ -537,6 +565,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                               f'{t_ns * 1e-9:.3f} s')
                 print(f'\nvslam_run: {events[-1]}', file=sys.stderr)
                 sup.restart(name, restart_extra.get(name, []))
+                lifecycle.bring_up(name)
                 monitor.restarted(name)
                 last_advance = time.monotonic()
             exited = sup.exited()
@@ -557,11 +586,16 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     finally:
         progress.done()
         sup.stop(lambda: executor.spin_once(timeout_sec=0.02))
+        lifecycle.close()
         _drain(executor, recorder)                # what the nodes published while shutting down
         recorder.close()
         executor.shutdown()
         recorder.destroy_node()
         rclpy.try_shutdown()
+    if configure_failed:
+        # Nothing ran: no recording is left behind (the bag folder was this run's own), exit 2 as for a bad option.
+        shutil.rmtree(bag, ignore_errors=True)
+        raise ConfigError(failure_node, failure[len(failure_node) + 1:])
     counts = dict(recorder.counts)
     derived_counts = {k: v for k, v in recorder.derived_counts.items() if v}
     t = os.times()
@@ -610,6 +644,19 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
             print(f'vslam_run: warning: {warning}', file=sys.stderr)
         print(f'replay with: vslam_replay {bag} --out out/{bag.name}')
     return 0
+
+
+def _transition_reason(log: Path, node: str) -> str:
+    """The reason ``node`` logged for a failed transition (PipelineNode.on_configure), or what its log ends with."""
+    try:
+        lines = log.read_text(errors='replace').splitlines()
+    except OSError:
+        lines = []
+    marker = 'configure failed: '
+    for line in reversed(lines):
+        if marker in line and f'[{node}]' in line:
+            return line.split(marker, 1)[1].strip()
+    return ' | '.join(lines[-3:]) or 'no reason in its log'
 
 
 def _drain(executor, recorder, quiet_s: float = 1.0, max_s: float = 10.0) -> None:

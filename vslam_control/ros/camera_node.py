@@ -19,19 +19,20 @@ from .node_common import FrameSensorNode, run_node
 class CameraNode(FrameSensorNode):
     NODE_NAME = 'camera_node'
 
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.scn, self.mode = self.configure('camera_node')
+    def setup(self) -> None:
+        self.scn, self.mode = self.load_parameters('camera_node')
         self.camera = build_simulated_camera(self.scn)
         self.intrinsics = self.camera.renderer.cam
-        shared = self.scn.sections['/**']
         self.every_pose = self.camera.exposure_steps > 0
         self.pub_info = self.counted_publisher(m.msg_class('CameraInfo'), '/camera/camera_info')
         self.pub_image = self.counted_publisher(m.msg_class('Image'), '/camera/image_raw')
-        truth = self.camera.renderer.layout.landmark_points(shared['landmarks_per_marker'])
         self.pub_truth = self.counted_publisher(m.msg_class('PointCloud2'), '/ground_truth/landmarks')
-        self.pub_truth.publish(m.make_point_cloud(0, shared['base_frame'], *truth))
         self.start_frames()
+
+    def activate(self) -> None:
+        shared = self.scn.sections['/**']
+        truth = self.camera.renderer.layout.landmark_points(shared['landmarks_per_marker'])
+        self.pub_truth.publish(m.make_point_cloud(0, shared['base_frame'], *truth))
 
     def needs_pose(self, k: int) -> bool:
         return self.every_pose or self.steps.is_camera_step(k)

@@ -27,9 +27,8 @@ class ControllerNode(PipelineNode):
 
     NODE_NAME = 'controller_node'
 
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.scn, self.mode = self.configure('controller_node')
+    def setup(self) -> None:
+        self.scn, self.mode = self.load_parameters('controller_node')
         self.enable_runtime_parameters('controller_node')
         self.robot = build_robot(self.scn)
         self.names = list(self.robot.joint_names)
@@ -37,6 +36,7 @@ class ControllerNode(PipelineNode):
         self.delay = build_measurement_delay(self.scn)     # the steps at which the observer reports a frame
         self.base_frame = self.scn.sections['/**']['base_frame']
         self.controller = None            # built at the first joint state: the reference starts at that pose
+        self._check_law(self.scn)         # but its gains are checked now, so that a bad one fails configure
         self.states: dict[int, tuple] = {}             # k → (q, q̇, camera kinematics)
         self.poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.reports: dict[int, tuple[float, int]] = {}
@@ -49,6 +49,7 @@ class ControllerNode(PipelineNode):
         self.last_status_k = -1
         self.wall = WallBound(self.steps.dt)
         self.intrusion: str | None = None   # latched: safe mode for the rest of the run
+        self.deactivated = False            # lifecycle: inactive after having been active → safe mode
         self._last_holding: bool | None = None
         self.pub_cmd = self.counted_publisher(m.msg_class('JointState'), '/effort_command')
         self.pub_des = self.counted_publisher(m.msg_class('PoseStamped'), '/controller/desired_pose')
@@ -58,13 +59,31 @@ class ControllerNode(PipelineNode):
         self.subscribe(m.msg_class('DiagnosticArray'), '/vslam/status', self._on_status)
         self.subscribe(m.msg_class('DiagnosticArray'), '/diagnostics', self._on_diagnostics)
 
+    def activate(self) -> None:
+        if self.deactivated:
+            self.deactivated = False
+            self.get_logger().info('activated: the task-space law commands again')
+
+    def deactivate(self) -> None:
+        """Stop commanding the law, but keep the inputs: every state is answered with the safe torque (gravity
+        compensation and damping), the same safe mode as a lost estimate. A deactivated controller that went
+        silent would leave a realtime drive applying its last law torque, and a lockstep loop stalled."""
+        self.deactivated = True
+        self.get_logger().warning('deactivated: safe mode (gravity compensation and damping) until activated')
+
+    @staticmethod
+    def _check_law(scn):
+        """The law of ``scn`` (validated: SPD G, positive gains, synergy gap; ConfigError otherwise)."""
+        from ..control_laws import TaskSpaceLaw
+        from ..simulation import law_config
+
+        return TaskSpaceLaw(law_config(scn))
+
     def apply_scenario(self, scn, changed) -> None:
         """New gains: a new law (validated: SPD G, positive gains, synergy gap), same mode h."""
         from dataclasses import replace
 
-        from ..control_laws import TaskSpaceLaw
-        from ..simulation import law_config
-        law = TaskSpaceLaw(law_config(scn))
+        law = self._check_law(scn)
         if self.controller is not None:
             if law.cfg.variant == self.controller.law.cfg.variant:
                 law.reset(mode=self.controller.law.mode)
@@ -204,11 +223,12 @@ class ControllerNode(PipelineNode):
         ctl = self.controller
         age = (k - self.latest_pose_k) * self.steps.dt if self.mode == 'realtime' else 0.0
         out = ctl.step(k * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt, kin, estimate_age_s=age,
-                       force_safe=self.intrusion is not None)
+                       force_safe=self.intrusion is not None or self.deactivated)
         if out.safe_mode != self._last_safe:
             self._last_safe = out.safe_mode
-            text = (f'safe mode at t = {k * self.steps.dt:.3f} s ' + (f'(estimate age {age:.3f} s)' if self.intrusion
-                    is None else '(intrusion)'))
+            why = ('(intrusion)' if self.intrusion is not None else '(deactivated)' if self.deactivated
+                   else f'(estimate age {age:.3f} s)')
+            text = f'safe mode at t = {k * self.steps.dt:.3f} s {why}'
             if out.safe_mode:
                 self.get_logger().warning('entering ' + text)
             else:
@@ -230,7 +250,7 @@ class ControllerNode(PipelineNode):
                     'window_start_s': float(w0), 'window_end_s': float(w1),
                     'effort_limits': ctl.tau_max, 'joint_names': ','.join(self.names),
                     'safe_mode': out.safe_mode, 'estimate_age_s': age,
-                    'intrusion': self.intrusion or '', **self.input_status()}
+                    'intrusion': self.intrusion or '', 'deactivated': self.deactivated, **self.input_status()}
             self.pub_status.publish(m.make_status(ns, CONTROLLER_STATUS, vals, level=1 if out.holding else 0,
                                                   message='start-up hold' if out.holding else ''))
 

@@ -176,6 +176,11 @@ class SourceGuard(PublisherWatch):
             self._subs[topic] = subscription
             self.resolved[topic] = subscription.topic_name
 
+    def unwatch(self, topic: str) -> None:
+        """The subscription on ``topic`` is gone (the node was deactivated)."""
+        self._subs.pop(topic, None)
+        self._verdict.pop(topic, None)
+
     def source_ok(self, topic: str) -> bool:
         """May the message just taken on ``topic`` be used? True while its subscription has one publisher."""
         sub = self._subs.get(topic)

@@ -19,16 +19,17 @@ from .node_common import FrameSensorNode, run_node
 class LandmarkNode(FrameSensorNode):
     NODE_NAME = 'landmark_node'
 
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.scn, self.mode = self.configure('landmark_node')
+    def setup(self) -> None:
+        self.scn, self.mode = self.load_parameters('landmark_node')
         self.camera = build_landmark_sensor(self.scn)
         self.pub = self.counted_publisher(m.msg_class('PointCloud2'), '/landmarks')
         # The true world, once, for evaluation (transient-local: a recorder that joins later still gets it).
         self.pub_truth = self.counted_publisher(m.msg_class('PointCloud2'), '/ground_truth/landmarks')
+        self.start_frames()
+
+    def activate(self) -> None:
         self.pub_truth.publish(m.make_point_cloud(0, self.scn.sections['/**']['base_frame'], self.camera.ids,
                                                   self.camera.positions))
-        self.start_frames()
 
     # The pose is read only on camera steps (one in camera_every): the others only pace the delivery.
     def take_frame(self, k: int, R, p):

@@ -37,9 +37,8 @@ HELD_IMAGES = 10          # images kept while no camera_info has arrived yet
 class MarkerDetectorNode(PipelineNode):
     NODE_NAME = 'marker_detector_node'
 
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.scn, self.mode = self.configure('marker_detector_node')
+    def setup(self) -> None:
+        self.scn, self.mode = self.load_parameters('marker_detector_node')
         self.detector: MarkerDetector = build_marker_detector(self.scn)
         self.steps = StepClock(self.scn)
         self.camera_frame = self.scn.sections['/**']['camera_frame']

@@ -9,6 +9,7 @@ from collections.abc import Callable
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -156,6 +157,16 @@ def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | No
         except ConfigError as exc:
             print(f'{name}: error: {exc}', file=sys.stderr)
             return 2
+        # Standalone (autostart, the default): configure every node, then activate them; a node that fails to
+        # configure is one line and exit 2, as a bad parameter always was. Under a lifecycle manager
+        # (autostart false: vslam_run) the nodes wait, unconfigured, for its transitions.
+        if all(node.autostart for node in nodes):
+            for node in nodes:
+                if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                    print(f'{name}: error: {node.configure_error}', file=sys.stderr)
+                    return 2
+            for node in nodes:
+                node.trigger_activate()
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)
@@ -173,7 +184,7 @@ def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | No
         return max(int(getattr(node, 'exit_code', 0)) for node in nodes)
     finally:
         for node in nodes:
-            node.on_shutdown()
+            node.write_report()
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
@@ -222,6 +233,9 @@ class LocalBus:
 
     def subscribe(self, topic: str, callback: Callable) -> None:
         self._callbacks.setdefault(topic, []).append(callback)
+
+    def unsubscribe(self, topic: str, callback: Callable) -> None:
+        self._callbacks[topic] = [cb for cb in self._callbacks.get(topic, ()) if cb is not callback]
 
     def local_subscribers(self, topic: str) -> int:
         return len(self._callbacks.get(topic, ()))
@@ -434,8 +448,25 @@ def digest(*arrays) -> int:
     return hash(tuple(a.tobytes() for a in arrays))
 
 
-class PipelineNode(Node):
-    """Base of the four nodes: counted publishers and a shutdown report of what was published."""
+class PipelineNode(LifecycleNode):
+    """Base of the pipeline nodes: managed (lifecycle) nodes with counted publishers, input checks and a shutdown
+    report of what was published.
+
+    The lifecycle, as Nav2 and ros2_control bring nodes up:
+
+    - constructed (unconfigured): only ``report_file`` and ``autostart`` are declared;
+    - ``configure``: :meth:`setup` (the subclass) declares and validates its parameters with the schema, builds
+      the robot model and the law, creates its publishers; subscriptions are noted, not made. A
+      :class:`ConfigError` (or any other exception) fails the transition: the node stays unconfigured, the reason
+      is logged as ``configure failed: <reason>`` and kept in :attr:`configure_error`;
+    - ``activate``: the subscriptions are made and :meth:`activate` (the subclass) starts what it publishes on
+      its own (the simulator's start-up, the true landmarks). The simulator starts stepping only when every
+      subscriber is matched, so it waits for the other nodes' activation;
+    - ``deactivate``: the subscriptions are destroyed, so the node stops publishing (the controller overrides
+      this: it keeps answering with its safe torque, see ControllerNode.deactivate);
+    - ``cleanup`` / ``shutdown``: publishers, subscriptions, timers and the parameter callback are released; a
+      second ``configure`` builds everything again from the (possibly changed) parameters.
+    """
 
     #: the node's name in the topic table (topics.TOPICS), known before it is built (LocalBus needs it)
     NODE_NAME = ''
@@ -447,17 +478,133 @@ class PipelineNode(Node):
         self.bus = bus
         self.published: dict[str, int] = {}
         self._counted: list[CountedPublisher] = []
+        self._sub_specs: list[tuple] = []            # (msg_type, topic, callback, latest_only), made on activate
+        self._subs: list[tuple] = []                 # (topic, subscription or None for the bus, callback)
+        self._made_timers: list = []
+        self._param_callback = None
+        self.active = False
+        self.configure_error = ''
         self.gate = InputGate(self)
         self.guard: SourceGuard | None = None
         self.declare_parameter('report_file', '', ParameterDescriptor(
             description='write the published message counts here as JSON on shutdown (empty: do not)'))
+        self.autostart = bool(self.declare_parameter('autostart', True, ParameterDescriptor(
+            description='configure and activate at start-up (standalone use); false: wait for a lifecycle '
+                        'manager (vslam_run) to drive the transitions')).value)
 
-    def configure(self, section: str) -> tuple[Scenario, str]:
+    # ------------------------------------------------------------------ lifecycle
+    def setup(self) -> None:
+        """configure: parameters, model, publishers (the subclass's constructor work)."""
+
+    def activate(self) -> None:
+        """After the subscriptions are made on activate: start what the node publishes by itself."""
+
+    def deactivate(self) -> None:
+        """deactivate: stop taking inputs (default), so nothing more is published."""
+        self._unsubscribe_all()
+
+    def start(self) -> None:
+        """configure, then activate (what autostart does); a failed configure raises its ConfigError."""
+        if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            raise ConfigError(self.NODE_NAME, f'configure failed: {self.configure_error}')
+        self.trigger_activate()
+
+    def _LifecycleNodeMixin__change_state(self, transition_id: int) -> TransitionCallbackReturn:
+        """rclpy 7.1's change_state service raises out of its callback for a transition the current state does not
+        have (a request by id), which kills the node: here such a request is refused (FAILURE), as rclcpp does."""
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+        try:
+            return LifecycleNode._LifecycleNodeMixin__change_state(self, transition_id)
+        except _rclpy.RCLError as exc:
+            self.get_logger().warning(f'refused lifecycle transition {transition_id} in state '
+                                      f'{self._state_machine.current_state[1]}: {exc}')
+            return TransitionCallbackReturn.FAILURE
+
+    def declare_parameter(self, name, value=None, descriptor=None, ignore_override=False):
+        """Declared once per process: a configure after cleanup (or after a failed one) reads the parameters the
+        node already has, with the values they were given since."""
+        if self.has_parameter(name):
+            return self.get_parameter(name)
+        if descriptor is None:
+            return super().declare_parameter(name, value, ignore_override=ignore_override)
+        return super().declare_parameter(name, value, descriptor, ignore_override)
+
+    def create_timer(self, *args, **kwargs):
+        timer = super().create_timer(*args, **kwargs)
+        self._made_timers.append(timer)
+        return timer
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self.setup()
+        except Exception as exc:                     # any reason is the node's answer to configure, in one line
+            self.configure_error = str(exc) if isinstance(exc, ConfigError) else f'{type(exc).__name__}: {exc}'
+            self.get_logger().error(f'configure failed: {self.configure_error}')
+            self._release()
+            return TransitionCallbackReturn.FAILURE
+        self.configure_error = ''
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        if not self._subs:                            # (a node that kept its inputs while inactive has them)
+            for spec in self._sub_specs:
+                self._make_subscription(*spec)
+        self.active = True
+        self.activate()
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        self.deactivate()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.active = False
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _release(self) -> None:
+        """Everything configure made: subscriptions, timers, publishers, the parameter callback."""
+        self._unsubscribe_all()
+        self._sub_specs.clear()
+        for timer in self._made_timers:
+            self.destroy_timer(timer)
+        self._made_timers.clear()
+        for pub in self._counted:
+            self.destroy_publisher(pub._pub)
+        self._counted.clear()
+        if self._param_callback is not None:
+            self.remove_on_set_parameters_callback(self._param_callback)
+            self._param_callback = None
+        self.guard = None
+
+    def _unsubscribe_all(self) -> None:
+        for topic, sub, callback in self._subs:
+            if sub is None:
+                self.bus.unsubscribe(topic, callback)
+            else:
+                self.destroy_subscription(sub)
+            if self.guard is not None:
+                self.guard.unwatch(topic)
+        self._subs.clear()
+
+    def load_parameters(self, section: str) -> tuple[Scenario, str]:
         """Declare and validate the node's parameters (declare_scenario), then set up its input checks: the step
         grid, and the intrusion guard over the topics this node subscribes to (ros/intrusion.py)."""
         from rclpy.clock import Clock, ClockType
 
         scn, mode = declare_scenario(self, section)
+        self.gate = InputGate(self)                   # a configure after cleanup starts its counts afresh
         self.gate.dt_ns = int(round(scn.control_dt * 1e9))
         shared = scn.sections[SHARED]
         sensor = shared['sensor']
@@ -521,6 +668,7 @@ class PipelineNode(Node):
                 self.get_logger().warning(f'rejected parameter change: {exc}')
                 return SetParametersResult(successful=False, reason=str(exc))
             return SetParametersResult(successful=True)
+        self._param_callback = callback
         self.add_on_set_parameters_callback(callback)
 
     def _try_parameters(self, section: str, params) -> None:
@@ -554,19 +702,28 @@ class PipelineNode(Node):
         return pub
 
     def subscribe(self, msg_type, topic: str, callback: Callable, latest_only: bool = False) -> None:
-        """Subscribe with the topic's QoS, in-process if its publisher is composed with this node.
+        """Subscribe with the topic's QoS, in-process if its publisher is composed with this node: at once while
+        active, else when the node is activated (configure only notes it).
 
         ``latest_only``: keep only the newest unread message (depth 1, RELIABLE, volatile; compatible with the
         topic's publisher), for realtime inputs where an older sample behind a newer one is worthless.
         """
+        self._sub_specs.append((msg_type, topic, callback, latest_only))
+        if self.active:
+            self._make_subscription(msg_type, topic, callback, latest_only)
+
+    def _make_subscription(self, msg_type, topic: str, callback: Callable, latest_only: bool) -> None:
         if self.bus is not None and self.bus.carries(topic):
             self.bus.subscribe(topic, callback)
+            self._subs.append((topic, None, callback))
             return
         qos = topic_qos(topic)
         if latest_only:
             qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=qos.reliability,
                              durability=DurabilityPolicy.VOLATILE)
-        self.watch(topic, self.create_subscription(msg_type, topic, callback, qos))
+        sub = self.create_subscription(msg_type, topic, callback, qos)
+        self._subs.append((topic, sub, callback))
+        self.watch(topic, sub)
 
     def watch(self, topic: str, subscription) -> None:
         """Check the publishers of ``subscription`` (an input on the table's ``topic``) on every message."""
@@ -595,7 +752,8 @@ class PipelineNode(Node):
             ok &= pub.wait_for_all_acked(max(deadline - time.monotonic(), 0.0))
         return ok
 
-    def on_shutdown(self) -> None:
+    def write_report(self) -> None:
+        """At process exit: flush, log what was published and dropped, write ``report_file``."""
         import json
         import os
         import time
@@ -642,7 +800,7 @@ class FrameSensorNode(PipelineNode):
     """
 
     def start_frames(self) -> None:
-        """Call at the end of the subclass's __init__ (needs ``self.scn``)."""
+        """Call at the end of the subclass's setup (needs ``self.scn``)."""
         from ..simulation import build_measurement_delay
 
         self.steps = StepClock(self.scn)

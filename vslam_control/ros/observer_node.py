@@ -38,9 +38,8 @@ class ObserverNode(PipelineNode):
 
     NODE_NAME = 'observer_node'
 
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.scn, self.mode = self.configure('observer_node')
+    def setup(self) -> None:
+        self.scn, self.mode = self.load_parameters('observer_node')
         self.enable_runtime_parameters('observer_node')
         if self.scn.sections['/**']['directions']:
             raise ConfigError('observer_node.directions', 'known directions need a direction-sensor topic, which '

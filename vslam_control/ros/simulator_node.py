@@ -27,9 +27,8 @@ TICK_HISTORY = 100_000     # realtime ticks kept for the final percentiles (100 
 class SimulatorNode(PipelineNode):
     NODE_NAME = 'simulator_node'
 
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.scn, self.mode = self.configure('simulator_node')
+    def setup(self) -> None:
+        self.scn, self.mode = self.load_parameters('simulator_node')
         self.declare_parameter('expected_recorders', 0)
         self.declare_parameter('start_timeout_s', 60.0)
         self.declare_parameter('exit_when_done', True)
@@ -75,10 +74,23 @@ class SimulatorNode(PipelineNode):
         self._steady = steady
         self._t_start_wait = time.monotonic()
         self._t0 = self._t_start_wait
-        self._graph_timer = self.create_timer(0.05, self._check_graph, clock=steady)
+        self._graph_timer = None
         self._rt_timer = None
+
+    def activate(self) -> None:
+        """Wait for the graph (every other node active), then step; after a deactivate, from where it stopped."""
+        self._t_start_wait = time.monotonic()
+        self._graph_timer = self.create_timer(0.05, self._check_graph, clock=self._steady)
         self.get_logger().info(f'{self.mode} mode, {self.n_steps} steps of {self.clock_steps.dt * 1e3:g} ms; '
-                               'waiting for the graph')
+                               f'waiting for the graph at step {self.sim.step_index}')
+
+    def deactivate(self) -> None:
+        """Stop stepping: no command is taken, the arm is not integrated, nothing is published."""
+        super().deactivate()
+        for timer in (self._graph_timer, self._rt_timer):
+            if timer is not None:
+                timer.cancel()
+        self._graph_timer = self._rt_timer = None
 
     # ------------------------------------------------------------------ start-up
     def _check_graph(self) -> None:
@@ -103,7 +115,7 @@ class SimulatorNode(PipelineNode):
         if self.mode == 'lockstep':
             self._publish_state()
         else:
-            self._t0 = time.monotonic()
+            self._t0 = time.monotonic() - self.sim.step_index * self.clock_steps.dt
             self._publish_state()
             self._rt_timer = self.create_timer(self.clock_steps.dt, self._on_tick, clock=self._steady)
 
