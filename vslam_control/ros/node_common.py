@@ -160,12 +160,13 @@ def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | No
         # Standalone (autostart, the default): configure every node, then activate them; a node that fails to
         # configure is one line and exit 2, as a bad parameter always was. Under a lifecycle manager
         # (autostart false: vslam_run) the nodes wait, unconfigured, for its transitions.
-        if all(node.autostart for node in nodes):
-            for node in nodes:
+        managed = [node for node in nodes if isinstance(node, PipelineNode)]     # (vslam_viz is a plain node)
+        if all(node.autostart for node in managed):
+            for node in managed:
                 if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
                     print(f'{name}: error: {node.configure_error}', file=sys.stderr)
                     return 2
-            for node in nodes:
+            for node in managed:
                 node.trigger_activate()
         executor = EventsExecutor()
         for node in nodes:
@@ -540,7 +541,8 @@ class PipelineNode(LifecycleNode):
             self.setup()
         except Exception as exc:                     # any reason is the node's answer to configure, in one line
             self.configure_error = str(exc) if isinstance(exc, ConfigError) else f'{type(exc).__name__}: {exc}'
-            self.get_logger().error(f'configure failed: {self.configure_error}')
+            if not self.autostart:               # (standalone, run_nodes prints the one line and exits 2)
+                self.get_logger().error(f'configure failed: {self.configure_error}')
             self._release()
             return TransitionCallbackReturn.FAILURE
         self.configure_error = ''
@@ -760,7 +762,8 @@ class PipelineNode(LifecycleNode):
 
         if not self.flush():
             self.get_logger().warning('not every published message was acknowledged before shutdown')
-        self.get_logger().info('published ' + ', '.join(f'{t}={n}' for t, n in self.published.items()))
+        if not self.configure_error:             # (a node that never got configured has nothing to say)
+            self.get_logger().info('published ' + ', '.join(f'{t}={n}' for t, n in self.published.items()))
         if self.gate.drops or self.intrusions:
             self.get_logger().info(f'dropped {self.gate.summary() or "nothing"}; intrusions {self.intrusions}')
         path = self.get_parameter('report_file').value

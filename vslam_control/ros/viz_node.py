@@ -64,8 +64,8 @@ class VizNode(Node):
             if pub is not None:
                 pub.publish(data)
 
-    def on_shutdown(self) -> None:
-        pass
+    def write_report(self) -> None:
+        """(run_nodes' exit hook: this node keeps no report.)"""
 
     def flush(self) -> None:
         """On shutdown: each path with its last pose, the last map."""
