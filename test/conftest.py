@@ -160,8 +160,8 @@ class Proc(subprocess.Popen):
 
 def _probe_trusted() -> str:
     """The probe stands in for a node's real peers: trusted on every topic (intrusion detection stays on)."""
-    from vslam_control.ros.topics import TOPICS
-    return '[' + ', '.join(f"'{t.name}=/probe'" for t in TOPICS) + ']'
+    from vslam_control.ros.topics import FORWARD_COMMAND_TOPICS, TOPICS
+    return '[' + ', '.join(f"'{t.name}=/probe'" for t in TOPICS + FORWARD_COMMAND_TOPICS) + ']'
 
 
 PROBE_TRUSTED = _probe_trusted()
@@ -183,7 +183,7 @@ def probe(ros_domain):
 
     from vslam_control.ros import messages as m
     from vslam_control.ros.node_common import topic_qos
-    from vslam_control.ros.topics import TOPICS
+    from vslam_control.ros.topics import FORWARD_COMMAND_TOPICS, TOPICS
 
     domain = ros_domain
     ctx = Context()
@@ -191,9 +191,9 @@ def probe(ros_domain):
     node = Node('probe', context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
-    received: dict[str, list] = {t.name: [] for t in TOPICS}
+    received: dict[str, list] = {t.name: [] for t in TOPICS + FORWARD_COMMAND_TOPICS}
     pubs = {}
-    for t in TOPICS:
+    for t in TOPICS + FORWARD_COMMAND_TOPICS:          # both command interfaces' topics
         cls = m.msg_class(t.msgtype.rsplit('/', 1)[-1])
         node.create_subscription(cls, t.name, received[t.name].append, topic_qos(t.name))
         pubs[t.name] = node.create_publisher(cls, t.name, topic_qos(t.name))

@@ -355,6 +355,8 @@ def test_controller_status_publishes_the_raw_counter(robot, monkeypatch):
     node = SimpleNamespace(controller=ctl, mode='lockstep', latest_pose_k=0, steps=StepClock(scn), _last_safe=False,
                            _last_safe_published=False, _last_holding=None, names=list(robot.joint_names),
                            base_frame='base_link', pub_cmd=Pub(), pub_des=Pub(), pub_status=Pub(),
+                           command_order=None, command_interface='joint_state',
+                           command_joints=list(robot.joint_names),
                            gate=SimpleNamespace(total=0, summary=lambda: ''), intrusion=None,
                            input_status=lambda: {'dropped_messages': 0, 'drops': '', 'intrusions': 0},
                            get_logger=lambda: SimpleNamespace(warning=print, info=print))

@@ -234,10 +234,12 @@ def _retry(make, tries=100):
 
 
 # --------------------------------------------------------------------------- message makers
-def _joints(rng, fields, corrupt):
+def _joints(rng, fields, corrupt, extra_ok=False):
     """names and per-field values (6 joints, maybe permuted); with ``corrupt``, 1-3 faults that each make
     messages.joint_vector fail: a missing, unknown or repeated joint, a value count that is not the name count,
-    a non-finite value. Returns (names, fields, faults)."""
+    a non-finite value. ``extra_ok``: the reader ignores joints it does not know (the controller's joint states), so
+    an unknown joint always replaces one (a missing joint) instead of being appended half of the time.
+    Returns (names, fields, faults)."""
     names = list(NAMES)
     vals = {f: np.array(v, dtype=float) for f, v in fields.items()}
     if rng.random() < 0.15:                                  # permuted: still valid, the node reorders
@@ -255,7 +257,7 @@ def _joints(rng, fields, corrupt):
                 names.pop(i)
                 vals = {f: np.delete(v, i) for f, v in vals.items()}
             elif fault == 'unknown_joint':
-                if rng.random() < 0.5:
+                if rng.random() < 0.5 or extra_ok:
                     names[int(rng.integers(len(names)))] = 'gripper'
                 else:
                     names.append('gripper')
@@ -457,7 +459,7 @@ def test_fuzzed_controller_drops_exactly_the_corrupt_inputs_and_keeps_every_torq
         ns = k * MS
         if topic == js:
             q, dq = Q0 + rng.normal(size=6) * 0.05, rng.normal(size=6) * 0.05
-            names, vals, faults = _joints(rng, {'position': q, 'velocity': dq}, content)
+            names, vals, faults = _joints(rng, {'position': q, 'velocity': dq}, content, extra_ok=True)
             msg = m.make_joint_state(ns, names, vals['position'], vals['velocity'])
             reason = 'malformed' if faults else None
         elif topic == ps:
@@ -501,7 +503,19 @@ def test_fuzzed_controller_drops_exactly_the_corrupt_inputs_and_keeps_every_torq
         valid(todo.pop(), k)
     next_step()
     sync()
-    while gate.sent < N_MESSAGES - 40:
+
+    def last_step():
+        """The camera step after every input sent ahead: where the clean steps at the end stop."""
+        return (max(max(e, default=k) for e in early.values()) // 10 + 1) * 10
+
+    def tail():
+        """The valid inputs the clean steps at the end will send."""
+        return len(todo) + sum(j not in early[t] for j in range(k + 1, last_step() + 1) for t in required(j))
+
+    # The budget keeps room for the clean steps at the end, whatever path the draws take: an input sent ahead can
+    # move the end by up to EARLY steps (at most 43 more inputs to send), so none is sent ahead within 70 messages of
+    # N_MESSAGES; from there every iteration adds at most one to sent + tail, which ends at N_MESSAGES - 3.
+    while gate.sent + tail() < N_MESSAGES - 3:
         r = rng.random()
         if r < 0.4:
             topic = rng.choice([js] * 6 + [ps] * 3 + [vs])
@@ -509,7 +523,7 @@ def test_fuzzed_controller_drops_exactly_the_corrupt_inputs_and_keeps_every_torq
         elif r < 0.45:
             j = k + int(rng.integers(1, EARLY + 1))
             topic = rng.choice(required(j))
-            if j not in early[topic]:
+            if j not in early[topic] and gate.sent + tail() < N_MESSAGES - 70:
                 valid(topic, j)                              # held until step j
                 early[topic].add(j)
         else:
@@ -522,7 +536,7 @@ def test_fuzzed_controller_drops_exactly_the_corrupt_inputs_and_keeps_every_torq
             sync()
     # Clean steps up to a camera step after every input sent ahead: each topic's input for it comes after every bad
     # message, so its status accounts for all of them.
-    last = (max(max(e, default=k) for e in early.values()) // 10 + 1) * 10
+    last = last_step()
     while k <= last:
         while todo:
             valid(todo.pop(), k)

@@ -299,8 +299,10 @@ def test_controller_node_counts_each_dropped_input(probe, idx, subtests):
     nan_q[1], inf_v[4] = np.nan, np.inf
     before_first = (FIRST - 25) * MS
     cases.run('joint states: an unknown joint', f'{js}:malformed', lambda: joints(k(), NAMES[:5] + ['gripper']))
-    cases.run('joint states: an extra joint', f'{js}:malformed',
-              lambda: joints(k(), NAMES + ['gripper'], np.r_[Q0, 0.0], np.zeros(7)))
+    # A joint the model does not have is ignored, as joint_state_broadcaster publishes every joint of the hardware
+    # (e.g. a gripper finger, here with NaN values): the state is used, so the step's own state is a duplicate.
+    cases.run('joint states: an extra joint (NaN values): used, so the step\'s own state in turn is a duplicate',
+              f'{js}:duplicate', lambda: joints(k(), NAMES + ['gripper'], np.r_[Q0, np.nan], np.r_[ZERO, np.nan]))
     cases.run('joint states: a missing joint', f'{js}:malformed', lambda: joints(k(), NAMES[:5], Q0[:5], ZERO[:5]))
     cases.run('joint states: a NaN position', f'{js}:malformed', lambda: joints(k(), position=nan_q))
     cases.run('joint states: an infinite velocity', f'{js}:malformed', lambda: joints(k(), velocity=inf_v))

@@ -46,6 +46,9 @@ POSE = 'geometry_msgs/msg/PoseStamped'
 JOINT_STATE = 'sensor_msgs/msg/JointState'
 DIAGNOSTICS = 'diagnostic_msgs/msg/DiagnosticArray'
 POINT_CLOUD = 'sensor_msgs/msg/PointCloud2'
+FLOAT64_ARRAY = 'std_msgs/msg/Float64MultiArray'
+#: the torques of a forward_command run (ros2_control's forward_command_controller topic): no header
+ARRAY_COMMANDS = tp.COMMAND_TOPIC['forward_command']
 
 #: Topics read by :func:`read_run_log` and the type each must have.
 REPLAY_TYPES: dict[str, str] = {
@@ -53,6 +56,7 @@ REPLAY_TYPES: dict[str, str] = {
     '/controller/desired_pose': POSE,
     '/vslam/pose': POSE,
     '/effort_command': JOINT_STATE,
+    ARRAY_COMMANDS: FLOAT64_ARRAY,
     '/vslam/status': DIAGNOSTICS,
     '/controller/status': DIAGNOSTICS,
     '/vslam/map': POINT_CLOUD,
@@ -189,6 +193,17 @@ def _run_params(bag: Path) -> dict:
     return shared if isinstance(shared, dict) else {}
 
 
+def _command_interface(params: Mapping, custom: Mapping, counts: Mapping[str, int]) -> str:
+    """The run's command interface: params.yaml's /**.command_interface, else the bag's custom data (vslam_run
+    writes both), else forward_command if the bag has its array topic and no /effort_command."""
+    for given in (params.get('command_interface'), custom.get('command_interface')):
+        if given in tp.COMMAND_TOPIC:
+            return str(given)
+    if counts.get(ARRAY_COMMANDS) and not counts.get(tp.COMMAND_TOPIC['joint_state']):
+        return 'forward_command'
+    return 'joint_state'
+
+
 def _step_ns(params: Mapping) -> int | None:
     """The control step in ns as the nodes compute it (node_common.StepClock), None if the rate is not given."""
     rate = params.get('control_rate_hz')
@@ -319,18 +334,35 @@ class _Streams:
     consumed already as stale. A later message with the same stamp is counted ``duplicate`` (identical bytes) or
     ``conflicting_stamp`` (different content). Every message that is not used is counted per topic and reason
     in :attr:`skipped`.
+
+    The torques are read from the command topic of the run's ``command_interface``: /effort_command (JointState,
+    stamped), or /effort_controller/commands (forward_command: a Float64MultiArray without a header, in the order
+    of the controller status's ``command_joints``). An array's step is that of the /controller/desired_pose the
+    controller published right after it for the same answer: the i-th array recorded gets the stamp of the i-th
+    desired pose recorded (one writer each, and DDS keeps one writer's order). From there the arrays take the path
+    of the stamped commands (names, first per stamp, duplicate, conflicting_stamp). What the pairing cannot see: a
+    message of another publisher on either topic, or a controller killed between its two publications, shifts
+    every later pair; counts that differ are skipped as ``unpaired`` and reported in the warnings.
     """
 
-    def __init__(self, params: Mapping | None = None) -> None:
+    def __init__(self, params: Mapping | None = None, command_interface: str = 'joint_state') -> None:
         params = params or {}
+        self.command_topic = tp.COMMAND_TOPIC[command_interface]
+        self.required = tp.replay_required(command_interface)
+        #: forward_command: every array recorded, in order ((data, raw), None where it failed), and the stamp of
+        #: every /controller/desired_pose recorded (None where it has none), to pair them by position
+        self.arrays: list[tuple[np.ndarray, bytes] | None] = []
+        self.answer_stamps: list[int | None] = []
+        self.unpaired: tuple[int, int] | None = None
         self.step_ns = _step_ns(params)
         frame = params.get('base_frame')
         self.base_frame: str | None = frame if isinstance(frame, str) and frame else None
         self.base_frame_from = 'params.yaml' if self.base_frame else None
         self.joint_names: list[str] = []
         self.joint_names_from: str | None = None
-        self.records: dict[str, list[tuple[int, str, object, bytes]]] = {name: [] for name in REPLAY_TYPES}
-        self.kept: dict[str, list[tuple[int, object]]] = {name: [] for name in REPLAY_TYPES}
+        topics = [name for name in REPLAY_TYPES if name not in tp.COMMAND_TOPIC.values() or name == self.command_topic]
+        self.records: dict[str, list[tuple[int, str, object, bytes]]] = {name: [] for name in topics}
+        self.kept: dict[str, list[tuple[int, object]]] = {name: [] for name in topics}
         self.skipped: dict[str, Counter] = {}
         self.conflicting_stamps: dict[str, int] = {}
         #: lockstep bags: the newest /clock recorded so far (None: no rule, e.g. realtime)
@@ -351,6 +383,11 @@ class _Streams:
 
     def add(self, topic: str, raw: bytes, deserialize: Callable[[], object]) -> None:
         """Decode and check one message (``deserialize`` decodes ``raw``); a failing one is counted, not kept."""
+        if topic == ARRAY_COMMANDS:
+            self._add_array(raw, deserialize)
+            return
+        answer = topic == '/controller/desired_pose' and self.command_topic == ARRAY_COMMANDS
+        stamp_ns = None
         try:
             try:
                 msg = deserialize()
@@ -363,6 +400,7 @@ class _Streams:
             ns = sec * NS_PER_S + nsec
             if ns < 0:
                 raise _Skip('negative_stamp')
+            stamp_ns = ns
             if self.step_ns is not None and ns % self.step_ns:
                 raise _Skip('off_grid')
             if self.clock_ns is not None and ns > self.clock_ns + AHEAD_OF_CLOCK_STEPS * self.step_ns:
@@ -374,7 +412,47 @@ class _Streams:
         except _Skip as skip:
             self.skip(topic, skip.reason)
             return
+        finally:
+            if answer:
+                self.answer_stamps.append(stamp_ns)     # the stamp it claims, for the array published with it
         self.records[topic].append((ns, frame, payload, bytes(raw)))
+
+    def _add_array(self, raw: bytes, deserialize: Callable[[], object]) -> None:
+        """A forward_command array: decoded and checked (finite values); its step comes in :meth:`finish`."""
+        try:
+            try:
+                data = np.asarray(deserialize().data, dtype=float)
+            except Exception:       # noqa: BLE001 - whatever the CDR decoder raises: the bytes are not a message
+                raise _Skip('undecodable') from None
+            if data.ndim != 1 or not data.size:
+                raise _Skip('wrong_length')
+            if not np.all(np.isfinite(data)):
+                raise _Skip('non_finite')
+        except _Skip as skip:
+            self.skip(ARRAY_COMMANDS, skip.reason)
+            self.arrays.append(None)                    # keeps its place in the pairing
+            return
+        self.arrays.append((data, bytes(raw)))
+
+    def _pair_arrays(self, names: tuple[str, ...]) -> None:
+        """Each array gets the stamp of the desired pose recorded at its position (class docstring)."""
+        stamps, arrays = self.answer_stamps, self.arrays
+        if len(stamps) != len(arrays):
+            self.unpaired = (len(arrays), len(stamps))
+        records = self.records[ARRAY_COMMANDS]
+        for i, item in enumerate(arrays):
+            if item is None:
+                continue                                # counted when it was read
+            ns = stamps[i] if i < len(stamps) else None
+            if ns is None or (self.step_ns is not None and ns % self.step_ns):
+                self.skip(ARRAY_COMMANDS, 'unpaired')
+                continue
+            data, raw = item
+            if len(data) != len(names):
+                self.skip(ARRAY_COMMANDS, 'wrong_length')
+                continue
+            records.append((ns, '', (names, data), raw))
+        self.arrays, self.answer_stamps = [], []
 
     def finish(self) -> None:
         """Checks that need the whole bag, then the first valid message per stamp; frees the raw records."""
@@ -384,12 +462,19 @@ class _Streams:
         declared = _most_common(names for names in (
             tuple(n.strip() for n in rec[2].get('joint_names', '').split(',') if n.strip())
             for rec in self.records['/controller/status']) if names)
+        command_joints = _most_common(names for names in (
+            tuple(n.strip() for n in rec[2].get('command_joints', '').split(',') if n.strip())
+            for rec in self.records['/controller/status']) if names)
+        if self.command_topic == ARRAY_COMMANDS:
+            if declared is None:
+                declared = command_joints
+            self._pair_arrays(command_joints or declared or ())
         if declared is not None:
             self.joint_names, self.joint_names_from = list(declared), 'controller status'
         else:
-            sent = _most_common(rec[2][0] for rec in self.records['/effort_command'])
+            sent = _most_common(rec[2][0] for rec in self.records[self.command_topic])
             if sent is not None:
-                self.joint_names, self.joint_names_from = list(sent), 'most /effort_command messages'
+                self.joint_names, self.joint_names_from = list(sent), f'most {self.command_topic} messages'
         for topic, records in self.records.items():
             first: dict[int, tuple[object, bytes]] = {}
             conflicting: set[int] = set()
@@ -402,7 +487,7 @@ class _Streams:
                         raise _Skip('after_last_clock')
                     if topic in BASE_FRAME_TOPICS and frame != self.base_frame:
                         raise _Skip('wrong_frame')
-                    if topic == '/effort_command':
+                    if topic == self.command_topic:
                         payload = self._ordered_effort(*payload)
                     elif topic == '/controller/status':
                         self._check_declared_joints(payload)
@@ -461,6 +546,12 @@ class _Streams:
         for topic, reasons in sorted(self.skipped.items()):
             n = sum(reasons.values())
             out.append(f"skipped {n} message{'' if n == 1 else 's'} on {topic} ({_reasons_text(reasons)})")
+        if self.unpaired is not None:
+            n_arrays, n_poses = self.unpaired
+            out.append(f'{n_arrays} messages on {ARRAY_COMMANDS} and {n_poses} on /controller/desired_pose: an array '
+                       'has no stamp and takes the step of the desired pose recorded at its position, so with counts '
+                       'that differ (another publisher, a controller killed between the two) the pairs after the '
+                       'first extra message may be off')
         for topic, n in sorted(self.conflicting_stamps.items()):
             out.append(f"{n} {'stamp' if n == 1 else 'stamps'} of {topic} {'has' if n == 1 else 'have'} conflicting "
                        'messages: the first recorded is used; the bag holds no publisher id per message, so they '
@@ -512,22 +603,26 @@ def _read_streams(bag: Path, require: bool = True, shown: str | None = None,
         for conn in reader.connections:
             counts[conn.topic] = counts.get(conn.topic, 0) + int(conn.msgcount)
             types.setdefault(conn.topic, conn.msgtype)
-        missing = [name for name in tp.REPLAY_REQUIRED if name not in counts or counts[name] == 0]
+        custom = (_bag_metadata(bag).get('custom_data') or {}) if (bag / 'metadata.yaml').is_file() else {}
+        custom = custom if isinstance(custom, dict) else {}
+        interface = _command_interface(params or {}, custom, counts)
+        required = tp.replay_required(interface)
+        missing = [name for name in required if name not in counts or counts[name] == 0]
         if missing and require:
             raise ConfigError('bag', f"bag {shown} lacks topics: {', '.join(missing)} "
                               f"(has: {', '.join(sorted(counts)) or 'nothing'})")
+        streams = _Streams(params, interface)
+        used = streams.kept                    # the replay topics of this interface (one command topic)
         right = {c.topic for c in reader.connections if REPLAY_TYPES.get(c.topic) == c.msgtype}
         wrong = [f'{c.topic} is {c.msgtype}, expected {REPLAY_TYPES[c.topic]}' for c in reader.connections
-                 if c.topic in REPLAY_TYPES and c.topic not in right]
+                 if c.topic in used and c.topic not in right]
         if wrong:
             raise ConfigError('bag', f"bag {shown} has topics of the wrong type: {'; '.join(wrong)}")
-        streams = _Streams(params)
-        wanted = [c for c in reader.connections if c.topic in REPLAY_TYPES]
+        wanted = [c for c in reader.connections if c.topic in used]
         # Lockstep: no message of the pipeline is stamped ahead of the simulated time it has reached, by more than
         # the recorder's reordering between writers; an outsider's message stamped further ahead is skipped
         # (ahead_of_clock) before it could win its stamp over the real one recorded later.
-        mode = ((_bag_metadata(bag).get('custom_data') or {}).get('mode') if (bag / 'metadata.yaml').is_file()
-                else None)
+        mode = custom.get('mode')
         clocks = [c for c in reader.connections if c.topic == '/clock' and c.msgtype == 'rosgraph_msgs/msg/Clock'] \
             if mode == 'lockstep' else []
         typed = {c.id: c.msgtype == REPLAY_TYPES[c.topic] for c in wanted}
@@ -753,7 +848,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
             if recovered['messages'] == 0:
                 raise ConfigError('bag', f'{shown}: nothing readable in {mcap_path.name}')
             streams, counts, types = _read_streams(copy, shown=shown, params=params)
-    empty = [name for name in tp.REPLAY_REQUIRED if not streams.kept[name]]
+    empty = [name for name in streams.required if not streams.kept[name]]
     if empty:
         raise ConfigError('bag', f'{shown}: no valid message left on ' + '; '.join(
             f"{name} ({sum(streams.skipped.get(name, {}).values())} skipped: "
@@ -768,19 +863,20 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     gt_ns, r_true, p_true = streams.poses('/ground_truth/ee_pose')
     des_ns, r_des, p_des = streams.poses('/controller/desired_pose')
     hat_ns, r_hat, p_hat = streams.poses('/vslam/pose')
-    tau_ns = streams.stamps('/effort_command')
+    cmd = streams.command_topic                 # /effort_command, or the forward_command array's topic
+    tau_ns = streams.stamps(cmd)
     names = streams.joint_names
-    tau = np.array([v for _, v in streams.kept['/effort_command']], dtype=float).reshape(len(tau_ns), len(names))
+    tau = np.array([v for _, v in streams.kept[cmd]], dtype=float).reshape(len(tau_ns), len(names))
 
     aligned = {'/controller/desired_pose': _hold_index(des_ns, gt_ns), '/vslam/pose': _hold_index(hat_ns, gt_ns),
-               '/effort_command': _hold_index(tau_ns, gt_ns)}
+               cmd: _hold_index(tau_ns, gt_ns)}
     first = max(int(np.argmax(idx >= 0)) if np.any(idx >= 0) else len(gt_ns) for idx in aligned.values())
     if first >= len(gt_ns):
         raise ConfigError('bag', f'{shown}: no ground-truth stamp has a desired pose, estimate and effort at or '
                           f'before it (stamps {gt_ns[0]}..{gt_ns[-1]} ns)')
     t_ns = gt_ns[first:]
     idx = {k: v[first:] for k, v in aligned.items()}
-    stamps = {'/controller/desired_pose': des_ns, '/vslam/pose': hat_ns, '/effort_command': tau_ns}
+    stamps = {'/controller/desired_pose': des_ns, '/vslam/pose': hat_ns, cmd: tau_ns}
     held = {k: int(np.count_nonzero(stamps[k][v] != t_ns)) for k, v in idx.items()}
     t = t_ns / 1e9
 
@@ -808,7 +904,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
         warnings.append(f'controller status has no valid window ({window_text}); using the whole run')
         window = (float(t[0]), float(t[-1]))
 
-    tau_max = _effort_limits(ctl, names, warnings, shown)
+    tau_max = _effort_limits(ctl, names, warnings, shown, cmd)
     hold = [parse_float(v) for v in _status_column(ctl, 'hold_release_time_s') if v is not None]
     hold = [h for h in hold if math.isfinite(h)]
 
@@ -821,7 +917,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     log = RunLog(
         t=t, p_true=p_true[first:], R_true=r_true[first:], p_des=p_des[idx['/controller/desired_pose']],
         R_des=r_des[idx['/controller/desired_pose']], p_hat=p_hat[idx['/vslam/pose']],
-        R_hat=r_hat[idx['/vslam/pose']], tau=tau[idx['/effort_command']], tau_max=tau_max, joint_names=names,
+        R_hat=r_hat[idx['/vslam/pose']], tau=tau[idx[cmd]], tau_max=tau_max, joint_names=names,
         observer_potential=observer_potential, controller_potential=controller_potential,
         observer_jump_times=_jump_times(obs), controller_jump_times=_jump_times(ctl),
         window=(float(window[0]), float(window[1])), scenario=scenario, landmarks=landmarks, map_estimate=map_estimate,
@@ -853,6 +949,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
         'controller_jumps_reported': _int_or_none(_last_value(ctl, 'jumps')),
         'skipped_messages': {name: dict(sorted(r.items())) for name, r in sorted(streams.skipped.items())},
         'conflicting_stamps': dict(sorted(streams.conflicting_stamps.items())),
+        'command_topic': cmd,
         'checks': {'base_frame': streams.base_frame, 'base_frame_from': streams.base_frame_from,
                    'step_ns': streams.step_ns, 'joint_names_from': streams.joint_names_from},
         'warnings': warnings,
@@ -870,7 +967,7 @@ def _int_or_none(text: str | None) -> int | None:
 
 
 def _effort_limits(ctl: list[tuple[int, dict[str, str]]], names: list[str], warnings: list[str],
-                   shown: str = 'bag') -> np.ndarray:
+                   shown: str = 'bag', command_topic: str = '/effort_command') -> np.ndarray:
     """tau_max ordered like the effort columns; +inf (never saturated) with a warning if the status lacks it."""
     limits = parse_floats(_last_value(ctl, 'effort_limits') or '')
     status_names = [n.strip() for n in (_last_value(ctl, 'joint_names') or '').split(',') if n.strip()]
@@ -881,6 +978,6 @@ def _effort_limits(ctl: list[tuple[int, dict[str, str]]], names: list[str], warn
     if status_names and status_names != names:
         if sorted(status_names) != sorted(names):
             raise ConfigError('bag', f'{shown}: controller status joint_names {status_names} differ from the '
-                              f'/effort_command joints {names}')
+                              f'{command_topic} joints {names}')
         limits = limits[[status_names.index(n) for n in names]]
     return limits

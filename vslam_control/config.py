@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from .errors import ConfigError
+from .ros.topics import COMMAND_INTERFACES
 
 SHARED = '/**'
 NODES = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node', 'camera_node',
@@ -109,6 +110,14 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            "table's (or trusted_publishers') node as an intrusion: reported on /diagnostics, safe mode"),
         _p('trusted_publishers', 'str[]', [], "extra allowed publishers, 'TOPIC=NODE' each (fully qualified node "
            "name, e.g. '/camera/image_raw=/my_camera_driver' for a real camera)"),
+        # The command interface (issue 15): how the controller's torques reach the arm (ros/topics.py COMMAND_TOPIC).
+        _p('command_interface', 'str', 'joint_state', 'joint_state: sensor_msgs/JointState efforts on /effort_command, '
+           'stamped with the state they answer; forward_command: std_msgs/Float64MultiArray on '
+           "/effort_controller/commands in the order of joints, what ros2_control's forward_command_controller "
+           'reads (no stamp)', choices=COMMAND_INTERFACES),
+        _p('joints', 'str[]', [], 'the actuated joints in the order of the forward_command array (the joints of the '
+           "forward_command_controller in controllers.yaml): every joint of the model exactly once (empty: the "
+           "model's order)"),
         _p('duplicate_publisher_grace_s', 'float', 5.0, 'a second publisher endpoint with the expected node name '
            '(a restarted node whose old endpoint has not yet timed out) is tolerated this long [s]',
            min=0.0, max=600.0),

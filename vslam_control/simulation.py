@@ -115,15 +115,53 @@ class ArmSimulator:
 
 # --------------------------------------------------------------------------- builders (shared with the nodes)
 def build_robot(scn: Scenario) -> RobotModel:
+    """The robot model of the scenario, with ``/**.joints`` checked against it (command_joints)."""
     s = scn.sections[SHARED]
     path = scn.resolve(s['robot_file'])
     try:
-        return RobotModel(path, s['ee_frame'], s['camera_xyz'], s['camera_rpy'], s['camera_frame'],
-                          velocity_scale=scn.value('simulator_node', 'friction_velocity_scale'),
-                          locked_joints=s['locked_joints'], locked_positions=s['locked_positions'],
-                          base_frame=s['base_frame'])
+        robot = RobotModel(path, s['ee_frame'], s['camera_xyz'], s['camera_rpy'], s['camera_frame'],
+                           velocity_scale=scn.value('simulator_node', 'friction_velocity_scale'),
+                           locked_joints=s['locked_joints'], locked_positions=s['locked_positions'],
+                           base_frame=s['base_frame'])
     except ConfigError as exc:
         raise ConfigError(f'{SHARED}.{exc.param}', exc.message) from None
+    command_joints(scn, robot)
+    return robot
+
+
+def command_joints(scn: Scenario, robot: RobotModel) -> list[str]:
+    """The joints of a forward_command array in their order: ``/**.joints`` (what the arm's
+    forward_command_controller lists), which must name every actuated joint of the model exactly once, or the
+    model's order when it is empty. Checked for either command interface, so a wrong list fails at once."""
+    given = [str(n) for n in scn.sections[SHARED]['joints']]
+    model = list(robot.joint_names)
+    if not given:
+        return model
+    where = f'{SHARED}.joints'
+    actuated = f"(the model's actuated joints: {', '.join(model)})"
+    locked = set(scn.sections[SHARED]['locked_joints'])
+    seen: set[str] = set()
+    for name in given:
+        if name in seen:
+            raise ConfigError(where, f"joint '{name}' is listed twice {actuated}")
+        seen.add(name)
+        if name in locked:
+            raise ConfigError(where, f"joint '{name}' is locked (locked_joints): it is not actuated, so it has no "
+                              f'command {actuated}')
+        if name not in model:
+            raise ConfigError(where, f"unknown joint '{name}' {actuated}")
+    missing = [n for n in model if n not in seen]
+    if missing:
+        raise ConfigError(where, f"joint{'s' if len(missing) > 1 else ''} {', '.join(repr(n) for n in missing)} "
+                          f"{'are' if len(missing) > 1 else 'is'} missing: every actuated joint must be listed "
+                          f'exactly once {actuated}')
+    return given
+
+
+def command_order(scn: Scenario, robot: RobotModel) -> np.ndarray:
+    """``order[i]``: the model index of the i-th joint of a forward_command array (command_joints)."""
+    model = list(robot.joint_names)
+    return np.array([model.index(n) for n in command_joints(scn, robot)], dtype=np.intp)
 
 
 def _friction(robot: RobotModel, section: str, values: dict) -> Friction:

@@ -390,7 +390,7 @@ class DerivedTopics:
         if ns is None or not self._tf_due('/joint_states', ns):
             return []
         msg = deserialize(raw, 'sensor_msgs/msg/JointState')
-        q = joint_vector(msg, 'position', self.robot_tf.joint_names)
+        q = joint_vector(msg, 'position', self.robot_tf.joint_names, ignore_extra=True)  # as robot_state_publisher
         items = [(t.parent, t.child, transform_values(t)) for t in self.robot_tf.moving_transforms(q)]
         self.counts['/tf'] += 1
         return [('/tf', tf_cdr(ns, items))]

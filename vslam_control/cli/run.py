@@ -288,7 +288,7 @@ class IntrusionMonitor:
         self.grace_s = float(scn.value(SHARED, 'duplicate_publisher_grace_s'))
         trusted = trusted_publishers(scn)
         allowed = {t.name: frozenset('/' + n for n in allowed_publishers(t, sensor)) | trusted.get(t.name, frozenset())
-                   for t in topics_for(sensor)}
+                   for t in topics_for(sensor, scn.value(SHARED, 'command_interface'))}
         self.sim_time_s = sim_time_s
         self.found: list[str] = []                        # one line per intrusion, in the order seen
         self.first_seen_s: dict[tuple[str, str], float] = {}
@@ -386,6 +386,11 @@ def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
     ClosedLoop(scn)                                      # validate every section before anything starts
     nodes = pipeline_nodes(scn.value(SHARED, 'sensor'))
     faults = _parse_faults(args, nodes)
+    if ('controller_node' in faults[1] and args.mode == 'lockstep'
+            and scn.value(SHARED, 'command_interface') == 'forward_command'):
+        raise ConfigError('--restart', 'controller_node cannot be restarted in a lockstep run with '
+                          'command_interface forward_command: its commands carry no stamp, so the answers it would '
+                          "replay from its input history would be applied as the current step's (use joint_state)")
     bag = Path(args.bag) if args.bag else Path('bags') / f"{scn.name}_{_dt.datetime.now():%Y%m%d_%H%M%S}"
     if bag.exists():
         raise ConfigError('--bag', f'{bag} exists already; not overwriting a recording')
@@ -447,6 +452,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     t_supervise = time.monotonic()
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     sensor = scn.value(SHARED, 'sensor')
+    interface = scn.value(SHARED, 'command_interface')
     every = {t: args.image_every for t in IMAGE_TOPICS} if args.image_every > 1 else {}
     monitor_box: list[IntrusionMonitor] = []
     derived = None
@@ -455,12 +461,13 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
 
         # TF, markers and paths for RViz / Foxglove, computed in the recorder's callbacks (ros/recorder.py)
         derived = DerivedTopics.from_scenario(scn, VizConfig(tf_every=args.tf_every, path_rate_hz=args.path_rate))
-    recorder = BagRecorder(bag, topics_for(sensor), {'scenario': scn.name, 'mode': args.mode, 'sensor': sensor,
-                                                     'composed': str(bool(args.composed)).lower(),
-                                                     'domain_id': str(domain), 'image_every': str(args.image_every),
-                                                     'tf_every': str(args.tf_every),
-                                                     'path_rate_hz': repr(float(args.path_rate)),
-                                                     'derived_topics': str(derived is not None).lower()},
+    recorder = BagRecorder(bag, topics_for(sensor, interface),
+                           {'scenario': scn.name, 'mode': args.mode, 'sensor': sensor, 'command_interface': interface,
+                            'composed': str(bool(args.composed)).lower(),
+                            'domain_id': str(domain), 'image_every': str(args.image_every),
+                            'tf_every': str(args.tf_every),
+                            'path_rate_hz': repr(float(args.path_rate)),
+                            'derived_topics': str(derived is not None).lower()},
                            every=every, compress=sensor == 'camera',
                            on_message={'/diagnostics': lambda raw: monitor_box[0].on_diagnostics(raw)},
                            derived=derived)

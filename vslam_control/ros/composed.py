@@ -16,7 +16,7 @@ from .marker_detector_node import MarkerDetectorNode
 from .node_common import run_nodes
 from .observer_node import ObserverNode
 from .simulator_node import SimulatorNode
-from .topics import topics_for
+from .topics import FORWARD_COMMAND_TOPICS, topics_for
 
 SENSOR_NODES = {'ideal': [LandmarkNode], 'camera': [CameraNode, MarkerDetectorNode]}
 
@@ -32,7 +32,9 @@ def main(args: list[str] | None = None) -> int:
         sensor = argv[i + 1]
         del argv[i:i + 2]
     makers = [ObserverNode, ControllerNode, *SENSOR_NODES[sensor], SimulatorNode]
-    return run_nodes('vslam_composed', makers, argv, topics_for(sensor))
+    # The bus hands over a topic whose publisher is composed here: both command interfaces' topics (only the one
+    # /**.command_interface selects has a publisher and subscribers).
+    return run_nodes('vslam_composed', makers, argv, topics_for(sensor) + FORWARD_COMMAND_TOPICS)
 
 
 if __name__ == '__main__':

@@ -1,7 +1,9 @@
 """controller_node: the hybrid task-space controller with computed torque as a node.
 
 Input: /joint_states (q, q̇), /vslam/pose (the estimate X̂_k), /vslam/status (U, for the start-up hold).
-Output: /effort_command stamped with the state it answers, /controller/desired_pose, /controller/status.
+Output: the torques (/**.command_interface joint_state: /effort_command stamped with the state it answers;
+forward_command: /effort_controller/commands, a Float64MultiArray in the order of /**.joints, as ros2_control's
+forward_command_controller reads it), /controller/desired_pose, /controller/status.
 
 lockstep: step k is computed once q_k, X̂_k and, on the steps a camera frame is delivered at, the observer status
 are in.
@@ -15,10 +17,11 @@ import sys
 
 import numpy as np
 
-from ..simulation import build_controller, build_measurement_delay, build_robot
+from ..simulation import build_controller, build_measurement_delay, build_robot, command_joints, command_order
 from . import messages as m
+from .intrusion import CONFLICT, Intrusion
 from .node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
-from .topics import CONTROLLER_STATUS, OBSERVER_STATUS
+from .topics import COMMAND_TOPIC, CONTROLLER_STATUS, OBSERVER_STATUS
 
 
 class ControllerNode(PipelineNode):
@@ -50,7 +53,14 @@ class ControllerNode(PipelineNode):
         self.wall = WallBound(self.steps.dt)
         self.intrusion: str | None = None   # latched: safe mode for the rest of the run
         self._last_holding: bool | None = None
-        self.pub_cmd = self.counted_publisher(m.msg_class('JointState'), '/effort_command')
+        # The torques: a stamped JointState (joint_state), or ros2_control's unstamped array in /**.joints order
+        # (forward_command; command_order[i] is the model index of its i-th value).
+        self.command_interface = self.scn.sections['/**']['command_interface']
+        forward = self.command_interface == 'forward_command'
+        self.command_joints = command_joints(self.scn, self.robot)
+        self.command_order = command_order(self.scn, self.robot) if forward else None
+        self.pub_cmd = self.counted_publisher(m.msg_class('Float64MultiArray' if forward else 'JointState'),
+                                              COMMAND_TOPIC[self.command_interface])
         self.pub_des = self.counted_publisher(m.msg_class('PoseStamped'), '/controller/desired_pose')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/controller/status')
         self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_joints, latest_only=self.mode == 'realtime')
@@ -88,11 +98,15 @@ class ControllerNode(PipelineNode):
         lo, hi = self._window(self.k_next - 1)
         if not gate.admit(topic, k, lo, hi):
             return
+        # By name, in any order; joints the model does not have are ignored (joint_state_broadcaster publishes every
+        # joint of the hardware, e.g. a gripper's fingers), a missing one makes the state malformed.
         try:
-            q = m.joint_vector(msg, 'position', self.names)
-            dq = m.joint_vector(msg, 'velocity', self.names)
+            q = m.joint_vector(msg, 'position', self.names, ignore_extra=True)
+            dq = m.joint_vector(msg, 'velocity', self.names, ignore_extra=True)
             if len(msg.effort):
-                m.joint_vector(msg, 'effort', self.names)      # not used, but a state with a bad one is bad
+                # not used, but a state with a bad one is bad; NaN is "not reported" (joint_state_broadcaster's
+                # value for a joint without an effort state interface)
+                m.joint_vector(msg, 'effort', self.names, ignore_extra=True, nan_ok=True)
         except m.MessageError as exc:
             return gate.drop(topic, 'malformed', str(exc))
         if not gate.accept(topic, k, lo, hi, digest(q, dq)):
@@ -109,6 +123,16 @@ class ControllerNode(PipelineNode):
             for held in (self.poses, self.reports):
                 for j in [j for j in held if j < k]:
                     del held[j]
+        elif k > self.k_next and self.command_order is not None:
+            # forward_command has no stamp, so the simulator cannot tell which step a command answers: it takes the
+            # one that comes while it waits. It publishes state k only once a command has come for step k - 1, so
+            # a state ahead of the step this controller computes means the arm was driven by a command that was not
+            # this controller's answer (a second command, an outsider's, or the replayed history of a restarted
+            # controller). With joint_state the simulator's step checks refuse those; here this is the check.
+            self.guard.report(Intrusion(COMMAND_TOPIC['forward_command'], CONFLICT, '',
+                                        f'the simulator published step {k} before this controller answered step '
+                                        f'{self.k_next}: a command that was not its answer was applied (the '
+                                        'Float64MultiArray carries no stamp)'))
         # The camera kinematics at (q, q̇) now, while the observer is still working on step k: off the critical path.
         self.states[k] = (q, dq, self.robot.kinematics(q, dq))
         self._advance()
@@ -214,7 +238,10 @@ class ControllerNode(PipelineNode):
             else:
                 self.get_logger().info('leaving ' + text)
         ns = self.steps.ns(k)
-        self.pub_cmd.publish(m.make_joint_state(ns, self.names, effort=out.tau, into=self.pub_cmd.message()))
+        if self.command_order is None:
+            self.pub_cmd.publish(m.make_joint_state(ns, self.names, effort=out.tau, into=self.pub_cmd.message()))
+        else:
+            self.pub_cmd.publish(m.make_float64_array(out.tau[self.command_order], into=self.pub_cmd.message()))
         self.pub_des.publish(m.make_pose_stamped(ns, self.base_frame, out.reference_R, out.reference_p,
                                                  into=self.pub_des.message()))
         if (self.steps.is_camera_step(k) or out.jumped or out.holding != self._last_holding
@@ -229,6 +256,7 @@ class ControllerNode(PipelineNode):
                     'nonfinite_torques': ctl.nonfinite_count, 'raw_nonfinite_torques': ctl.raw_nonfinite_count,
                     'window_start_s': float(w0), 'window_end_s': float(w1),
                     'effort_limits': ctl.tau_max, 'joint_names': ','.join(self.names),
+                    'command_interface': self.command_interface, 'command_joints': ','.join(self.command_joints),
                     'safe_mode': out.safe_mode, 'estimate_age_s': age,
                     'intrusion': self.intrusion or '', **self.input_status()}
             self.pub_status.publish(m.make_status(ns, CONTROLLER_STATUS, vals, level=1 if out.holding else 0,

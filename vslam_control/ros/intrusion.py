@@ -164,6 +164,9 @@ class SourceGuard(PublisherWatch):
         self.enabled = enabled
         self._subs: dict[str, object] = {}
         self._verdict: dict[str, tuple[int, float, str]] = {}    # topic → (matched count, when, verdict)
+        #: inputs whose messages carry no stamp (the forward_command array): no step check backs up a message from
+        #: an ambiguous source, so there, as in realtime, none is used
+        self.unstamped: set[str] = set()
 
     def report(self, intrusion: Intrusion) -> None:
         """With ``intrusion_detection`` off only the step checks' conflicts are intrusions (foreign publishers are
@@ -195,4 +198,4 @@ class SourceGuard(PublisherWatch):
             self._verdict[topic] = cached
         # Lockstep checks every message against the step it claims (InputGate.accept); realtime has no such
         # check, so while the source is ambiguous nothing is used.
-        return cached[2] == 'ok' or (cached[2] == 'ambiguous' and not self.realtime)
+        return cached[2] == 'ok' or (cached[2] == 'ambiguous' and not self.realtime and topic not in self.unstamped)

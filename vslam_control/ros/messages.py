@@ -127,8 +127,16 @@ def _doubles(values) -> array.array:
     return out
 
 
-def joint_vector(msg, field: str, names: list[str]) -> np.ndarray:
-    """``msg.<field>`` ordered as ``names``; the message may list the joints in any order."""
+def joint_vector(msg, field: str, names: list[str], ignore_extra: bool = False, nan_ok: bool = False) -> np.ndarray:
+    """``msg.<field>`` ordered as ``names``; the message may list the joints in any order.
+
+    ``ignore_extra``: joints the message has beyond ``names`` are ignored, values included (a robot's joint states
+    as joint_state_broadcaster publishes them: every joint of the hardware, e.g. a gripper's fingers); otherwise
+    they make the message malformed (a command for joints the model does not have). Missing or duplicate names and
+    a value count that differs from the name count are malformed either way. ``nan_ok``: NaN stands for "not
+    reported" (joint_state_broadcaster writes it for a joint without that state interface); infinities are still
+    malformed.
+    """
     values = np.asarray(getattr(msg, field), dtype=float)
     msg_names = list(msg.name)
     if len(values) != len(msg_names):
@@ -142,13 +150,38 @@ def joint_vector(msg, field: str, names: list[str]) -> np.ndarray:
         missing = [n for n in names if n not in index]
         if missing:
             raise MessageError(f'JointState lacks joints {missing}')
-        unknown = [n for n in msg_names if n not in set(names)]
-        if unknown:
-            raise MessageError(f'JointState has unknown joints {unknown}')
+        if not ignore_extra:
+            unknown = [n for n in msg_names if n not in set(names)]
+            if unknown:
+                raise MessageError(f'JointState has unknown joints {unknown}')
         out = values[[index[n] for n in names]]
-    if not np.all(np.isfinite(out)):
+    if not np.all(np.isfinite(out) | (nan_ok & np.isnan(out))):
         raise MessageError(f'JointState {field} is not finite')
     return out
+
+
+def command_vector(msg, order: np.ndarray) -> np.ndarray:
+    """A std_msgs/Float64MultiArray command (one value per joint in the order of /**.joints) in model order:
+    ``order[i]`` is the model index of the array's i-th joint. The layout is not read (forward_command_controller
+    ignores it too). Raises MessageError for a length other than the joint count or a non-finite value."""
+    data = np.asarray(msg.data, dtype=float)
+    if data.shape != (len(order),):
+        raise MessageError(f'command has {data.size} values for {len(order)} joints')
+    if not np.all(np.isfinite(data)):
+        raise MessageError('command is not finite')
+    out = np.empty(len(order))
+    out[order] = data
+    return out
+
+
+def make_float64_array(values, into=None):
+    """A std_msgs/Float64MultiArray with ``values`` as data and an empty layout (what forward_command_controller
+    reads)."""
+    if into is None:
+        from std_msgs.msg import Float64MultiArray
+        into = Float64MultiArray()
+    into.data = _doubles(values)
+    return into
 
 
 # --------------------------------------------------------------------------- point clouds with ids
@@ -362,6 +395,7 @@ def msg_class(name: str):
     from geometry_msgs.msg import PoseStamped, TwistStamped
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import CameraInfo, Image, JointState, PointCloud2
+    from std_msgs.msg import Float64MultiArray
     return {'JointState': JointState, 'TwistStamped': TwistStamped, 'PoseStamped': PoseStamped,
             'DiagnosticArray': DiagnosticArray, 'PointCloud2': PointCloud2, 'Clock': Clock, 'Image': Image,
-            'CameraInfo': CameraInfo}[name]
+            'CameraInfo': CameraInfo, 'Float64MultiArray': Float64MultiArray}[name]

@@ -4,10 +4,18 @@ lockstep: publishes step k, waits for the torque stamped t_k, integrates, publis
 realtime: a wall-clock timer advances the arm every period with the latest torque (read latest-only); periods the
 loop overran are integrated at the next tick and counted as deadline misses. Misses, the age of the command in use
 and, in the final status, the p50/p99 of command age and tick lateness are published on /simulator/status.
+
+The torques come as /**.command_interface says: joint_state, a JointState on /effort_command stamped with the state
+it answers; forward_command, a Float64MultiArray on /effort_controller/commands in the order of /**.joints, as
+ros2_control's forward_command_controller takes them. That array has no stamp: in lockstep the command that comes
+while the simulator waits for step k is taken as the answer to step k (a second one for the same step cannot be told
+from the answer to the next: the controller's own check catches that, controller_node._on_joints), in realtime the
+newest command is used and its age is unknown (reported as NaN).
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 
@@ -16,10 +24,10 @@ from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from ..controller import safe_hold_torque
-from ..simulation import build_robot, build_simulator
+from ..simulation import build_robot, build_simulator, command_order
 from . import messages as m
 from .node_common import PipelineNode, StepClock, digest, request_stop, run_node
-from .topics import SIMULATOR_STATUS, topics_for
+from .topics import COMMAND_TOPIC, SIMULATOR_STATUS, topics_for
 
 TICK_HISTORY = 100_000     # realtime ticks kept for the final percentiles (100 s at 1 kHz, 1.6 MB)
 
@@ -49,9 +57,19 @@ class SimulatorNode(PipelineNode):
         self.pub_twist = self.counted_publisher(m.msg_class('TwistStamped'), '/ee_twist')
         self.pub_gt = self.counted_publisher(m.msg_class('PoseStamped'), '/ground_truth/ee_pose')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/simulator/status')
-        self.subscribe(m.msg_class('JointState'), '/effort_command', self._on_command,
-                       latest_only=self.mode == 'realtime')
-        # Intrusion on /effort_command: lockstep ends the run (exit code 4, vslam_run names the intruder);
+        self.command_interface = shared['command_interface']
+        self.command_topic = COMMAND_TOPIC[self.command_interface]
+        if self.command_interface == 'forward_command':
+            self.command_order = command_order(self.scn, self.robot)    # model index of each value of the array
+            self.subscribe(m.msg_class('Float64MultiArray'), self.command_topic, self._on_command_array,
+                           latest_only=self.mode == 'realtime')
+            # No stamp, so no step check can back up a message from an ambiguous source (two publisher endpoints
+            # with the controller's name): treated as in realtime, not used (ros/intrusion.py).
+            self.guard.unstamped.add(self.command_topic)
+        else:
+            self.subscribe(m.msg_class('JointState'), self.command_topic, self._on_command,
+                           latest_only=self.mode == 'realtime')
+        # Intrusion on the command topic: lockstep ends the run (exit code 4, vslam_run names the intruder);
         # realtime holds the arm with its own safe torque from then on, as a drive does when its command channel
         # is compromised (controller.safe_hold_torque), and also while the channel is ambiguous.
         self.intrusion: str | None = None
@@ -85,7 +103,7 @@ class SimulatorNode(PipelineNode):
         """Start only when every pipeline topic has its publisher and its subscribers (and the recorders)."""
         extra = int(self.get_parameter('expected_recorders').value)
         missing = []
-        for t in topics_for(self.scn.value('/**', 'sensor')):
+        for t in topics_for(self.scn.value('/**', 'sensor'), self.command_interface):
             subs = len(t.subscribers) + extra
             have = self.subscriber_count(t.name)
             if have < subs:
@@ -152,8 +170,30 @@ class SimulatorNode(PipelineNode):
             return
         self._advance(tau)
 
+    def _on_command_array(self, msg) -> None:
+        """forward_command: the effort array, one value per joint of /**.joints, no header. lockstep: the answer to
+        the step it waits for (the only step a command can answer then); realtime: the newest, of unknown age."""
+        if self.done:
+            return
+        topic, gate = self.command_topic, self.gate
+        if not self.source_ok(topic):
+            self.untrusted_until = time.monotonic() + 0.5
+            return
+        try:
+            tau = m.command_vector(msg, self.command_order)
+        except m.MessageError as exc:
+            gate.drop(topic, 'malformed', str(exc))
+            return
+        if self.mode == 'realtime':
+            self.latest_command = (None, tau)
+            return
+        k = self.sim.step_index
+        if not gate.accept(topic, k, k, k, digest(tau)):
+            return
+        self._advance(tau)
+
     def intruded(self, intrusion) -> None:
-        if intrusion.topic != '/effort_command' or self.intrusion is not None:
+        if intrusion.topic != self.command_topic or self.intrusion is not None:
             return
         self.intrusion = intrusion.describe()
         if self.mode == 'lockstep' and not self.done:
@@ -196,6 +236,9 @@ class SimulatorNode(PipelineNode):
             tau = np.zeros(self.robot.nv)
             self.stale_steps += n
             age = -1                               # no command yet
+        elif self.latest_command[0] is None:
+            tau = self.latest_command[1]           # forward_command: the newest array; no stamp, so no age
+            age = -1
         else:
             k_cmd, tau = self.latest_command
             age = k - k_cmd                        # 0: the answer to state k came before its tick (in-process)
@@ -214,9 +257,12 @@ class SimulatorNode(PipelineNode):
     def _publish_status(self, final: bool = False) -> None:
         k = self.sim.step_index
         lag = (time.monotonic() - self._t0) - k * self.clock_steps.dt if self.mode == 'realtime' else 0.0
+        # forward_command carries no stamp: the age of a command, and so stale commands, cannot be measured (NaN)
+        unstamped = self.command_interface == 'forward_command' and self.mode == 'realtime'
         vals = {'mode': self.mode, 'step': k, 'done': final, 'deadline_misses': self.deadline_misses,
-                'wall_lag_s': lag,
-                'command_age_max_steps': self.command_age_max, 'stale_command_steps': self.stale_steps,
+                'wall_lag_s': lag, 'command_interface': self.command_interface,
+                'command_age_max_steps': math.nan if unstamped else self.command_age_max,
+                'stale_command_steps': math.nan if unstamped else self.stale_steps,
                 **self.input_status(), 'safe_hold_steps': self.safe_hold_steps,
                 'intrusion': self.intrusion or '',
                 'velocity_clamps': self.sim.velocity_clamps, 'joint_limit_hits': self.sim.limit_hits,

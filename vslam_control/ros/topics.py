@@ -90,15 +90,36 @@ CAMERA_TOPICS: tuple[Topic, ...] = (
 )
 SENSOR_NODES = {'ideal': ('landmark_node',), 'camera': ('camera_node', 'marker_detector_node')}
 
+# The command interface (/**.command_interface, issue 15): joint_state sends the torques as above, a JointState on
+# /effort_command stamped with the state it answers; forward_command sends them as ros2_control's
+# forward_command_controller (or its effort form, effort_controllers/JointGroupEffortController) reads them: a
+# Float64MultiArray on /effort_controller/commands, one effort per joint in the order of /**.joints, with no header.
+# The same QoS as the step topics (a reliable, volatile subscriber, which is what forward_command_controller
+# creates, matches it).
+COMMAND_INTERFACES = ('joint_state', 'forward_command')
+FORWARD_COMMAND_TOPICS: tuple[Topic, ...] = (
+    Topic('/effort_controller/commands', 'std_msgs/msg/Float64MultiArray', 'controller_node', ('simulator_node',),
+          DATA, 'effort per joint in the order of /**.joints, no stamp (ros2_control forward_command_controller)'),
+)
+#: the topic that carries the torques, per command interface
+COMMAND_TOPIC = {'joint_state': '/effort_command', 'forward_command': '/effort_controller/commands'}
 
-def topics_for(sensor: str) -> tuple[Topic, ...]:
-    """The topic table of a pipeline whose landmark sensor is ``sensor`` (ideal or camera)."""
+
+def topics_for(sensor: str, command_interface: str = 'joint_state') -> tuple[Topic, ...]:
+    """The topic table of a pipeline whose landmark sensor is ``sensor`` (ideal or camera) and whose torques go out
+    through ``command_interface`` (joint_state: /effort_command; forward_command: /effort_controller/commands)."""
     if sensor == 'ideal':
-        return TOPICS
-    if sensor == 'camera':
+        table = TOPICS
+    elif sensor == 'camera':
         replaced = {t.name for t in CAMERA_TOPICS}
-        return tuple(t for t in TOPICS if t.name not in replaced) + CAMERA_TOPICS
-    raise ValueError(f"unknown sensor '{sensor}' (ideal or camera)")
+        table = tuple(t for t in TOPICS if t.name not in replaced) + CAMERA_TOPICS
+    else:
+        raise ValueError(f"unknown sensor '{sensor}' (ideal or camera)")
+    if command_interface == 'joint_state':
+        return table
+    if command_interface == 'forward_command':
+        return tuple(t for t in table if t.name != COMMAND_TOPIC['joint_state']) + FORWARD_COMMAND_TOPICS
+    raise ValueError(f"unknown command interface '{command_interface}' ({' or '.join(COMMAND_INTERFACES)})")
 
 
 def pipeline_nodes(sensor: str) -> tuple[str, ...]:
@@ -153,7 +174,7 @@ VIZ_TOPICS: tuple[Topic, ...] = (
 )
 
 #: every topic either pipeline has (QoS lookup, bag repair); a name has the same type and QoS in both
-BY_NAME = {t.name: t for t in TOPICS + CAMERA_TOPICS + VIZ_TOPICS}
+BY_NAME = {t.name: t for t in TOPICS + CAMERA_TOPICS + FORWARD_COMMAND_TOPICS + VIZ_TOPICS}
 DETECTOR_STATUS = 'vslam_marker_detector'
 
 # DiagnosticStatus names and KeyValue keys written by the nodes and read by the replay.
@@ -161,6 +182,13 @@ OBSERVER_STATUS = 'vslam_observer'
 CONTROLLER_STATUS = 'vslam_controller'
 SIMULATOR_STATUS = 'vslam_simulator'
 
-# Topics the replay needs to rebuild a RunLog.
+# Topics the replay needs to rebuild a RunLog (a forward_command bag has its command topic instead of
+# /effort_command: replay_required).
 REPLAY_REQUIRED = ('/ground_truth/ee_pose', '/controller/desired_pose', '/vslam/pose', '/effort_command',
                    '/vslam/status', '/controller/status')
+
+
+def replay_required(command_interface: str = 'joint_state') -> tuple[str, ...]:
+    """The topics the replay needs from a bag of a pipeline with ``command_interface``."""
+    return tuple(COMMAND_TOPIC[command_interface] if name == COMMAND_TOPIC['joint_state'] else name
+                 for name in REPLAY_REQUIRED)
