@@ -96,6 +96,27 @@ def test_lockstep_camera_run_reproduces_the_offline_camera_loop(camera_bag, offl
         'landmark_ids'] == list(range(20))
 
 
+def test_the_camera_path_reports_its_health_on_diagnostics(camera_bag):
+    """The camera path's nodes (camera_node, marker_detector_node instead of landmark_node) send their heartbeats
+    (vslam_control/health.py) at 0 s and 1 s of the 1.2 s run; the detector finds markers in every frame (OK)."""
+    from vslam_control.faults import read_diagnostics
+    from vslam_control.health import ERROR, OK
+
+    bag, _ = camera_bag
+    beats = read_diagnostics(bag)['heartbeats']
+    got = {}
+    for b in beats:
+        got.setdefault(b.node, []).append(round(b.t_s, 6))
+    assert sorted(got) == ['camera_node', 'controller_node', 'marker_detector_node', 'observer_node',
+                           'simulator_node'], sorted(got)
+    for node in ('camera_node', 'marker_detector_node', 'observer_node'):
+        assert got[node] == [0.0, 1.0], (node, got[node])
+    assert all(b.level == OK for b in beats if b.node in ('camera_node', 'marker_detector_node')), beats
+    assert all(b.level < ERROR for b in beats)
+    det = [b for b in beats if b.node == 'marker_detector_node']
+    assert det[-1].values['frames_without_markers'] == '0' and int(det[-1].values['markers']) > 0, det[-1]
+
+
 def test_images_in_the_bag_are_the_offline_renders_and_markers_are_detected(camera_bag, offline):
     from vslam_control.ros.messages import image_to_array
 

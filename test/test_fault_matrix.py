@@ -321,3 +321,60 @@ def test_dead_reckoning_is_the_occlusion_window(runs):
     r = runs(FAULT['occlusion'])
     assert [(round(s, 3), round(e, 3)) for s, e in dead_reckoning_runs(r)] == [(9.0, 10.99)]
     assert r['dead_reckoning_frames'] == 200
+
+
+# --------------------------------------------------------------------------- /diagnostics (issue 15, part 4)
+PIPELINE_FAULTS = [f for f in FAULTS if f.kind == 'pipeline']
+
+
+@pytest.mark.parametrize('fault', PIPELINE_FAULTS, ids=[f.name for f in PIPELINE_FAULTS])
+def test_diagnostics_heartbeats_follow_the_run(fault, runs):
+    """Every node's heartbeat on /diagnostics (vslam_control/health.py), decoded from the row's bag: once per
+    simulated second on the step grid, plus one at each change of a condition (the controller's holds), never
+    ERROR: no lockstep row enters safe mode (a lockstep controller waits for a killed observer instead of timing its
+    estimate out; the safe-mode entry is the realtime intrusion row's, test_intrusion.py)."""
+    from vslam_control.health import ERROR, WARN
+    from vslam_control.ros.topics import pipeline_nodes
+
+    r, inj = runs(fault), injection(fault)
+    ev = r['evidence']
+    beats = ev['heartbeats']
+    assert ev['controller_safe_mode'] == [] and ev['intrusion_reports'] == []
+    bad = [b for b in beats if b.level >= ERROR]
+    assert not bad, bad
+    by_node = {}
+    for b in sorted(beats, key=lambda b: b.t_s):
+        by_node.setdefault(b.node, []).append(b)
+    assert set(by_node) == set(pipeline_nodes('ideal')), sorted(by_node)
+    assert {b.hardware_id for b in beats} == {'long_arm'}
+    # The periodic report is the first status at or after each whole second: on it exactly for the nodes whose
+    # statuses are on camera steps, at most a frame's latency (+ a frame) after it for the observer.
+    late = inj.latency_s + inj.latency_jitter_s + inj.camera_dt
+    killed = {n for n, _ in ev['kills']}
+    holds = ev['controller_holds']
+    changes = {round(t, 6) for a, b in holds for t in (a, b) if 0 < t < math.inf}     # hold starts and releases
+    for node, bs in by_node.items():
+        t = np.array([b.t_s for b in bs])
+        tol = late if node == 'observer_node' else 1e-9
+        for s in range(int(inj.duration)):
+            hits = np.flatnonzero((t >= s) & (t <= s + tol + (inj.camera_dt if s == 0 else 0.0)))
+            assert len(hits) >= 1, (node, s, t)                      # at least 1 Hz (each instance its own grid)
+        if node in killed:
+            continue
+        # ... and not more: every other report is a condition change, the controller's hold boundaries only
+        periodic = {round(float(t[np.flatnonzero(t >= s)[0]]), 6) for s in range(int(inj.duration) + 1)
+                    if np.any(t >= s)}
+        extra = sorted({round(float(x), 6) for x in t} - periodic)
+        assert len(t) == len(periodic) + len(extra), (node, t)       # one report per stamp
+        assert extra == sorted(changes - periodic if node == 'controller_node' else set()), (node, extra, holds)
+    # The controller's level says when it holds: WARN with the reason during each hold, released at once.
+    for b in by_node['controller_node']:
+        inside = any(a <= b.t_s < e for a, e in holds)
+        assert ('hold' in b.message) == inside and (b.level == WARN or not inside), (b, holds)
+    if fault.name == 'observer_restart':
+        (a, _), (a2, _) = holds
+        assert any(b.t_s == a2 and b.message.startswith('re-hold') for b in by_node['controller_node'])
+    # Every other WARN is input drops (a restarted node's replayed history), reported with their reasons.
+    for b in beats:
+        if b.level == WARN and 'hold' not in b.message:
+            assert b.message.startswith('dropped ') and b.values['drops_since_last_report'], b

@@ -89,3 +89,53 @@ def test_realtime_applies_no_outsider_torque_and_holds_the_arm(results):
     # the simulator never published (realtime skips steps), and the bag holds no publisher id to tell them apart.
     # What the plant applied is in the simulator's own status and in the joint states' efforts, checked above.
     assert int(r['report']['published']['/joint_states']) > 1000
+
+
+def test_realtime_safe_mode_entry_is_an_error_on_diagnostics_at_once(results):
+    """/diagnostics reflects the controller's safe-mode entry (issue 15, part 4), decoded from the realtime row's
+    bag: at each entry seen on /controller/status an ERROR heartbeat saying safe mode, with the stamp of that step
+    (a forced report, not the next periodic one); ERROR exactly while in safe mode, OK or WARN otherwise; a report
+    in every simulated second, also while the controller uses no input (the intruder makes them unattributable); the
+    intrusion named; and no heartbeat taken for an intrusion report by vslam_run."""
+    from vslam_control.health import ERROR, RULES
+
+    r = results('outsider_realtime')
+    a = BY_NAME['outsider_realtime']
+    dt = 1e-3
+    # The intrusion latches safe mode to the end. An earlier entry, if any, is an estimate that came too late on a
+    # loaded machine (estimate_timeout_s 50 ms): reported the same way.
+    intervals = r['controller_safe_mode']
+    assert intervals and intervals[-1][1] == float('inf'), intervals
+    ctl = sorted((b for b in r['heartbeats'] if b.node == 'controller_node'), key=lambda b: b.t_s)
+    for t0, _ in intervals:
+        first = next(b for b in ctl if b.t_s >= t0)
+        assert first.level == ERROR and first.message.startswith('safe mode'), first
+        assert first.t_s - t0 <= dt, (first, t0)                      # within one control period (measured: 0)
+    for b in ctl:
+        inside = any(s <= b.t_s < e for s, e in intervals)
+        assert (b.level == ERROR) == inside, (b, intervals)
+    assert any(a.start_s <= b.t_s and 'intrusion' in b.message for b in ctl), [b.message for b in ctl]
+    # About 1 Hz: the first status at or after each whole second is reported, and while the controller publishes
+    # none (in loaded runs from about 3.9 s on: every input has the intruder as a second publisher, and before the
+    # first estimate), an idle report comes half a period after one was due: reports at most 1.5 s apart, + 1.5 s
+    # for a process starved by the flood on two loaded cores (its poll ran up to 0.6 s late in the runs here). Not
+    # many more: one per change of condition (safe mode in and out, which flickers while the estimates come about
+    # 50 ms late; the hold; falling silent and back), never one per status.
+    stamps = np.array(r['controller_status_s'])
+    t_idle = min([b.t_s for b in ctl if 'no status since' in b.message] or [np.inf])
+    due = {round(float(stamps[stamps >= s].min()), 6) for s in range(int(stamps.max()) + 1)}
+    due = {t for t in due if t < t_idle}      # (a late status after an idle report is reported only if it changes)
+    assert due <= {round(b.t_s, 6) for b in ctl}, (sorted(due), [b.t_s for b in ctl])
+    t_run = max(b.t_s for b in r['heartbeats'] if b.node == 'simulator_node')
+    gaps = np.diff([0.0, *(b.t_s for b in ctl), t_run])
+    assert gaps.max() <= 3.0, [b.t_s for b in ctl]
+    silences = sum(1 for x, y in zip([None, *ctl], ctl) if 'no status since' in y.message
+                   and (x is None or 'no status since' not in x.message))
+    changes = 2 * len(intervals) + 2 + 2 * silences
+    assert len(ctl) <= int(t_run) + 1 + changes, [(b.t_s, b.message) for b in ctl]
+    # the simulator held the arm with its own safe torque and said so
+    assert any(b.node == 'simulator_node' and b.level == ERROR and 'safe' in b.message for b in r['heartbeats'])
+    # heartbeats are not intrusion reports: vslam_run lists only the nodes' reports and its own graph findings
+    names = {f'{n}: {rule.what}' for n, rule in RULES.items()}
+    assert r['intrusions'] and not any(line.startswith(tuple(names)) for line in r['intrusions']), r['intrusions']
+    assert r['intrusion_reports'] and all(': ' not in name for _, name, _ in r['intrusion_reports'])

@@ -64,6 +64,23 @@ def test_lockstep_composed_run_reproduces_the_offline_loop(composed_bag):
     assert 'bag complete' in proc.stderr
 
 
+def test_every_node_reports_its_health_on_diagnostics_and_a_plain_run_has_no_error(composed_bag):
+    """Each node's heartbeat (vslam_control/health.py) is in the bag: at 0 s and 1 s of the 1.5 s run (the simulator's
+    first status is at its first camera step), OK but for the controller's start-up hold, never an ERROR."""
+    from vslam_control.faults import read_diagnostics
+    from vslam_control.health import OK, WARN
+
+    bag, _ = composed_bag
+    d = read_diagnostics(bag)
+    got = sorted((b.node, round(b.t_s, 6), b.level) for b in d['heartbeats'])
+    assert got == [('controller_node', 0.0, WARN), ('controller_node', 1.0, WARN), ('landmark_node', 0.0, OK),
+                   ('landmark_node', 1.0, OK), ('observer_node', 0.0, OK), ('observer_node', 1.0, OK),
+                   ('simulator_node', 0.01, OK), ('simulator_node', 1.0, OK)], got
+    assert all(b.message.startswith('start-up hold') for b in d['heartbeats'] if b.node == 'controller_node')
+    assert d['intrusion_reports'] == [] and d['controller_safe_mode'] == []
+    assert_bag_complete(bag)                         # /diagnostics too: recorded = what the nodes published
+
+
 def test_bag_is_rosbag2_v9_mcap_with_qos(composed_bag):
     bag, _ = composed_bag
     meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']

@@ -68,6 +68,7 @@ def run_attack(attack: Attack, workdir: Path | None = None) -> dict:
     stderr, its report and the replayed log."""
     from .bag import read_run_log
     from .config import load_scenario
+    from .faults import read_diagnostics
     from .simulation import build_robot
 
     tmp = tempfile.TemporaryDirectory() if workdir is None else None
@@ -104,6 +105,7 @@ def run_attack(attack: Attack, workdir: Path | None = None) -> dict:
         scn = load_scenario('paper.yaml', [f'simulator_node.duration_s={attack.duration}'])
         applied = _outsider_torques(bag, build_robot(scn).tau_max)
         status = _final_status(bag)
+        health = read_diagnostics(bag)
     finally:
         if tmp:
             tmp.cleanup()
@@ -126,6 +128,7 @@ def run_attack(attack: Attack, workdir: Path | None = None) -> dict:
         'max_tracking_error_after_attack_m': float(err_m[after].max()) if after.any() else 0.0,
         'skipped_messages': info.get('skipped_messages', {}),
         'report': report, 'log': log, 'info': info,
+        **health,                # heartbeats, intrusion_reports, controller_safe_mode (faults.read_diagnostics)
     }
 
 

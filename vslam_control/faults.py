@@ -266,6 +266,7 @@ def _run_offline(fault: Fault):
         'controller_holds': _intervals(holding),
         'nonfinite_torque_values': nonfinite[0],
         'raw_nonfinite_torques': res.extra.get('raw_nonfinite_torques'),
+        'heartbeats': [], 'intrusion_reports': [], 'controller_safe_mode': [], 'controller_status_s': [],
     }
     return res.log, evidence, 0
 
@@ -293,9 +294,11 @@ def read_fault_evidence(bag: str | Path, report: dict | None = None) -> dict:
     killed_msgs = {node: {t.name: recd.get(t.name, 0) - pub.get(t.name, 0) for t in tp.TOPICS
                           if t.publisher == node and t.name in pub}
                    for node in restarted}
-    # A node that ran once published exactly what the bag holds; more in the bag came from outside the run.
+    # A node that ran once published exactly what the bag holds; more in the bag came from outside the run. On a
+    # topic every node writes (/diagnostics) a killed instance's messages are unreported too.
     foreign = {t.name: recd.get(t.name, 0) - pub[t.name] for t in tp.TOPICS
-               if t.name in pub and t.publisher not in restarted and recd.get(t.name, 0) > pub[t.name]}
+               if t.name in pub and t.publisher not in restarted and recd.get(t.name, 0) > pub[t.name]
+               and not (t.publisher == tp.ANY_PIPELINE_NODE and restarted)}
 
     obs: list[tuple[float, float, int, bool, float, int, int]] = []
     clamps: list[tuple[float, int]] = []
@@ -347,7 +350,40 @@ def read_fault_evidence(bag: str | Path, report: dict | None = None) -> dict:
         'controller_holds': _intervals(sorted(holding, key=lambda h: h[0])),
         'nonfinite_torque_values': nonfinite,
         'raw_nonfinite_torques': int(raw[-1]) if raw else None,
+        **read_diagnostics(bag),
     }
+
+
+def read_diagnostics(bag: str | Path) -> dict:
+    """What a vslam_run bag says about the nodes' health: ``heartbeats`` (every node's reports on /diagnostics,
+    health.HeartbeatRecord, in recorded order), ``intrusion_reports`` ((t, name, message) of the ERROR reports with
+    an intrusion_kind), ``controller_safe_mode``, the intervals in which /controller/status said safe_mode, and
+    ``controller_status_s``, the stamps of /controller/status (those the controller's heartbeats can have)."""
+    from .bag import _open_reader
+    from .health import INTRUSION_KEY, heartbeats_of
+    from .ros import topics as tp
+    from .ros.messages import ns_from_stamp, status_values
+
+    beats, intrusions, safe = [], [], []
+    reader = _open_reader(Path(bag))
+    try:
+        conns = [c for c in reader.connections if c.topic in ('/diagnostics', '/controller/status')]
+        for conn, _, data in reader.messages(connections=conns):
+            msg = reader.deserialize(data, conn.msgtype)
+            t = ns_from_stamp(msg.header.stamp) * 1e-9
+            if conn.topic == '/controller/status':
+                v = status_values(msg, tp.CONTROLLER_STATUS)
+                if v is not None and 'safe_mode' in v:
+                    safe.append((t, v['safe_mode'].strip().lower() == 'true'))
+                continue
+            beats.extend(heartbeats_of(msg))
+            intrusions.extend((t, st.name, st.message) for st in msg.status
+                              if any(kv.key == INTRUSION_KEY for kv in st.values))
+    finally:
+        reader.close()
+    safe.sort(key=lambda s: s[0])
+    return {'heartbeats': beats, 'intrusion_reports': intrusions, 'controller_safe_mode': _intervals(safe),
+            'controller_status_s': [t for t, _ in safe]}
 
 
 def _intervals(samples: list[tuple[float, bool]]) -> list[tuple[float, float]]:

@@ -46,6 +46,7 @@ class CameraNode(FrameSensorNode):
         ns = self.steps.ns(k)
         self.pub_info.publish(m.make_camera_info(ns, self.camera_frame, self.intrinsics))
         self.pub_image.publish(m.make_image(ns, self.camera_frame, image, into=self.pub_image.message()))
+        self.report_health(ns, self.input_status())
 
 
 def main(args: list[str] | None = None) -> int:

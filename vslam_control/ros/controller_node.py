@@ -233,6 +233,7 @@ class ControllerNode(PipelineNode):
                     'intrusion': self.intrusion or '', **self.input_status()}
             self.pub_status.publish(m.make_status(ns, CONTROLLER_STATUS, vals, level=1 if out.holding else 0,
                                                   message='start-up hold' if out.holding else ''))
+            self.report_health(ns, {**vals, 'estimate_timeout_s': ctl.cfg.estimate_timeout_s})
 
 
 def main(args: list[str] | None = None) -> int:

@@ -37,6 +37,7 @@ class LandmarkNode(FrameSensorNode):
     def publish_frame(self, k: int, frame) -> None:
         ids, pts = frame
         self.pub.publish(m.make_point_cloud(self.steps.ns(k), self.camera_frame, ids, pts))
+        self.report_health(self.steps.ns(k), {'landmarks': len(ids), **self.input_status()})
 
 
 def main(args: list[str] | None = None) -> int:

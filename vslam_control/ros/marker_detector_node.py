@@ -169,6 +169,7 @@ class MarkerDetectorNode(PipelineNode):
                 'dropped_markers': sum(self.marker_drops.values()),
                 'marker_drops': ';'.join(f'{k}={v}' for k, v in sorted(self.marker_drops.items()))}
         self.pub_status.publish(m.make_status(ns, DETECTOR_STATUS, vals))
+        self.report_health(ns, vals)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -613,6 +613,39 @@ class PipelineNode(Node):
                 json.dump({'node': self.get_name(), 'published': self.published, 'pid': os.getpid(),
                            'cpu_s': t.user + t.system, 'wall_s': time.monotonic() - self._t_created}, fh)
 
+    def report_health(self, ns: int, values: dict) -> None:
+        """The node's heartbeat on /diagnostics (vslam_control/health.py): called with each status the node publishes
+        (stamp ``ns``, its values); reports once per simulated second and at once when a condition changes level,
+        and, while the simulated clock runs on without a status from the node, idle reports (Heartbeat.idle)."""
+        beat = getattr(self, '_heartbeat', None)
+        if beat is None:
+            from pathlib import Path
+
+            from ..health import IDLE_AFTER_S, RULES, Heartbeat
+            beat = self._heartbeat = Heartbeat(RULES[self.NODE_NAME])
+            name = f'{self.get_name()}: {beat.rule.what}'
+            hardware_id = Path(str(self.scn.sections[SHARED]['robot_file'])).stem     # the arm
+
+            def send(report) -> None:
+                msg = m.make_status(beat.stamp_ns, name, report.values, level=report.level, message=report.message)
+                msg.status[0].hardware_id = hardware_id
+                self.pub_diagnostics.publish(msg)
+
+            def idle() -> None:
+                report = beat.idle(self.get_clock().now().nanoseconds, self.input_status())
+                if report is not None:
+                    send(report)
+            self._send_health = send
+            if getattr(self, 'mode', '') == 'realtime' and self.get_parameter('use_sim_time').value:
+                # Realtime only (a lockstep loop waits for every node: nothing runs on while one is silent), with
+                # stamps and clock in simulated time; polled on the wall clock, as the intrusion watch is.
+                from rclpy.clock import Clock, ClockType
+                self._idle_timer = self.create_timer(IDLE_AFTER_S / 2, idle,
+                                                     clock=Clock(clock_type=ClockType.STEADY_TIME))
+        report = beat.update(ns, values)
+        if report is not None:
+            self._send_health(report)
+
 
 class StepClock:
     """Step index k ↔ stamp in integer nanoseconds (t_k = k·dt, exact for the rates the schema allows)."""

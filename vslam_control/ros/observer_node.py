@@ -190,6 +190,7 @@ class ObserverNode(PipelineNode):
         ns = self.steps.ns(k)
         self.pub_status.publish(m.make_status(ns, OBSERVER_STATUS, vals, level=0 if n else 1,
                                               message='' if n else 'no landmarks visible: velocity only'))
+        self.report_health(ns, vals)
         self.frames_done += 1
         return True
 

@@ -224,6 +224,7 @@ class SimulatorNode(PipelineNode):
         if final and self.mode == 'realtime':
             vals.update(self._tick_percentiles())
         self.pub_status.publish(m.make_status(self.clock_steps.ns(k), SIMULATOR_STATUS, vals))
+        self.report_health(self.clock_steps.ns(k), vals)
 
     def _tick_percentiles(self) -> dict:
         """p50/p99 of the command age (steps, ticks that had a command) and of the tick lateness (s)."""

@@ -63,10 +63,12 @@ TOPICS: tuple[Topic, ...] = (
           'joint names + effort, stamped with the state it answers'),
     Topic('/simulator/status', 'diagnostic_msgs/msg/DiagnosticArray', 'simulator_node', (), DATA,
           'mode, step, deadline misses and command age (realtime)'),
-    # The one topic with several writers: any pipeline node reports an intrusion on it (level ERROR), as
-    # diagnostic_aggregator and rqt_robot_monitor expect; the controller and vslam_run act on it.
+    # The one topic with several writers, as diagnostic_aggregator and rqt_robot_monitor expect: every pipeline
+    # node's heartbeat ('<node>: <what>', OK/WARN/ERROR, health.py) and its intrusion reports (level ERROR with an
+    # intrusion_kind), on which the controller and vslam_run act.
     Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', ANY_PIPELINE_NODE, ('controller_node',),
-          Qos('reliable', 'transient_local', 100), 'intrusions (ERROR) reported by any pipeline node'),
+          Qos('reliable', 'transient_local', 100), "each node's health at 1 Hz of simulated time and on a change of "
+          'condition (health.py); intrusions (ERROR, intrusion_kind) reported by any pipeline node'),
 )
 
 # The camera path (/**.sensor: camera): camera_node replaces landmark_node as the simulated sensor, and
