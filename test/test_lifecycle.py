@@ -174,6 +174,10 @@ def test_a_deactivated_controller_answers_with_the_safe_torque_through_the_servi
     status = probe.wait_for('/controller/status', lambda x: _stamp(x) == 1_000_000)
     vals = m.status_values(status, CONTROLLER_STATUS)
     assert vals['deactivated'] == 'true' and vals['safe_mode'] == 'true', vals
+    # and its health on /diagnostics turns ERROR at once, saying why
+    diag = probe.wait_for('/diagnostics', lambda x: _stamp(x) == 1_000_000 and x.status[0].name.startswith(
+        'controller_node') and 'deactivated' in x.status[0].message)
+    assert diag.status[0].level in (2, b'\x02'), diag.status[0]
     assert _change_state(probe, 'controller_node', Transition.TRANSITION_ACTIVATE)
     again = answer(2)
     assert not np.allclose(again, safe, rtol=0, atol=1e-6)                  # the law commands again
