@@ -32,6 +32,7 @@ setup(
         'ros-jazzy-rclpy[fastrtps]',
         'ros-jazzy-common-interfaces',
         'opencv-python-headless>=4.8',
+        'dask[distributed]>=2024.1',      # vslam_study --scheduler: a study's runs on a Dask cluster
     ],
     extras_require={
         'test': ['pytest>=7', 'pytest-xdist>=3', 'ruff>=0.4', 'example-robot-data', 'colcon-core', 'colcon-ros',

@@ -130,10 +130,14 @@ class StudySpec:
                                    * self.runs_for(cell[3]))]
         return [(e, c, n, i) for e, c, n in self.cells() for i in range(self.runs_for(n))]
 
+    def key_fields(self) -> tuple[str, ...]:
+        """The fields of a record that name its run (a task is their values, in this order)."""
+        return (*(('family',) if self.critical else ()), 'estimator', 'controller', 'noise', 'run')
+
     def task_key(self, record: dict) -> tuple:
-        """The task a finished run record belongs to (resume)."""
-        head = ('family',) if self.critical else ()
-        return tuple(record[k] for k in (*head, 'estimator', 'controller', 'noise', 'run'))
+        """The task a finished run record belongs to: the run's identity (cell and run index), which the record log
+        keeps each run under exactly once (resume, duplicates)."""
+        return tuple(record[k] for k in self.key_fields())
 
     def duration_for(self, family: str | None) -> float:
         return self.observer_duration_s if family == 'observer' else self.duration_s
@@ -358,6 +362,7 @@ def aggregate(spec: StudySpec, results: list[dict]) -> list[dict]:
     the relative criterion (``relative_*``): within the grid thresholds at or just below ``relative_factor`` × the
     cell's median steady RMS, position and orientation.
     """
+    results = [r for r in results if r.get('status') != 'failed']     # runs that raised: in no cell
     if spec.critical:
         return aggregate_critical(spec, results)
     cells = []
@@ -722,6 +727,17 @@ def run_critical(spec: StudySpec, family: str, estimator: str, controller: str, 
 def run_task(spec: StudySpec, *task) -> RunResult | CriticalResult:
     """The run of one entry of :meth:`StudySpec.tasks`."""
     return run_critical(spec, *task) if spec.critical else run_one(spec, *task)
+
+
+#: Record fields that are wall-clock measurements of the machine that ran the run, not results of the run: they differ
+#: between any two executions, even on one machine. Everything else in a record (and in a cell of ``study.json``)
+#: depends only on (spec, cell, run) and is bit-identical wherever the run is made (test_study_cluster.py).
+TIMING_FIELDS = ('wall_s', 'cost_us_per_update')
+
+
+def without_timing(record: dict) -> dict:
+    """A record or cell without its :data:`TIMING_FIELDS` (for comparing executions)."""
+    return {k: v for k, v in record.items() if k not in TIMING_FIELDS}
 
 
 def _fit_slope(eps: list[float], times: list[float]) -> float | None:

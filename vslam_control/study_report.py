@@ -84,6 +84,7 @@ def results_page(study: dict, runs: list[dict], out: Path, page: Path,
         + '.',
         '',
     ]
+    lines += failed_runs_section(study)
     hw = _cell(cells, 'hybrid', 'warped', 'none')
     lines += ['## The paper\'s claims against the measurements', '',
               '| claim (Hashemi & Mattila) | measured here |', '|---|---|']
@@ -183,6 +184,21 @@ def results_page(study: dict, runs: list[dict], out: Path, page: Path,
     if critical is not None:
         lines += critical_section(*critical, page)
     return '\n'.join(lines)
+
+
+def failed_runs_section(study: dict, limit: int = 20) -> list[str]:
+    """The runs that raised instead of finishing (``failed_runs`` of study.json): counted, and the first listed."""
+    failed = study.get('failed_runs', [])
+    if not failed:
+        return []
+    lines = ['## Failed runs', '',
+             f'{len(failed)} run{"s" if len(failed) != 1 else ""} raised instead of finishing: recorded in '
+             '`runs.jsonl` with the error, left out of every number below (`vslam_study ... --retry-failed` runs '
+             'them again).', '', '| run | error |', '|---|---|']
+    lines += [f"| {f['run']} | {f['error'].splitlines()[0][:200].replace('|', '/')} |" for f in failed[:limit]]
+    if len(failed) > limit:
+        lines.append(f'| … | {len(failed) - limit} more in study.json |')
+    return lines + ['']
 
 
 def _noise_section(cells: list[dict], spec: dict, factor: float) -> list[str]:
@@ -328,6 +344,7 @@ def critical_section(study: dict, runs: list[dict], out: Path, page: Path) -> li
         lines += [f"Made in {ex['elapsed_s'] / 60:.1f} min wall with {ex['workers']} workers "
                   f"({ex['runs_executed']} runs; {m.get('cpus', '?')} CPUs"
                   + (f"; code at commit `{m['commit'][:12]}`" if m.get('commit') else '') + ').', '']
+    lines += [x.replace('## Failed runs', '### Failed runs') for x in failed_runs_section(study)]
     obs = [r for r in runs if r['family'] == 'observer']
     lines += ['### The starts', '']
     if obs:

@@ -3,10 +3,13 @@
     vslam_study --config paper.yaml --runs 200 --workers 2 --out out/study
     vslam_study --starts critical --runs 3 --noisy-runs 2 --workers 2 --out out/study_critical
     vslam_study --from out/study --page docs/results.md        # the results page from a finished study
+    vslam_study ... --scheduler tcp://HOST:PORT      # the runs on a Dask cluster (vslam_control.study_cluster)
 
-Every finished run is appended to ``DIR/runs.jsonl`` at once, so an interrupted study loses nothing and the
-same command resumes it. At the end ``DIR/study.json`` (one entry per estimator × controller × noise level in
-``cells``) and the figures are written.
+Every finished run is appended to ``DIR/runs.jsonl`` as it arrives, once per run (cell and run index), so an
+interrupted study (Ctrl-C: exit 130) loses nothing and the same command resumes it; a run that raised is recorded as
+failed with its error (``--retry-failed`` runs it again). At the end ``DIR/study.json`` (one entry per estimator ×
+controller × noise level in ``cells``) and the figures are written. The execution (local processes or a Dask
+cluster), the record log and the progress line are vslam_control.study_runs; this module is the command line.
 
 ``--starts critical`` is the near-critical family (vslam_control.study.run_critical): starts at the undesired
 critical points of the observer's and the controller's potentials, perturbed by each ε of ``--epsilons``; its
@@ -21,9 +24,6 @@ import argparse
 import json
 import os
 import sys
-import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from dataclasses import asdict
 from pathlib import Path
 
 from ..errors import ConfigError
@@ -40,7 +40,14 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--runs', type=int, default=d.runs, help='seeded runs per cell (default: %(default)s)')
     ap.add_argument('--noisy-runs', type=int, default=None,
                     help='runs per cell at noise levels other than none (default: --runs)')
-    ap.add_argument('--workers', type=int, default=os.cpu_count() or 1, help='worker processes')
+    ap.add_argument('--workers', type=int, default=None,
+                    help='local worker processes (default: one per CPU; not with --scheduler)')
+    ap.add_argument('--scheduler', default=None, metavar='tcp://HOST:PORT',
+                    help='run on the Dask cluster of this scheduler instead of local processes')
+    ap.add_argument('--scheduler-timeout', type=float, default=10.0, metavar='S',
+                    help='seconds to wait for the scheduler to answer (default: %(default)s)')
+    ap.add_argument('--retry-failed', action='store_true',
+                    help='resume: run again the runs recorded as failed (default: keep their records)')
     ap.add_argument('--out', default=None, help='output directory (study.json, runs.jsonl, figures)')
     ap.add_argument('--seed', type=int, default=d.seed)
     ap.add_argument('--estimators', default=None, help=f"comma-separated (default: all: {','.join(ESTIMATORS)})")
@@ -100,47 +107,16 @@ def _spec(args):
     return spec
 
 
-def _worker(task):
-    from ..study import run_task
-
-    spec, *t = task
-    try:
-        return asdict(run_task(spec, *t)), None
-    except ConfigError as exc:
-        return None, f"{'/'.join(map(str, t[:-1]))} run {t[-1]}: {exc}"
-
-
-def _load_runs(path: Path, spec_d: dict) -> list[dict]:
-    """The runs a previous invocation finished (same settings), skipping a torn last line."""
-    if not path.exists():
-        return []
-    lines = path.read_text().splitlines()
-    try:
-        head = json.loads(lines[0]) if lines else {}
-    except ValueError:
-        head = {}
-    if head.get('spec') != spec_d:
-        raise ConfigError('--out', f'{path.parent} holds a study with other settings; choose another --out')
-    runs, torn = [], False
-    for line in lines[1:]:
-        try:
-            runs.append(json.loads(line))
-        except ValueError:
-            torn = True           # a line cut by a kill: that run is simply run again
-    if torn or not path.read_text().endswith('\n'):
-        # Rewrite without the torn line, so that new records do not get appended to it.
-        tmp = path.with_suffix('.jsonl.tmp')
-        tmp.write_text(''.join(json.dumps(x) + '\n' for x in [head, *runs]))
-        tmp.replace(path)
-    return runs
-
-
 def _load_study(directory: str | Path, option: str) -> tuple[dict, list[dict]]:
+    """A finished study: study.json and its records (the runs that finished; failed ones are in study.json)."""
+    from ..study import spec_from_dict
+    from ..study_runs import RunLog
+
     src = Path(directory) / 'study.json'
     if not src.is_file():
         raise ConfigError(option, f'no study.json in {directory}')
     study = json.loads(src.read_text())
-    return study, _load_runs(Path(directory) / 'runs.jsonl', study['spec'])
+    return study, RunLog.read(Path(directory) / 'runs.jsonl', spec_from_dict(study['spec'])).records
 
 
 def _figures(spec, runs: list[dict], out: Path) -> list[Path]:
@@ -164,12 +140,13 @@ def _run(args) -> int:
     else:
         if not args.out:
             raise ConfigError('--out', 'needed (the directory for study.json, runs.jsonl and the figures)')
-        if args.workers < 1:
-            raise ConfigError('--workers', 'needs at least 1')
         spec = _spec(args)
-        out = prepare_out_dir('vslam_study', args.out)
-        runs, execution = _execute(spec, out, args.workers)
-        study = _write_study(spec, runs, out, execution)
+        outcome, log, out = _execute(spec, args)
+        if outcome.interrupted:
+            return 130
+        runs = log.records
+        study = _write_study(spec, runs, out, {**outcome.info, 'elapsed_s': round(outcome.elapsed_s, 1),
+                                               'runs_executed': outcome.executed}, log.failed)
     if args.page:
         from ..study_report import critical_page, results_page
 
@@ -187,51 +164,53 @@ def _run(args) -> int:
         print(f'vslam_study: results page {page}' + (f' (near-critical section from {critical[2]})'
                                                      if critical else ''), file=sys.stderr)
     _print_cells(aggregate(spec, runs), spec.critical)
+    failed = study.get('failed_runs', [])
+    if failed:
+        print(f"vslam_study: {len(failed)} runs failed, first: {failed[0]['run']}: {failed[0]['error']} (recorded "
+              'in runs.jsonl; --retry-failed runs them again)', file=sys.stderr)
+        return 1
     return 0
 
 
-def _execute(spec, out: Path, workers: int) -> tuple[list[dict], dict]:
-    from ..study import spec_dict
+def _backend(args):
+    from ..study_runs import LocalPool
 
-    log_path = out / 'runs.jsonl'
-    spec_d = spec_dict(spec)
-    runs = _load_runs(log_path, spec_d)
-    done = {spec.task_key(r) for r in runs}
-    todo = [t for t in spec.tasks() if t not in done]
-    if not log_path.exists():
-        log_path.write_text(json.dumps({'spec': spec_d}) + '\n')
-    print(f'vslam_study: {len(spec.cells())} cells, {len(spec.tasks())} runs ({len(done)} done before), '
-          f'{workers} workers, writing {out}', file=sys.stderr)
-    t0, errors = time.monotonic(), []
-    with log_path.open('a') as log, ProcessPoolExecutor(max_workers=workers) as pool:
-        pending = {pool.submit(_worker, (spec, *t)) for t in todo[: 4 * workers]}
-        queue = iter(todo[4 * workers:])
-        finished = 0
-        while pending:
-            complete, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in complete:
-                result, error = fut.result()
-                if error:
-                    errors.append(error)
-                else:
-                    log.write(json.dumps(result) + '\n')
-                    log.flush()
-                    runs.append(result)
-                finished += 1
-                nxt = next(queue, None)
-                if nxt is not None:
-                    pending.add(pool.submit(_worker, (spec, *nxt)))
-            if finished and finished % 50 == 0 or not pending:
-                rate = finished / max(time.monotonic() - t0, 1e-9)
-                left = (len(todo) - finished) / max(rate, 1e-9)
-                print(f'vslam_study: {finished}/{len(todo)} runs, {rate:.2f} runs/s, ~{left / 60:.0f} min left',
-                      file=sys.stderr)
-    if errors:
-        raise ConfigError('study', f'{len(errors)} runs could not be built, first: {errors[0]}')
-    return runs, {'workers': workers, 'elapsed_s': round(time.monotonic() - t0, 1), 'runs_executed': len(todo)}
+    if args.scheduler:
+        if args.workers is not None:
+            raise ConfigError('--workers', "not with --scheduler (the cluster's workers run the study)")
+        from ..study_cluster import DaskCluster
+
+        return DaskCluster(args.scheduler, args.scheduler_timeout)
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:
+        raise ConfigError('--workers', 'needs at least 1')
+    return LocalPool(workers)
 
 
-def _write_study(spec, runs: list[dict], out: Path, execution: dict | None = None) -> dict:
+def _execute(spec, args):
+    """Read the record log, reach the backend, then run what is not recorded yet (vslam_control.study_runs). The
+    log is only read until the backend answers: an unreachable scheduler leaves it as it was."""
+    from ..study_runs import RunLog, StudyAborted, execute
+
+    log = RunLog.read(Path(args.out) / 'runs.jsonl', spec, retry_failed=args.retry_failed)
+    backend = _backend(args)
+    backend.start()
+    try:
+        out = prepare_out_dir('vslam_study', args.out)
+        log.begin()
+        try:
+            return execute(spec, log, backend), log, out
+        except StudyAborted as exc:
+            raise ConfigError('study', f'stopped: {exc}; the {len(log.records) + len(log.failed)} runs recorded are '
+                                       f'kept in {log.path}, the same command resumes') from None
+        finally:
+            log.close()
+    finally:
+        backend.close()
+
+
+def _write_study(spec, runs: list[dict], out: Path, execution: dict | None = None,
+                 failed: list[dict] | None = None) -> dict:
     from ..study import (
         CRITICAL_FAMILIES,
         ORIENTATION_GRID_DEG,
@@ -247,6 +226,9 @@ def _write_study(spec, runs: list[dict], out: Path, execution: dict | None = Non
              'machine': _machine()}
     if execution is not None:
         study['execution'] = execution          # this invocation's wall time (a resumed study: the rest only)
+    if failed:                                  # runs that raised: their records hold the error (not in the cells)
+        study['failed_runs'] = [{'run': '/'.join(str(r[k]) for k in spec.key_fields()), 'error': r['error']}
+                                for r in sorted(failed, key=spec.task_key)]
     if spec.critical:
         # Which controller critical points an arm start can reach at all (the family uses the reachable ones).
         study['reachability'] = [x for c in dict.fromkeys(c for _, c in CRITICAL_FAMILIES['controller'])
