@@ -158,19 +158,10 @@ class _TwiceBackend(LocalPool):
 
     def __init__(self):
         super().__init__(2, executor=ThreadPoolExecutor)
-        self.twin = {}
 
     def submit(self, payload, task):
-        fut = super().submit(payload, task)
-        self.twin[fut] = super().submit(payload, task)
-        return fut
-
-    def wait(self, futures, timeout):
-        done = super().wait(futures, timeout)
-        twins = {self.twin.pop(f) for f in done}
-        for f in twins:
-            f.result()
-        return done | twins
+        super().submit(payload, task).result()        # the twin, first: reported to the loop like any arrival
+        return super().submit(payload, task)
 
 
 def test_execute_records_each_run_once_when_it_arrives_twice(tmp_path, monkeypatch):

@@ -27,7 +27,7 @@ from contextlib import contextmanager
 
 from .errors import ConfigError
 from .study import StudySpec
-from .study_runs import Payload, StudyAborted, code_fingerprint, failed_record, scenario_files
+from .study_runs import Arrivals, Payload, StudyAborted, code_fingerprint, failed_record, scenario_files
 
 
 @contextmanager
@@ -42,10 +42,11 @@ def _quiet(name: str, level: int = logging.CRITICAL):
         logger.setLevel(old)
 
 
-class DaskCluster:
+class DaskCluster(Arrivals):
     """The backend of a study on the Dask scheduler at ``address``."""
 
     def __init__(self, address: str, timeout_s: float = 10.0):
+        super().__init__()
         self.address, self.timeout_s = address, timeout_s
         self.client = None
         self.fingerprint = code_fingerprint()
@@ -101,15 +102,7 @@ class DaskCluster:
     def submit(self, payload: Payload, task: tuple):
         from .study_runs import run_record
 
-        return self.client.submit(run_record, payload, task, key=self.key(task), retries=0)
-
-    def wait(self, futures, timeout: float) -> set:
-        from distributed import wait
-
-        try:
-            return set(wait(futures, timeout=timeout, return_when='FIRST_COMPLETED').done)
-        except TimeoutError:
-            return set()
+        return self.track(self.client.submit(run_record, payload, task, key=self.key(task), retries=0))
 
     def result(self, fut, spec: StudySpec, task: tuple) -> dict:
         from distributed import CancelledError

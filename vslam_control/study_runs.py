@@ -27,13 +27,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import queue
 import signal
 import sys
 import tempfile
 import threading
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor
-from concurrent.futures import wait as cf_wait
+from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
@@ -264,10 +264,36 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)       # Ctrl-C is the client's: it stops the workers itself
 
 
-class LocalPool:
+class Arrivals:
+    """The futures a backend hands out, in the order they finish: each reports itself (``add_done_callback``, a
+    concurrent.futures and a Dask future alike) to a queue the loop reads, so an arrival costs O(1) whatever the
+    number in flight."""
+
+    def __init__(self):
+        self._done: queue.SimpleQueue = queue.SimpleQueue()
+
+    def track(self, fut):
+        fut.add_done_callback(self._done.put)
+        return fut
+
+    def wait(self, timeout: float) -> list:
+        """The futures finished since the last call; waits up to ``timeout`` for the first."""
+        try:
+            out = [self._done.get(timeout=timeout)]
+        except queue.Empty:
+            return []
+        while True:
+            try:
+                out.append(self._done.get_nowait())
+            except queue.Empty:
+                return out
+
+
+class LocalPool(Arrivals):
     """Worker processes on this machine (``--workers K``)."""
 
     def __init__(self, workers: int, executor=ProcessPoolExecutor):
+        super().__init__()
         self.workers, self._executor_cls, self.pool = workers, executor, None
 
     def describe(self) -> str:
@@ -284,10 +310,7 @@ class LocalPool:
         return 2 * self.workers
 
     def submit(self, payload: Payload, task: tuple):
-        return self.pool.submit(run_record, payload, task)
-
-    def wait(self, futures, timeout: float) -> set:
-        return cf_wait(futures, timeout=timeout, return_when=FIRST_COMPLETED)[0]
+        return self.track(self.pool.submit(run_record, payload, task))
 
     def result(self, fut, spec: StudySpec, task: tuple) -> dict:
         try:
@@ -448,8 +471,9 @@ def execute(spec: StudySpec, log: RunLog, backend, stream=None, every_s: float =
                     pending[backend.submit(payload, task)] = task
                 if not pending:
                     break
-                for fut in backend.wait(list(pending), timeout=0.5):
-                    take(fut)
+                for fut in backend.wait(timeout=0.5):
+                    if fut in pending or not fut.cancelled():
+                        take(fut)
                 for text in backend.tick():
                     progress.note(text)
                 if progress.due():

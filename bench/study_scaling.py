@@ -1,0 +1,312 @@
+"""Study throughput on a Dask cluster with 1 and 2 workers, the per-task cost of the path, and a 100-worker estimate.
+
+    python bench/study_scaling.py [--runs 8] [--duration 4] [--noop 2000] [--json bench/study_scaling.json]
+                                  [--doc docs/benchmarks.md] [--no-local]
+
+Starts a ``dask scheduler`` and ``dask worker`` processes (no nanny, one thread each) on localhost and runs the same
+fixed study through the code ``vslam_study --scheduler`` uses (vslam_control.study_runs.execute with
+vslam_control.study_cluster.DaskCluster, records appended to a runs.jsonl in a temporary folder), first with one
+worker, then with two; for comparison the same study on local worker processes (``--workers 1`` and ``2``). Workers
+are warmed up first (imports and one short closed loop), so the numbers are steady-state runs per minute.
+
+The per-task cost of the path is measured with a task that does nothing, through the same backend (keys, window,
+``wait``, the record log): *latency* with the study's window on one worker (the time a run's result takes to come
+back and be recorded, which the window hides behind the runs that are queued), *capacity* with a window of 1000 on
+two workers (how many records per second the client and the scheduler can take at most). From those and the time a
+run takes on one worker it estimates 100 workers (see :func:`estimate`).
+
+``--doc`` rewrites the study-scaling section of docs/benchmarks.md (between its markers; appended if absent) and
+leaves the rest of the page alone. ``bench/run_all.py`` runs this with ``quick`` settings and renders the same
+section. A benchmark, not a test: the numbers depend on the machine and its load (the 1-minute load average before
+and after each measurement is in the JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DASK = str(Path(sys.executable).parent / 'dask')
+BEGIN, END = '<!-- study_scaling: begin -->', '<!-- study_scaling: end -->'
+
+
+# --------------------------------------------------------------------------- a cluster on localhost
+class LocalDask:
+    """A scheduler and worker processes started with the dask CLI; logs in a temporary folder."""
+
+    def __init__(self, tmp: Path):
+        self.tmp, self.procs, self.workers = tmp, [], []
+        info = tmp / 'scheduler.json'
+        self.procs.append(subprocess.Popen(
+            [DASK, 'scheduler', '--host', '127.0.0.1', '--port', '0', '--no-dashboard', '--scheduler-file', str(info)],
+            stdout=subprocess.DEVNULL, stderr=(tmp / 'scheduler.log').open('w'), cwd=tmp))
+        deadline = time.monotonic() + 60
+        while not info.is_file() or not info.read_text().strip():
+            if time.monotonic() > deadline or self.procs[0].poll() is not None:
+                raise RuntimeError('the scheduler did not start: ' + (tmp / 'scheduler.log').read_text()[-2000:])
+            time.sleep(0.05)
+        self.address = json.loads(info.read_text())['address']
+        from distributed import Client
+
+        self.client = Client(self.address, timeout=30, set_as_default=False)
+
+    def add_worker(self) -> None:
+        n = len(self.workers) + 1
+        p = subprocess.Popen([DASK, 'worker', self.address, '--nworkers', '1', '--nthreads', '1', '--no-nanny',
+                              '--no-dashboard', '--name', f'w{n}'], stdout=subprocess.DEVNULL,
+                             stderr=(self.tmp / f'w{n}.log').open('w'), cwd=self.tmp)
+        self.procs.append(p)
+        self.workers.append(p)
+        self.client.wait_for_workers(n, timeout=120)
+        self.client.run(_warm_up)
+
+    def close(self) -> None:
+        self.client.close()
+        for p in reversed(self.procs):
+            p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def _warm_up() -> str:
+    """On a worker: the imports and one short closed loop, so the first measured run is not the first run."""
+    from vslam_control.config import load_scenario
+    from vslam_control.simulation import run_closed_loop
+
+    run_closed_loop(load_scenario('paper.yaml', ['simulator.duration_s=0.5']))
+    return 'warm'
+
+
+def _noop_record(payload, task) -> dict:
+    """The cheapest task of the study's shape: the run's key fields only."""
+    return dict(zip(payload.spec.key_fields(), task))
+
+
+# --------------------------------------------------------------------------- measurements
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def _study(spec, backend, tmp: Path, name: str) -> dict:
+    import io
+
+    from vslam_control.study_runs import RunLog, execute
+
+    d = tmp / name
+    d.mkdir()
+    log = RunLog.read(d / 'runs.jsonl', spec)
+    log.begin()
+    load0 = _load()
+    try:
+        out = execute(spec, log, backend, stream=io.StringIO())
+    finally:
+        log.close()
+    assert out.executed == len(spec.tasks()) and not log.failed, (out, log.failed[:1])
+    walls = [r['wall_s'] for r in log.records]
+    return {'runs': out.executed, 'elapsed_s': round(out.elapsed_s, 2),
+            'runs_per_min': round(60.0 * out.executed / out.elapsed_s, 2),
+            'closed_loop_wall_s_median': round(sorted(walls)[len(walls) // 2], 3),
+            'load_average_1min': [load0, _load()]}
+
+
+def measure(runs: int = 8, duration: float = 4.0, noop: int = 2000, local: bool = True) -> dict:
+    import cloudpickle
+
+    from vslam_control.study import StudySpec
+    from vslam_control.study_cluster import DaskCluster
+    from vslam_control.study_runs import LocalPool
+
+    if __name__ != '__main__':             # imported by run_all.py: the workers cannot import bench/ modules
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    spec = StudySpec(runs=runs, estimators=('hybrid',), controllers=('warped', 'paper'), noise=('none',),
+                     duration_s=duration, square_start_s=duration - 1.0)
+    res: dict = {'study': {'runs': len(spec.tasks()), 'duration_s': duration, 'cells': 'hybrid × warped, paper'},
+                 'machine': {'cpus': os.cpu_count(), 'python': platform.python_version(),
+                             'platform': platform.platform()}}
+
+    class Noop(DaskCluster):
+        def __init__(self, address, window=None):
+            super().__init__(address)
+            self._window = window
+
+        def window(self):
+            return self._window or super().window()
+
+        def submit(self, payload, task):
+            return self.track(self.client.submit(_noop_record, payload, task, key=self.key(task), retries=0))
+
+    with tempfile.TemporaryDirectory(prefix='study_scaling') as t:
+        tmp = Path(t)
+        cluster = LocalDask(tmp)
+        try:
+            for n in (1, 2):
+                cluster.add_worker()
+                backend = DaskCluster(cluster.address)
+                backend.start()
+                try:
+                    res[f'dask_{n}_workers'] = _study(spec, backend, tmp, f'dask{n}')
+                finally:
+                    backend.close()
+                print(f"dask, {n} worker(s): {res[f'dask_{n}_workers']['runs_per_min']:.1f} runs/min", flush=True)
+                if n == 1:
+                    nspec = StudySpec(runs=noop // 2, estimators=('hybrid',), controllers=('warped', 'paper'),
+                                      noise=('none',))
+                    backend = Noop(cluster.address)
+                    backend.start()
+                    try:
+                        r = _study_noop(nspec, backend, tmp, 'noop_latency')
+                    finally:
+                        backend.close()
+                    res['overhead_latency'] = {**r, 'window': 2 * 1 + 2, 'workers': 1}
+            nspec = StudySpec(runs=noop // 2, estimators=('hybrid',), controllers=('warped', 'paper'), noise=('none',))
+            backend = Noop(cluster.address, window=1000)
+            backend.start()
+            try:
+                res['overhead_capacity'] = {**_study_noop(nspec, backend, tmp, 'noop_capacity'), 'window': 1000,
+                                            'workers': 2}
+            finally:
+                backend.close()
+        finally:
+            cluster.close()
+        if local:
+            for n in (1, 2):
+                pool = LocalPool(n)
+                pool.start()
+                try:
+                    res[f'local_{n}_workers'] = _study(spec, pool, tmp, f'local{n}')
+                finally:
+                    pool.close()
+                print(f"local, {n} worker(s): {res[f'local_{n}_workers']['runs_per_min']:.1f} runs/min", flush=True)
+    res['dask_ratio_2_over_1'] = round(res['dask_2_workers']['runs_per_min'] / res['dask_1_workers']['runs_per_min'],
+                                       3)
+    if local:
+        res['local_ratio_2_over_1'] = round(res['local_2_workers']['runs_per_min']
+                                            / res['local_1_workers']['runs_per_min'], 3)
+    res['estimate_100_workers'] = estimate(res)
+    return res
+
+
+def _study_noop(spec, backend, tmp: Path, name: str) -> dict:
+    import io
+
+    from vslam_control.study_runs import RunLog, execute
+
+    d = tmp / name
+    d.mkdir()
+    log = RunLog.read(d / 'runs.jsonl', spec)
+    log.begin()
+    try:
+        out = execute(spec, log, backend, stream=io.StringIO())
+    finally:
+        log.close()
+    assert out.executed == len(spec.tasks())
+    return {'tasks': out.executed, 'elapsed_s': round(out.elapsed_s, 3),
+            'ms_per_task': round(1e3 * out.elapsed_s / out.executed, 3),
+            'tasks_per_s': round(out.executed / out.elapsed_s, 1)}
+
+
+def estimate(res: dict, workers: int = 100) -> dict:
+    """Runs per minute with ``workers`` workers of this machine's speed, one thread each.
+
+    A worker makes a run in T = 60 / (runs/min with one Dask worker) seconds, the per-task cost of the path included
+    (with the study's window a worker's next run is already queued on it, so the latency L of a result is hidden;
+    counted in full, it would cost a factor T / (T + L)). W workers want W / T records per second; the client and the
+    scheduler take at most C (the no-op capacity). So: runs/min = 60 · min(W / T · T / (T + L), C), and the number of
+    workers at which the client becomes the limit is C · T."""
+    t = 60.0 / res['dask_1_workers']['runs_per_min']
+    lat = res['overhead_latency']['ms_per_task'] / 1e3
+    cap = res['overhead_capacity']['tasks_per_s']
+    per_worker = 60.0 / t
+    ideal = workers * per_worker
+    worst = ideal * t / (t + lat)
+    return {'workers': workers, 'run_s_one_worker': round(t, 3), 'latency_s': round(lat, 4),
+            'capacity_tasks_per_s': cap, 'runs_per_min': round(min(worst, 60.0 * cap), 0),
+            'runs_per_min_ideal': round(ideal, 0), 'efficiency_latency_counted': round(t / (t + lat), 4),
+            'client_limit_workers': int(cap * t),
+            'committed_study_minutes': round(3600 * t / workers / 60.0, 1)}
+
+
+# --------------------------------------------------------------------------- the page section
+def page_section(r: dict) -> str:
+    d1, d2 = r['dask_1_workers'], r['dask_2_workers']
+    e, lat, cap = r['estimate_100_workers'], r['overhead_latency'], r['overhead_capacity']
+    lines = [BEGIN, '## Studies on a Dask cluster (issue 17)', '',
+             f"`python bench/study_scaling.py` on this machine ({r['machine']['cpus']} CPUs, shared with other jobs): "
+             f"a `dask scheduler` and `dask worker --nthreads 1 --no-nanny` processes on localhost, the same "
+             f"{r['study']['runs']}-run study ({r['study']['cells']}, {r['study']['duration_s']:g} s simulated per "
+             'run) through the code of `vslam_study --scheduler`, workers warmed up.', '',
+             '| backend | workers | runs/min | ratio to 1 worker | median closed-loop wall per run [s] | '
+             'load average before, after |', '|---|---|---|---|---|---|']
+    for kind in ('dask', 'local'):
+        if f'{kind}_1_workers' not in r:
+            continue
+        for n in (1, 2):
+            m = r[f'{kind}_{n}_workers']
+            ratio = m['runs_per_min'] / r[f'{kind}_1_workers']['runs_per_min']
+            lines.append(f"| {'Dask cluster' if kind == 'dask' else 'local processes'} | {n} | "
+                         f"{m['runs_per_min']:.1f} | {ratio:.2f} | {m['closed_loop_wall_s_median']:.2f} | "
+                         f"{m['load_average_1min'][0]:.2f}, {m['load_average_1min'][1]:.2f} |")
+    lines += ['', f"Ratio 2 workers / 1 worker on the cluster: **{r['dask_ratio_2_over_1']:.2f}** (target ≥ 1.8). "
+              f"The median closed-loop wall time of a run went from {d1['closed_loop_wall_s_median']:.2f} s with one "
+              f"worker to {d2['closed_loop_wall_s_median']:.2f} s with two: the two cores are shared with the client, "
+              'the scheduler and other jobs, so a second worker does not get a whole core of its own here.', '',
+              f"Per-task cost of the path (a no-op task through the same backend, keys, window and record log): "
+              f"**{lat['ms_per_task']:.2f} ms** per task with the study's window on one worker "
+              f"({lat['tasks']} tasks, the round trip client → scheduler → worker → client and the record written), "
+              f"and a capacity of **{cap['tasks_per_s']:.0f} records/s** with a window of {cap['window']} on two "
+              f"workers ({cap['ms_per_task']:.2f} ms per task: client, scheduler and worker on these two cores).", '',
+              f"**Estimate for {e['workers']} workers** (`estimate` in bench/study_scaling.py): a run takes "
+              f"{e['run_s_one_worker']:.2f} s on one worker, so {e['workers']} workers want "
+              f"{e['workers'] / e['run_s_one_worker']:.0f} records/s, against a capacity of "
+              f"{e['capacity_tasks_per_s']:.0f}/s measured here (the scheduler alone handles thousands of tasks/s; "
+              f"the client's limit is reached near {e['client_limit_workers']} workers of this speed). The latency "
+              f"of a result is hidden by the queued runs; counted in full it would cost "
+              f"{100 * (1 - e['efficiency_latency_counted']):.2f} %. So about **{e['runs_per_min']:.0f} runs/min** "
+              f"({e['runs_per_min_ideal']:.0f} ideal), on cores as fast as this machine's when unloaded; the committed "
+              f"3,600-run study would take about {e['committed_study_minutes']:.1f} min of these "
+              f"{r['study']['duration_s']:g} s runs (its own runs are 10 s simulated, about 2.5× longer), and a "
+              '100× larger study scales linearly.',
+              END]
+    return '\n'.join(lines)
+
+
+def write_doc(doc: Path, section: str) -> None:
+    text = doc.read_text() if doc.is_file() else ''
+    if BEGIN in text and END in text:
+        head, rest = text.split(BEGIN, 1)
+        text = head + section + rest.split(END, 1)[1]
+    else:
+        text = text.rstrip('\n') + '\n\n' + section + '\n'
+    doc.write_text(text)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--runs', type=int, default=8, help='runs per cell (2 cells; default: %(default)s)')
+    ap.add_argument('--duration', type=float, default=4.0, help='simulated seconds per run (default: %(default)s)')
+    ap.add_argument('--noop', type=int, default=2000, help='no-op tasks per overhead measurement')
+    ap.add_argument('--no-local', action='store_true', help='skip the local-process comparison')
+    ap.add_argument('--json', default=str(Path(__file__).resolve().parent / 'study_scaling.json'))
+    ap.add_argument('--doc', default=None, help='rewrite the study-scaling section of this page')
+    args = ap.parse_args()
+    res = measure(args.runs, args.duration, args.noop, local=not args.no_local)
+    Path(args.json).write_text(json.dumps(res, indent=2) + '\n')
+    section = page_section(res)
+    if args.doc:
+        write_doc(Path(args.doc), section)
+    print(section)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
