@@ -23,6 +23,7 @@ import controller_cost  # noqa: E402  (bench/ is not a package)
 import dds_ring  # noqa: E402
 import lockstep_throughput  # noqa: E402
 import observer_cost  # noqa: E402
+import study_scaling  # noqa: E402
 
 
 def _realtime(duration: float, composed: bool = True) -> dict:
@@ -120,6 +121,8 @@ def benchmarks_page(res: dict, args) -> str:
               f"{sp['command_age_p50_steps']:g} / {sp['command_age_p99_steps']:g} / {sp['command_age_max_steps']} "
               'steps, '
               'CPU ' + ', '.join(f'{n} {100 * v:.0f} %' for n, v in sp['cpu_fraction_per_process'].items()) + '.', '']
+    if 'study_scaling' in res:
+        lines += [study_scaling.page_section(res['study_scaling']), '']
     return '\n'.join(lines)
 
 
@@ -172,6 +175,12 @@ def main() -> int:
     print(f"realtime composed: {rt['deadline_misses']} deadline misses in {rt['steps']} periods, command age p50/p99 "
           f"{rt['command_age_p50_steps']:g}/{rt['command_age_p99_steps']:g} steps, "
           f"CPU {rt['cpu_fraction_per_process']}")
+
+    # Studies on a Dask cluster (issue 17): 1 and 2 workers on localhost, the per-task cost, the 100-worker estimate.
+    res['study_scaling'] = (study_scaling.measure(runs=2, duration=3.0, noop=400, local=False) if q
+                            else study_scaling.measure())
+    print(f"study on Dask: {res['study_scaling']['dask_1_workers']['runs_per_min']:.1f} / "
+          f"{res['study_scaling']['dask_2_workers']['runs_per_min']:.1f} runs/min with 1 / 2 workers")
 
     res.update({
         'observer_speedup_vs_dense_n100': us['dense'][100] / us['structured'][100],

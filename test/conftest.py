@@ -35,8 +35,8 @@ TURNSTILE = Path(tempfile.gettempdir()) / 'vslam_control_tests.turnstile'
 
 
 def pytest_configure(config):
-    config.addinivalue_line('markers', 'alone: a pipeline run or a wall-clock loop; runs while no other test of any '
-                                       'suite on this machine runs')
+    config.addinivalue_line('markers', 'alone: a pipeline run, a wall-clock loop or a local Dask cluster; runs while '
+                                       'no other test of any suite on this machine runs')
 
 
 @pytest.hookimpl(hookwrapper=True)
