@@ -1,19 +1,24 @@
 """Study throughput on a Dask cluster with 1 and 2 workers, the per-task cost of the path, and a 100-worker estimate.
 
-    python bench/study_scaling.py [--runs 8] [--duration 4] [--noop 2000] [--json bench/study_scaling.json]
+    python bench/study_scaling.py [--runs 10] [--duration 4] [--noop 2000] [--json bench/study_scaling.json]
                                   [--doc docs/benchmarks.md] [--no-local]
 
 Starts a ``dask scheduler`` and ``dask worker`` processes (no nanny, one thread each) on localhost and runs the same
 fixed study through the code ``vslam_study --scheduler`` uses (vslam_control.study_runs.execute with
-vslam_control.study_cluster.DaskCluster, records appended to a runs.jsonl in a temporary folder), first with one
-worker, then with two; for comparison the same study on local worker processes (``--workers 1`` and ``2``). Workers
-are warmed up first (imports and one short closed loop), so the numbers are steady-state runs per minute.
+vslam_control.study_cluster.DaskCluster, records appended to a runs.jsonl in a temporary folder) with 1, 2, 2 and
+1 workers (ABBA: a drift of this shared machine's speed cancels in the means); for comparison the same on local
+worker processes (``--workers 1`` and ``2``, same order). Workers are warmed up first (imports and one short closed
+loop), so the numbers are steady-state runs per minute.
 
 The per-task cost of the path is measured with a task that does nothing, through the same backend (keys, window,
 ``wait``, the record log): *latency* with the study's window on one worker (the time a run's result takes to come
 back and be recorded, which the window hides behind the runs that are queued), *capacity* with a window of 1000 on
 two workers (how many records per second the client and the scheduler can take at most). From those and the time a
 run takes on one worker it estimates 100 workers (see :func:`estimate`).
+
+``--exclusive`` measures while holding the machine-wide test lock of test/conftest.py exclusively (as a test marked
+``alone``): test suites on this machine wait meanwhile, so they do not take the cores the workers are measured on
+(other loads still can: the load average is recorded).
 
 ``--doc`` rewrites the study-scaling section of docs/benchmarks.md (between its markers; appended if absent) and
 leaves the rest of the page alone. ``bench/run_all.py`` runs this with ``quick`` settings and renders the same
@@ -31,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 DASK = str(Path(sys.executable).parent / 'dask')
@@ -57,15 +63,24 @@ class LocalDask:
 
         self.client = Client(self.address, timeout=30, set_as_default=False)
 
-    def add_worker(self) -> None:
-        n = len(self.workers) + 1
-        p = subprocess.Popen([DASK, 'worker', self.address, '--nworkers', '1', '--nthreads', '1', '--no-nanny',
-                              '--no-dashboard', '--name', f'w{n}'], stdout=subprocess.DEVNULL,
-                             stderr=(self.tmp / f'w{n}.log').open('w'), cwd=self.tmp)
-        self.procs.append(p)
-        self.workers.append(p)
-        self.client.wait_for_workers(n, timeout=120)
-        self.client.run(_warm_up)
+    def resize(self, n: int) -> None:
+        """Start or stop workers until ``n`` run (a new one warmed up: imports and one short closed loop)."""
+        while len(self.workers) < n:
+            k = len(self.procs)
+            p = subprocess.Popen([DASK, 'worker', self.address, '--nworkers', '1', '--nthreads', '1', '--no-nanny',
+                                  '--no-dashboard', '--name', f'w{k}'], stdout=subprocess.DEVNULL,
+                                 stderr=(self.tmp / f'w{k}.log').open('w'), cwd=self.tmp)
+            self.procs.append(p)
+            self.workers.append(p)
+            self.client.wait_for_workers(len(self.workers), timeout=120)
+            self.client.run(_warm_up)
+        while len(self.workers) > n:
+            p = self.workers.pop()
+            p.terminate()
+            p.wait(timeout=30)
+            deadline = time.monotonic() + 60
+            while len(self.client.nthreads()) > len(self.workers) and time.monotonic() < deadline:
+                time.sleep(0.05)
 
     def close(self) -> None:
         self.client.close()
@@ -90,6 +105,22 @@ def _warm_up() -> str:
 def _noop_record(payload, task) -> dict:
     """The cheapest task of the study's shape: the run's key fields only."""
     return dict(zip(payload.spec.key_fields(), task))
+
+
+@contextmanager
+def machine_lock():
+    """The exclusive side of test/conftest.py's machine lock (turnstile first, then the lock)."""
+    import fcntl
+
+    d = Path(tempfile.gettempdir())
+    with open(d / 'vslam_control_tests.turnstile', 'a') as gate, open(d / 'vslam_control_tests.lock', 'a') as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX)
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+            fcntl.flock(gate, fcntl.LOCK_UN)
 
 
 # --------------------------------------------------------------------------- measurements
@@ -119,7 +150,7 @@ def _study(spec, backend, tmp: Path, name: str) -> dict:
             'load_average_1min': [load0, _load()]}
 
 
-def measure(runs: int = 8, duration: float = 4.0, noop: int = 2000, local: bool = True) -> dict:
+def measure(runs: int = 10, duration: float = 4.0, noop: int = 2000, local: bool = True) -> dict:
     import cloudpickle
 
     from vslam_control.study import StudySpec
@@ -145,48 +176,52 @@ def measure(runs: int = 8, duration: float = 4.0, noop: int = 2000, local: bool 
         def submit(self, payload, task):
             return self.track(self.client.submit(_noop_record, payload, task, key=self.key(task), retries=0))
 
+    order = (1, 2, 2, 1)            # ABBA: a drift of the machine's speed during the run cancels in the means
+    seen: dict[str, list[dict]] = {}
+
+    def note(kind: str, n: int, m: dict) -> None:
+        seen.setdefault(f'{kind}_{n}_workers', []).append(m)
+        print(f"{kind}, {n} worker(s): {m['runs_per_min']:.1f} runs/min (load {m['load_average_1min']})", flush=True)
+
     with tempfile.TemporaryDirectory(prefix='study_scaling') as t:
         tmp = Path(t)
         cluster = LocalDask(tmp)
         try:
-            for n in (1, 2):
-                cluster.add_worker()
+            for i, n in enumerate(order):
+                cluster.resize(n)
                 backend = DaskCluster(cluster.address)
                 backend.start()
                 try:
-                    res[f'dask_{n}_workers'] = _study(spec, backend, tmp, f'dask{n}')
+                    note('dask', n, _study(spec, backend, tmp, f'dask{i}'))
                 finally:
                     backend.close()
-                print(f"dask, {n} worker(s): {res[f'dask_{n}_workers']['runs_per_min']:.1f} runs/min", flush=True)
-                if n == 1:
-                    nspec = StudySpec(runs=noop // 2, estimators=('hybrid',), controllers=('warped', 'paper'),
-                                      noise=('none',))
-                    backend = Noop(cluster.address)
-                    backend.start()
-                    try:
-                        r = _study_noop(nspec, backend, tmp, 'noop_latency')
-                    finally:
-                        backend.close()
-                    res['overhead_latency'] = {**r, 'window': 2 * 1 + 2, 'workers': 1}
             nspec = StudySpec(runs=noop // 2, estimators=('hybrid',), controllers=('warped', 'paper'), noise=('none',))
-            backend = Noop(cluster.address, window=1000)
-            backend.start()
-            try:
-                res['overhead_capacity'] = {**_study_noop(nspec, backend, tmp, 'noop_capacity'), 'window': 1000,
-                                            'workers': 2}
-            finally:
-                backend.close()
+            for label, n, window in (('overhead_latency', 1, None), ('overhead_capacity', 2, 1000)):
+                cluster.resize(n)
+                backend = Noop(cluster.address, window=window)
+                backend.start()
+                try:
+                    res[label] = {**_study_noop(nspec, backend, tmp, label), 'window': window or 2 * n + 2,
+                                  'workers': n}
+                finally:
+                    backend.close()
+                print(f"{label}: {res[label]['ms_per_task']:.2f} ms per task", flush=True)
         finally:
             cluster.close()
         if local:
-            for n in (1, 2):
+            for i, n in enumerate(order):
                 pool = LocalPool(n)
                 pool.start()
                 try:
-                    res[f'local_{n}_workers'] = _study(spec, pool, tmp, f'local{n}')
+                    note('local', n, _study(spec, pool, tmp, f'local{i}'))
                 finally:
                     pool.close()
-                print(f"local, {n} worker(s): {res[f'local_{n}_workers']['runs_per_min']:.1f} runs/min", flush=True)
+    for key, ms in seen.items():
+        res[key] = {'runs_per_min': round(sum(m['runs_per_min'] for m in ms) / len(ms), 2),
+                    'closed_loop_wall_s_median': round(sorted(m['closed_loop_wall_s_median'] for m in ms)[len(ms) // 2],
+                                                       3),
+                    'load_average_1min': [ms[0]['load_average_1min'][0], ms[-1]['load_average_1min'][1]],
+                    'measurements': ms}
     res['dask_ratio_2_over_1'] = round(res['dask_2_workers']['runs_per_min'] / res['dask_1_workers']['runs_per_min'],
                                        3)
     if local:
@@ -241,10 +276,16 @@ def page_section(r: dict) -> str:
     d1, d2 = r['dask_1_workers'], r['dask_2_workers']
     e, lat, cap = r['estimate_100_workers'], r['overhead_latency'], r['overhead_capacity']
     lines = [BEGIN, '## Studies on a Dask cluster (issue 17)', '',
-             f"`python bench/study_scaling.py` on this machine ({r['machine']['cpus']} CPUs, shared with other jobs): "
+             f"`python bench/study_scaling.py{' --exclusive' if r.get('exclusive') else ''}` on this machine "
+             f"({r['machine']['cpus']} CPUs, shared with other jobs): "
              f"a `dask scheduler` and `dask worker --nthreads 1 --no-nanny` processes on localhost, the same "
              f"{r['study']['runs']}-run study ({r['study']['cells']}, {r['study']['duration_s']:g} s simulated per "
-             'run) through the code of `vslam_study --scheduler`, workers warmed up.', '',
+             'run) through the code of `vslam_study --scheduler`, workers warmed up; measured with 1, 2, 2, 1 workers '
+             'in that order (means of the two; each: '
+             + '; '.join(f"{kind} {n}: " + ', '.join(f"{m['runs_per_min']:.1f}" for m in r[f'{kind}_{n}_workers']
+                                                      .get('measurements', []))
+                         for kind in ('dask', 'local') for n in (1, 2) if f'{kind}_{n}_workers' in r)
+             + ' runs/min).', '',
              '| backend | workers | runs/min | ratio to 1 worker | median closed-loop wall per run [s] | '
              'load average before, after |', '|---|---|---|---|---|---|']
     for kind in ('dask', 'local'):
@@ -256,10 +297,16 @@ def page_section(r: dict) -> str:
             lines.append(f"| {'Dask cluster' if kind == 'dask' else 'local processes'} | {n} | "
                          f"{m['runs_per_min']:.1f} | {ratio:.2f} | {m['closed_loop_wall_s_median']:.2f} | "
                          f"{m['load_average_1min'][0]:.2f}, {m['load_average_1min'][1]:.2f} |")
-    lines += ['', f"Ratio 2 workers / 1 worker on the cluster: **{r['dask_ratio_2_over_1']:.2f}** (target ≥ 1.8). "
-              f"The median closed-loop wall time of a run went from {d1['closed_loop_wall_s_median']:.2f} s with one "
-              f"worker to {d2['closed_loop_wall_s_median']:.2f} s with two: the two cores are shared with the client, "
-              'the scheduler and other jobs, so a second worker does not get a whole core of its own here.', '',
+    ratio = r['dask_ratio_2_over_1']
+    slower = d2['closed_loop_wall_s_median'] / d1['closed_loop_wall_s_median']
+    lines += ['', f"Ratio 2 workers / 1 worker on the cluster: **{ratio:.2f}** (target ≥ 1.8: "
+              + ('met' if ratio >= 1.8 else '**not met**') + '). '
+              f"The median closed-loop wall time of one run was {d1['closed_loop_wall_s_median']:.2f} s with one "
+              f"worker and {d2['closed_loop_wall_s_median']:.2f} s with two ({slower:.2f}×)"
+              + (': with two workers each run took longer, so the shortfall is the cores, not the scheduling: two '
+                 'workers, the client and the scheduler share the two cores of this machine with the other jobs '
+                 'on it (load average above), and a second worker does not get a core of its own.' if slower > 1.1
+                 else '.'), '',
               f"Per-task cost of the path (a no-op task through the same backend, keys, window and record log): "
               f"**{lat['ms_per_task']:.2f} ms** per task with the study's window on one worker "
               f"({lat['tasks']} tasks, the round trip client → scheduler → worker → client and the record written), "
@@ -272,8 +319,8 @@ def page_section(r: dict) -> str:
               f"the client's limit is reached near {e['client_limit_workers']} workers of this speed). The latency "
               f"of a result is hidden by the queued runs; counted in full it would cost "
               f"{100 * (1 - e['efficiency_latency_counted']):.2f} %. So about **{e['runs_per_min']:.0f} runs/min** "
-              f"({e['runs_per_min_ideal']:.0f} ideal), on cores as fast as this machine's when unloaded; the committed "
-              f"3,600-run study would take about {e['committed_study_minutes']:.1f} min of these "
+              f"({e['runs_per_min_ideal']:.0f} ideal), on cores as fast as this machine's were in this run; the "
+              f"committed 3,600-run study would take about {e['committed_study_minutes']:.1f} min of these "
               f"{r['study']['duration_s']:g} s runs (its own runs are 10 s simulated, about 2.5× longer), and a "
               '100× larger study scales linearly.',
               END]
@@ -292,14 +339,17 @@ def write_doc(doc: Path, section: str) -> None:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--runs', type=int, default=8, help='runs per cell (2 cells; default: %(default)s)')
+    ap.add_argument('--runs', type=int, default=10, help='runs per cell (2 cells; default: %(default)s)')
     ap.add_argument('--duration', type=float, default=4.0, help='simulated seconds per run (default: %(default)s)')
     ap.add_argument('--noop', type=int, default=2000, help='no-op tasks per overhead measurement')
     ap.add_argument('--no-local', action='store_true', help='skip the local-process comparison')
+    ap.add_argument('--exclusive', action='store_true', help='hold the machine-wide test lock while measuring')
     ap.add_argument('--json', default=str(Path(__file__).resolve().parent / 'study_scaling.json'))
     ap.add_argument('--doc', default=None, help='rewrite the study-scaling section of this page')
     args = ap.parse_args()
-    res = measure(args.runs, args.duration, args.noop, local=not args.no_local)
+    with machine_lock() if args.exclusive else nullcontext():
+        res = measure(args.runs, args.duration, args.noop, local=not args.no_local)
+    res['exclusive'] = args.exclusive
     Path(args.json).write_text(json.dumps(res, indent=2) + '\n')
     section = page_section(res)
     if args.doc:

@@ -260,8 +260,11 @@ class RunLog:
 
 
 # --------------------------------------------------------------------------- backends
-def _ignore_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)       # Ctrl-C is the client's: it stops the workers itself
+def _worker_signals() -> None:
+    """A local worker: Ctrl-C is the client's (it stops the workers itself); SIGTERM ends the worker (not the
+    client's handler, which a forked worker would otherwise inherit)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 class Arrivals:
@@ -300,7 +303,7 @@ class LocalPool(Arrivals):
         return f'{self.workers} workers'
 
     def start(self) -> None:
-        kw = {'initializer': _ignore_sigint} if self._executor_cls is ProcessPoolExecutor else {}
+        kw = {'initializer': _worker_signals} if self._executor_cls is ProcessPoolExecutor else {}
         self.pool = self._executor_cls(max_workers=self.workers, **kw)
 
     def payload(self, spec: StudySpec) -> Payload:
