@@ -147,6 +147,8 @@ def _study(spec, backend, tmp: Path, name: str) -> dict:
     return {'runs': out.executed, 'elapsed_s': round(out.elapsed_s, 2),
             'runs_per_min': round(60.0 * out.executed / out.elapsed_s, 2),
             'closed_loop_wall_s_median': round(sorted(walls)[len(walls) // 2], 3),
+            # the share of the workers' time inside closed loops: what scheduling and recording leave to the runs
+            'busy_fraction': round(sum(walls) / (out.info['workers'] * out.elapsed_s), 3),
             'load_average_1min': [load0, _load()]}
 
 
@@ -221,6 +223,8 @@ def measure(runs: int = 10, duration: float = 4.0, noop: int = 2000, local: bool
                     'closed_loop_wall_s_median': round(sorted(m['closed_loop_wall_s_median'] for m in ms)[len(ms) // 2],
                                                        3),
                     'load_average_1min': [ms[0]['load_average_1min'][0], ms[-1]['load_average_1min'][1]],
+                    'busy_fraction': round(sum(m['busy_fraction'] for m in ms) / len(ms), 3),
+                    'spread': round(max(m['runs_per_min'] for m in ms) / min(m['runs_per_min'] for m in ms) - 1, 3),
                     'measurements': ms}
     res['dask_ratio_2_over_1'] = round(res['dask_2_workers']['runs_per_min'] / res['dask_1_workers']['runs_per_min'],
                                        3)
@@ -264,11 +268,17 @@ def estimate(res: dict, workers: int = 100) -> dict:
     per_worker = 60.0 / t
     ideal = workers * per_worker
     worst = ideal * t / (t + lat)
+    # The committed study (docs/study): 3,600 runs of 10 s simulated in about an hour with 2 local workers (README).
+    committed_run_s = 60.0 * 60.0 * 2 / 3600
+    committed_rate = min(workers * 60.0 / committed_run_s, 60.0 * cap)
     return {'workers': workers, 'run_s_one_worker': round(t, 3), 'latency_s': round(lat, 4),
             'capacity_tasks_per_s': cap, 'runs_per_min': round(min(worst, 60.0 * cap), 0),
             'runs_per_min_ideal': round(ideal, 0), 'efficiency_latency_counted': round(t / (t + lat), 4),
-            'client_limit_workers': int(cap * t),
-            'committed_study_minutes': round(3600 * t / workers / 60.0, 1)}
+            'client_limit_workers': int(cap * t), 'committed_run_s': committed_run_s,
+            'committed_runs_per_min': round(committed_rate, 0),
+            'committed_study_minutes': round(3600 / committed_rate, 1),
+            'committed_100x_hours': round(360000 / committed_rate / 60.0, 1),
+            'committed_records_per_s': round(committed_rate / 60.0, 1)}
 
 
 # --------------------------------------------------------------------------- the page section
@@ -298,31 +308,45 @@ def page_section(r: dict) -> str:
                          f"{m['runs_per_min']:.1f} | {ratio:.2f} | {m['closed_loop_wall_s_median']:.2f} | "
                          f"{m['load_average_1min'][0]:.2f}, {m['load_average_1min'][1]:.2f} |")
     ratio = r['dask_ratio_2_over_1']
-    slower = d2['closed_loop_wall_s_median'] / d1['closed_loop_wall_s_median']
+    kinds = [k for k in ('dask', 'local') if f'{k}_1_workers' in r]
+    spread = max(r[f'{k}_{n}_workers']['spread'] for k in kinds for n in (1, 2))
+    busy = '; '.join(f"{'Dask' if k == 'dask' else 'local'} {r[f'{k}_1_workers']['busy_fraction']:.2f} with one "
+                     f"worker, {r[f'{k}_2_workers']['busy_fraction']:.2f} with two" for k in kinds)
     lines += ['', f"Ratio 2 workers / 1 worker on the cluster: **{ratio:.2f}** (target ≥ 1.8: "
-              + ('met' if ratio >= 1.8 else '**not met**') + '). '
-              f"The median closed-loop wall time of one run was {d1['closed_loop_wall_s_median']:.2f} s with one "
-              f"worker and {d2['closed_loop_wall_s_median']:.2f} s with two ({slower:.2f}×)"
-              + (': with two workers each run took longer, so the shortfall is the cores, not the scheduling: two '
-                 'workers, the client and the scheduler share the two cores of this machine with the other jobs '
-                 'on it (load average above), and a second worker does not get a core of its own.' if slower > 1.1
-                 else '.'), '',
+              + ('met' if ratio >= 1.8 else '**not met**') + ')'
+              + (f"; local processes {r['local_ratio_2_over_1']:.2f} in the same run" if 'local_ratio_2_over_1' in r
+                 else '') + '. '
+              f"The two measurements of one setting differ by up to {100 * spread:.0f} % and the closed-loop wall time "
+              f"of one run (median) was {d1['closed_loop_wall_s_median']:.2f} s in the 1-worker measurements against "
+              f"{d2['closed_loop_wall_s_median']:.2f} s in the 2-worker ones: the speed of this shared VM drifts with "
+              'the other jobs on it (load averages above), so one ratio carries that drift. What the scheduling '
+              'itself costs shows in the *busy fraction*, the share of the workers\' time spent inside closed '
+              f"loops (the runs' closed-loop wall times over workers × elapsed; the rest of a run, its draw and "
+              f"scenario, the metrics, is outside): {busy}.", '',
               f"Per-task cost of the path (a no-op task through the same backend, keys, window and record log): "
               f"**{lat['ms_per_task']:.2f} ms** per task with the study's window on one worker "
               f"({lat['tasks']} tasks, the round trip client → scheduler → worker → client and the record written), "
               f"and a capacity of **{cap['tasks_per_s']:.0f} records/s** with a window of {cap['window']} on two "
               f"workers ({cap['ms_per_task']:.2f} ms per task: client, scheduler and worker on these two cores).", '',
-              f"**Estimate for {e['workers']} workers** (`estimate` in bench/study_scaling.py): a run takes "
-              f"{e['run_s_one_worker']:.2f} s on one worker, so {e['workers']} workers want "
-              f"{e['workers'] / e['run_s_one_worker']:.0f} records/s, against a capacity of "
-              f"{e['capacity_tasks_per_s']:.0f}/s measured here (the scheduler alone handles thousands of tasks/s; "
-              f"the client's limit is reached near {e['client_limit_workers']} workers of this speed). The latency "
-              f"of a result is hidden by the queued runs; counted in full it would cost "
-              f"{100 * (1 - e['efficiency_latency_counted']):.2f} %. So about **{e['runs_per_min']:.0f} runs/min** "
-              f"({e['runs_per_min_ideal']:.0f} ideal), on cores as fast as this machine's were in this run; the "
-              f"committed 3,600-run study would take about {e['committed_study_minutes']:.1f} min of these "
-              f"{r['study']['duration_s']:g} s runs (its own runs are 10 s simulated, about 2.5× longer), and a "
-              '100× larger study scales linearly.',
+              f"**Estimate for {e['workers']} workers** (`estimate` in bench/study_scaling.py). Each worker is a "
+              'process of its own with its next run already queued on it (the window), so the workers do not wait '
+              'on one another and W workers make W / T runs per second as long as the client and the scheduler keep '
+              f"up; T = {e['run_s_one_worker']:.2f} s per run here (one worker, these "
+              f"{r['study']['duration_s']:g} s runs). {e['workers']} workers want "
+              f"{e['workers'] / e['run_s_one_worker']:.0f} records/s; the client and the scheduler took up to "
+              f"{e['capacity_tasks_per_s']:.0f}/s here while sharing two cores with the workers and other jobs (the "
+              'Dask documentation puts the overhead of a task at 200 µs to 1 ms, one to five thousand tasks/s for a '
+              'scheduler on a core of its own), so they would be the limit only beyond about '
+              f"{e['client_limit_workers']} workers of this run length. The latency of a result "
+              f"({1e3 * e['latency_s']:.1f} ms) is hidden by the queued runs; counted in full it would cost "
+              f"{100 * (1 - e['efficiency_latency_counted']):.1f} %. So: about **{e['runs_per_min']:.0f} runs/min** "
+              f"with {e['workers']} workers as fast as this machine's cores were in this run. For the committed "
+              f"study's runs (10 s simulated; 3,600 runs in about an hour on 2 workers, {e['committed_run_s']:.1f} s "
+              f"per run): about {e['committed_runs_per_min']:.0f} runs/min, the committed study in "
+              f"{e['committed_study_minutes']:.1f} min and one 100× larger (360,000 runs) in "
+              f"{e['committed_100x_hours']:.1f} h, at {e['committed_records_per_s']:.0f} records/s, within the "
+              'capacity measured here. Beyond the client\'s limit a task would have to carry several runs (not done: '
+              'one run per task keeps what a lost worker costs to one run).',
               END]
     return '\n'.join(lines)
 

@@ -164,7 +164,7 @@ def _run(args) -> int:
         print(f'vslam_study: results page {page}' + (f' (near-critical section from {critical[2]})'
                                                      if critical else ''), file=sys.stderr)
     _print_cells(aggregate(spec, runs), spec.critical)
-    failed = study.get('failed_runs', [])
+    failed = study.get('failed_runs', []) if not args.from_dir else []
     if failed:
         print(f"vslam_study: {len(failed)} runs failed, first: {failed[0]['run']}: {failed[0]['error']} (recorded "
               'in runs.jsonl; --retry-failed runs them again)', file=sys.stderr)
@@ -221,7 +221,7 @@ def _write_study(spec, runs: list[dict], out: Path, execution: dict | None = Non
     )
 
     cells = aggregate(spec, runs)
-    figures = _figures(spec, runs, out)
+    figures = _figures(spec, runs, out) if runs else []          # every run failed: nothing to draw
     study = {'spec': spec_dict(spec), 'cells': cells, 'figures': [p.name for p in figures],
              'machine': _machine()}
     if execution is not None:
