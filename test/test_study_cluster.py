@@ -163,3 +163,26 @@ def test_ctrl_c_cancels_the_cluster_tasks_and_the_study_resumes(cluster, local_s
                              capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0 and f'({len(before)} done before)' in resumed.stderr, resumed.stderr
     assert _by_key(_records(out)) == _by_key(_records(local_study))
+
+
+def test_workers_with_other_code_are_refused_at_start_up(cluster):
+    """The start-up check asks the real workers for their code (Client.run): a client whose code differs is refused
+    with one line naming a worker, before anything is submitted."""
+    from vslam_control.errors import ConfigError
+    from vslam_control.study_cluster import DaskCluster
+
+    addr, _, workers = cluster
+    backend = DaskCluster(addr)
+    ours = backend.fingerprint
+    backend.fingerprint = '0.0.0+not-this-code'
+    with pytest.raises(ConfigError) as exc:
+        backend.start()
+    text = str(exc.value)
+    assert '--scheduler' in text and 'tcp://127.0.0.1:' in text and ours in text and '\n' not in text
+    assert backend.client is None                                   # closed again
+    same = DaskCluster(addr)
+    same.start()                                                    # the same code: accepted
+    try:
+        assert same.workers
+    finally:
+        same.close()

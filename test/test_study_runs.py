@@ -260,3 +260,19 @@ def test_ctrl_c_leaves_a_resumable_log(tmp_path):
                            timeout=300)
     assert whole.returncode == 0, whole.stderr
     assert _by_key(TINY_SPEC, _lines(out / 'runs.jsonl')) == _by_key(TINY_SPEC, _lines(ref / 'runs.jsonl'))
+
+
+def test_a_second_ctrl_c_exits_at_once():
+    """The first SIGINT only asks the loop to stop (it cancels, keeps what arrived); a second one exits with 130 at
+    once, whatever the loop is waiting for."""
+    code = ('import os, signal, threading\n'
+            'from vslam_control.study_runs import _Stop\n'
+            'with _Stop() as stop:\n'
+            '    os.kill(os.getpid(), signal.SIGINT)\n'
+            '    assert stop.hit\n'
+            '    print("first", flush=True)\n'
+            '    os.kill(os.getpid(), signal.SIGINT)\n'
+            '    threading.Event().wait(60)\n'
+            'print("not reached", flush=True)\n')
+    proc = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 130 and proc.stdout == 'first\n' and 'interrupted again' in proc.stderr, proc.stderr
