@@ -131,7 +131,7 @@ def test_a_study_survives_a_lost_worker_with_every_run_once_and_the_local_record
     assert 'left the cluster' in err
     execution = json.loads((out / 'study.json').read_text())['execution']
     assert execution['workers_lost'] == 1 and execution['workers_seen'] == 2
-    sched.wait_for_line('Remove worker addr:', timeout=30)
+    sched.wait_for_line('Remove worker', timeout=30)
     suspicious = _on_scheduler(addr, lambda dask_scheduler: sum(p.suspicious
                                                                for p in dask_scheduler.task_prefixes.values()))
     assert suspicious >= 1                          # a run was in progress on the lost worker and was made again
