@@ -68,7 +68,8 @@ def real(reference, topic: str, k: int):
         reference['by_step'] = {}
         for name, msgtype, _, raw in reference['messages']:
             msg = TS.deserialize_cdr(raw, msgtype)
-            if hasattr(msg, 'header'):
+            # (/diagnostics has a writer per node, each reporting at stamp 0: no step key)
+            if hasattr(msg, 'header') and name != '/diagnostics':
                 assert (name, stamp_of(msg)) not in reference['by_step'], 'the reference has a duplicate stamp'
                 reference['by_step'][(name, stamp_of(msg))] = (msg, raw)
     assert (topic, k * STEP_NS) in reference['by_step'], f'no {topic} message at step {k}'

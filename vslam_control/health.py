@@ -56,6 +56,14 @@ class Finding:
     text: str
 
 
+def _count(v) -> int:
+    try:
+        x = float(v or 0)
+    except (TypeError, ValueError):
+        return 0
+    return int(x) if math.isfinite(x) else 0
+
+
 @dataclass(frozen=True)
 class Window:
     """What happened since the last periodic report: the status values at that report (None: none yet, every
@@ -66,9 +74,10 @@ class Window:
     reports: int = 0
 
     def delta(self, now: Mapping[str, object], key: str) -> int:
-        """Increase of the cumulative counter ``key`` over the window."""
-        before = 0 if self.start is None else int(self.start.get(key, 0) or 0)
-        return max(int(now.get(key, 0) or 0) - before, 0)
+        """Increase of the cumulative counter ``key`` over the window (a counter a node cannot measure is NaN:
+        the realtime simulator's stale commands with forward_command, whose commands carry no stamp; it counts 0)."""
+        before = 0 if self.start is None else _count(self.start.get(key, 0))
+        return max(_count(now.get(key, 0)) - before, 0)
 
     def drops(self, now: Mapping[str, object], key: str = 'drops') -> dict[str, int]:
         """Drops by 'topic:reason' over the window, from a status's drop summary (InputGate.summary)."""
