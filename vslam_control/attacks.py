@@ -55,7 +55,7 @@ ATTACKS: tuple[Attack, ...] = (
     Attack('outsider_detection_off', 'the outsider with far-future-stamped and invalid messages only (20 s ahead, '
            'off the step grid, negative, NaN, wrong frame), intrusion detection off',
            'every message dropped, no state moved: the run completes and equals the no-fault run to 1e-9',
-           kinds=('far_future', 'off_grid', 'negative', 'malformed', 'frame'),
+           kinds=('far_future', 'off_grid', 'negative', 'malformed', 'frame'), duration=3.0,
            run_args=('--set', '/**.intrusion_detection=false')),
     Attack('outsider_realtime', 'realtime: the outside node of the first row, from 2 s',
            'no outsider torque reaches the arm: the simulator holds it with its own safe torque; reported, exit 1',
