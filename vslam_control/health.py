@@ -179,16 +179,19 @@ def controller_conditions(now: Mapping) -> list[Finding]:
     return out
 
 
+def _counted(now: Mapping, w: Window, rows) -> list[Finding]:
+    """A finding per (counter, level, text with {n}) row whose counter rose over the window."""
+    return [Finding(level, text.format(n=n)) for key, level, text in rows if (n := w.delta(now, key))]
+
+
+CONTROLLER_COUNTERS = (
+    ('raw_nonfinite_torques', ERROR, 'non-finite torque on {n} steps: the fallback (gravity compensation and '
+                                     'damping) was sent'),
+    ('saturated_steps', WARN, 'torque saturated on {n} steps'))
+
+
 def controller_events(now: Mapping, w: Window) -> list[Finding]:
-    out = []
-    n = w.delta(now, 'raw_nonfinite_torques')
-    if n:
-        out.append(Finding(ERROR, f'non-finite torque on {n} steps: the fallback (gravity compensation and '
-                                  'damping) was sent'))
-    n = w.delta(now, 'saturated_steps')
-    if n:
-        out.append(Finding(WARN, f'torque saturated on {n} steps'))
-    return out
+    return _counted(now, w, CONTROLLER_COUNTERS)
 
 
 def controller_values(now: Mapping, w: Window) -> dict:
@@ -244,18 +247,15 @@ SIMULATOR_LIMITS = (('joint_limit_hits', 'joint-limit hits'), ('velocity_clamps'
                     ('torque_clamps', 'torque clamps'))
 
 
+SIMULATOR_COUNTERS = (
+    ('safe_hold_steps', ERROR, 'held the arm with its safe torque on {n} steps (command topic intruded or '
+                               'ambiguous)'),
+    ('deadline_misses', WARN, '{n} deadline misses'),
+    ('stale_command_steps', WARN, '{n} steps on a stale command'))
+
+
 def simulator_events(now: Mapping, w: Window) -> list[Finding]:
-    out = []
-    n = w.delta(now, 'safe_hold_steps')
-    if n:
-        out.append(Finding(ERROR, f'held the arm with its safe torque on {n} steps (command topic intruded or '
-                                  'ambiguous)'))
-    n = w.delta(now, 'deadline_misses')
-    if n:
-        out.append(Finding(WARN, f'{n} deadline misses'))
-    n = w.delta(now, 'stale_command_steps')
-    if n:
-        out.append(Finding(WARN, f'{n} steps on a stale command'))
+    out = _counted(now, w, SIMULATOR_COUNTERS)
     limits = [f'{d} {text}' for key, text in SIMULATOR_LIMITS if (d := w.delta(now, key))]
     if limits:
         out.append(Finding(WARN, 'limits enforced: ' + ', '.join(limits)))
