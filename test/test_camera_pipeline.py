@@ -206,7 +206,17 @@ def test_detector_fed_the_bags_images_publishes_the_recorded_landmarks(camera_ba
     params.write_text((bag / 'params.yaml').read_text())
     frames = bag_messages(bag, ('/camera/image_raw', '/camera/camera_info'))
     recorded = [msg for _, _, msg in bag_messages(bag, ('/landmarks',))]
+    info = next(raw for topic, raw, _ in frames if topic == '/camera/camera_info')
     with detector_alone(params) as (pubs, got, spin_until, _):
+        # A volatile camera_info can be lost while the detector's reader is still matching our writer (seen once: 20
+        # images and no camera_info arrived). A driver republishes it with every frame; here the first one is sent
+        # until the detector's status counts it, then the bag is streamed.
+        def info_arrived() -> bool:
+            if got['/detector/status'] and int(status(got['/detector/status'][-1]).get('camera_info_received', 0)) >= 1:
+                return True
+            pubs['/camera/camera_info'].publish(deserialize_message(info, CameraInfo))
+            return False
+        spin_until(info_arrived, what='the first camera_info to arrive')
         for i, (topic, raw, _) in enumerate(frames):
             pubs[topic].publish(deserialize_message(raw, Image if topic == '/camera/image_raw' else CameraInfo))
             if i % 20 == 19:     # a reliable publisher keeps 100 samples: let the detector catch up

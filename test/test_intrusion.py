@@ -109,11 +109,16 @@ def test_realtime_safe_mode_entry_is_an_error_on_diagnostics_at_once(results):
     ctl = sorted((b for b in r['heartbeats'] if b.node == 'controller_node'), key=lambda b: b.t_s)
     for t0, _ in intervals:
         first = next(b for b in ctl if b.t_s >= t0)
-        assert first.level == ERROR and first.message.startswith('safe mode'), first
+        assert first.level == ERROR and (first.message.startswith('safe mode') or 'intrusion' in first.message), first
         assert first.t_s - t0 <= dt, (first, t0)                      # within one control period (measured: 0)
+    # An intrusion is latched ERROR from the report that counts it. In realtime the count can reach a heartbeat a
+    # step or two before the safe-mode status it causes (3.548 s against a later entry in one loaded run), so from
+    # the first intrusion heartbeat on everything counts as inside.
+    t_intr = min([b.t_s for b in ctl if 'intrusion' in b.message] or [np.inf])
+    assert t_intr >= a.start_s, (t_intr, a.start_s)
     for b in ctl:
-        inside = any(s <= b.t_s < e for s, e in intervals)
-        assert (b.level == ERROR) == inside, (b, intervals)
+        inside = b.t_s >= t_intr or any(s <= b.t_s < e for s, e in intervals)
+        assert (b.level == ERROR) == inside, (b, intervals, t_intr)
     assert any(a.start_s <= b.t_s and 'intrusion' in b.message for b in ctl), [b.message for b in ctl]
     # About 1 Hz: the first status at or after each whole second is reported, and while the controller publishes
     # none (in loaded runs from about 3.9 s on: every input has the intruder as a second publisher, and before the
