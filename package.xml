@@ -19,6 +19,7 @@
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <depend>python3-numpy</depend>
+  <depend>python3-numba</depend>
   <depend>pinocchio</depend>
   <depend>python3-matplotlib</depend>
   <depend>python3-yaml</depend>

@@ -23,6 +23,7 @@ setup(
     install_requires=[
         'setuptools',
         'numpy>=1.24',
+        'numba>=0.60',
         'pin>=3.0',
         'matplotlib>=3.6',
         'pyyaml>=6',

@@ -361,7 +361,9 @@ def test_reset_restores_the_initial_hybrid_state():
 
 
 def test_scalar_warped_gradient_equals_the_array_formula(rng):
-    # The block-diagonal fast path of _warped_gradient against ψ(T) + k_h(ψ(T)·Ad_{X_e⁻¹}[u;0])[ψ_R(R_e); 0].
+    # The compiled warped gradient (kernels.law_warped_gradient) against ψ(T) + k_h(ψ(T)·Ad_{X_e⁻¹}[u;0])[ψ_R(R_e); 0]
+    # composed from ψ and Ad_{X_e⁻¹}[u;0] for block-diagonal G.
+    from vslam_control import kernels
     from vslam_control.control_laws import _g_matrix, _RotatedPhi, _warped_gradient
     from vslam_control.lie import random_rotation
 
@@ -371,5 +373,5 @@ def test_scalar_warped_gradient_equals_the_array_formula(rng):
         st = ev.load(random_rotation(rng), rng.normal(size=3))
         k_h, th = rng.normal() * 0.01, rng.uniform(-np.pi, np.pi)
         psi_t = ev.psi(st, np.sin(th), np.cos(th))
-        expected = psi_t + k_h * float(psi_t @ ev.u_body(st)) * np.r_[st.b0, np.zeros(3)]
+        expected = psi_t + k_h * float(psi_t @ ev.u_body(st)) * np.r_[st[kernels.S_B:kernels.S_B + 3], np.zeros(3)]
         np.testing.assert_allclose(_warped_gradient(ev, st, k_h, th), expected, rtol=1e-13, atol=1e-12)

@@ -18,7 +18,9 @@ Variants (``LawConfig.variant``):
 Every potential in this module is of the form Φ(X_θ X_e) with X_θ = (Rot(θ, u), 0), so a single
 evaluator (:class:`_RotatedPhi`) serves all variants. It writes Φ as a function of (sin θ, cos θ)
 through coefficients computed once per step by one small matrix product, which makes evaluating all
-N mode candidates in the jump test almost free (the step must run in a few tens of µs at 1 kHz).
+N mode candidates in the jump test almost free. The per-step arithmetic (the coefficients, Φ, ψ, the gradients and
+the whole law step) is compiled: ``kernels.law_*``; this module keeps the configuration, the design checks and the
+hybrid state.
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from vslam_control import kernels
 from vslam_control.errors import ConfigError
-from vslam_control.lie import ad_apply, adjoint_inverse_apply, cross3, hat, rot, rotation_angle, vex
+from vslam_control.lie import hat, rot, rotation_angle, vex
 
 FloatArray = np.ndarray
 
@@ -38,22 +41,6 @@ VARIANTS = ('warped', 'auxiliary', 'smooth', 'paper')
 DEFAULT_DELTA = {'warped': 10.0, 'auxiliary': 8.0, 'smooth': 10.0}
 _PARAM = 'controller_node.'
 _INV_SQRT3 = 1.0 / math.sqrt(3.0)
-
-
-# --------------------------------------------------------------------------- hot-path helpers
-def _adjoint_inverse_apply_pair(r: FloatArray, p: FloatArray, z1: FloatArray, z2: FloatArray) -> FloatArray:
-    """Rows Ad_{X⁻¹}z1 and Ad_{X⁻¹}z2 (a 2×6 array) from one matrix product (spec §1).
-
-    The columns ω₁, v₁ − p×ω₁, ω₂, v₂ − p×ω₂ are formed in scalar arithmetic: on 3-vectors one numpy call costs
-    more than the dozen flops it would do.
-    """
-    w0, w1, w2, v0, v1, v2 = z1.tolist()
-    a0, a1, a2, b0, b1, b2 = z2.tolist()
-    p0, p1, p2 = p.tolist()
-    m = np.array(((w0, v0 - (p1 * w2 - p2 * w1), a0, b0 - (p1 * a2 - p2 * a1)),
-                  (w1, v1 - (p2 * w0 - p0 * w2), a1, b1 - (p2 * a0 - p0 * a2)),
-                  (w2, v2 - (p0 * w1 - p1 * w0), a2, b2 - (p0 * a1 - p1 * a0))))
-    return (r.T @ m).T.reshape(2, 6)  # rows [Rᵀω₁, Rᵀ(v₁−p×ω₁)], [Rᵀω₂, Rᵀ(v₂−p×ω₂)]
 
 
 # --------------------------------------------------------------------------- configuration
@@ -141,12 +128,6 @@ def axis_in_world(g1: FloatArray, axis: FloatArray) -> FloatArray:
 
 
 # --------------------------------------------------------------------------- potentials (spec §7.3, §7.4)
-class _Loaded:
-    """Per-step quantities of X_e = (R_e, p_e) from which every Φ(X_θX_e), ψ(X_θX_e) follows (see _RotatedPhi)."""
-
-    __slots__ = ('b0', 'b1', 'b2', 'y9', 'c0', 'c1', 'c2', 'q', 'ql', 'rtu', 'rtul', 'rtg', 'd0', 'd1', 'd2', 'pp')
-
-
 class _RotatedPhi:
     """Φ(X_θX_e) and ψ(X_θX_e) for X_θ = (Rot(θ, u), 0) and a general symmetric G (spec §7.3, §7.4).
 
@@ -154,9 +135,10 @@ class _RotatedPhi:
     ψ(Z) = [ψ_R(R_Z) + g×q; g − R_Zᵀg + g₄q] with q = R_Zᵀp_Z, ψ_R(R) = 2vex(skew(G₁R)) (spec §7.3; the
     printed 2vex(skew((I−Rᵀ)G₁ + Rᵀp gᵀ)) rewritten with skew(G₁) = 0 and qgᵀ − gqᵀ = (g×q)^).
     With Rot = I + sû + (1−c)û² every term is affine in (s, c) = (sin θ, cos θ) with coefficients that
-    are linear in vec(R_e): one 12×9 matrix product per step (:meth:`load`) gives them all, and R_Zᵀp_Z =
-    R_eᵀp_e does not depend on θ. That is why evaluating all N jump candidates costs a few flops each
-    and the whole law runs in a few tens of µs (small numpy calls cost ~1 µs each).
+    are linear in vec(R_e): one 12×9 matrix product per step (:meth:`load`, kernels.law_load) gives them all, and
+    R_Zᵀp_Z = R_eᵀp_e does not depend on θ. That is why evaluating all N jump candidates costs a few flops each.
+    The constants are packed once into :attr:`c` (layout kernels.L_*), the per-step coefficients into an array of
+    kernels.LOADED_SIZE (layout kernels.S_*).
     """
 
     def __init__(self, g: FloatArray, u: FloatArray):
@@ -177,71 +159,51 @@ class _RotatedPhi:
             for blk, m in enumerate((e, self.uh @ e, self.uh2 @ e)):
                 lin[3 * blk : 3 * blk + 3, idx] = self.psi_r(m)
                 lin[9 + blk, idx] = np.trace(self.G1 @ m)
-        self._lin = lin
         # R_eᵀ[u, g, ûg, û²g]: R_Tᵀu = R_eᵀu and R_Tᵀg = R_eᵀ(g − sûg + (1−c)û²g)
-        self._w = np.column_stack((self.u, self.g, self.uh @ self.g, self.uh2 @ self.g))
+        w = np.column_stack((self.u, self.g, self.uh @ self.g, self.uh2 @ self.g))
+        c = np.zeros(kernels.L_PHI)
+        c[kernels.L_LIN:kernels.L_LIN + 108] = lin.ravel()
+        c[kernels.L_W:kernels.L_W + 12] = w.ravel()
+        c[kernels.L_G:kernels.L_G + 3] = self.g
+        c[kernels.L_G4], c[kernels.L_TRG1], c[kernels.L_COUPLED] = self.g4, self.tr_g1, float(self.coupled)
+        c[kernels.L_UH:kernels.L_UH + 9] = self.uh.ravel()
+        c[kernels.L_UH2:kernels.L_UH2 + 9] = self.uh2.ravel()
+        self.c = c
 
     def psi_r(self, r: FloatArray) -> FloatArray:
         """ψ_R(R) = 2vex(skew(G₁R)), the gradient of Φ_R (spec §7.3); valid for any 3×3 argument (linear)."""
         m = self.G1 @ r
         return vex(m - m.T)
 
-    def load(self, r: FloatArray, p: FloatArray) -> _Loaded:
-        """All θ-independent coefficients for X_e = (r, p)."""
-        st = _Loaded()
-        y = self._lin @ r.ravel()
-        st.b0, st.b1, st.b2 = y[0:3], y[3:6], y[6:9]
-        yl = y.tolist()
-        st.y9 = yl[0:9]                 # b0, b1, b2 as floats, for the scalar paths
-        st.c0, st.c1, st.c2 = yl[9:12]
-        rt = r.T
-        st.q = rt @ p  # R_Zᵀp_Z = R_eᵀp_e for every θ
-        st.ql = st.q.tolist()
-        rw = rt @ self._w
-        st.rtu = rw[:, 0]
-        st.rtul = st.rtu.tolist()
-        st.rtg = rw[:, 1:4]
-        if self.coupled:
-            pg = (p @ self._w[:, 1:4]).tolist()  # p·g, p·ûg, p·û²g
-            st.d0 = pg[0] - float(st.q @ self.g)  # p·g − p·(R_e g); pᵀ_T(I−R_T)g = d0 − s d1 + (1−c) d2
-            st.d1, st.d2 = pg[1], pg[2]
-        else:
-            st.d0 = st.d1 = st.d2 = 0.0
-        st.pp = 0.5 * self.g4 * float(p @ p)
+    def load(self, r: FloatArray, p: FloatArray) -> FloatArray:
+        """All θ-independent coefficients for X_e = (r, p) (kernels.law_load)."""
+        st = np.empty(kernels.LOADED_SIZE)
+        kernels.law_load(self.c, np.asarray(r, dtype=float), np.asarray(p, dtype=float), st)
         return st
 
-    def value(self, st: _Loaded, s, c):
+    def value(self, st: FloatArray, s, c):
         """Φ(X_θX_e) for (s, c) = (sin θ, cos θ), scalars or arrays (spec §7.3 expanded by Rodrigues)."""
-        omc = 1.0 - c
-        out = self.tr_g1 - st.c0 - s * st.c1 - omc * st.c2 + st.pp
-        if self.coupled:
-            out = out - (st.d0 - s * st.d1 + omc * st.d2)
-        return out
+        if np.ndim(s) == 0 and np.ndim(c) == 0:
+            return kernels.law_value(self.c, st, float(s), float(c))
+        s, c = np.broadcast_arrays(np.asarray(s, dtype=float), np.asarray(c, dtype=float))
+        out = np.empty(s.size)
+        kernels.law_values(self.c, st, np.ascontiguousarray(s).ravel(), np.ascontiguousarray(c).ravel(), out)
+        return out.reshape(s.shape)
 
-    def phi_r(self, st: _Loaded) -> float:
+    def phi_r(self, st: FloatArray) -> float:
         """Φ_R(R_e) = tr(G₁(I − R_e)) (spec §7.3), used by the warping θ_h = k_h Φ_R(R_e)."""
-        return self.tr_g1 - st.c0
+        return kernels.law_phi_r(self.c, st)
 
-    def rotation(self, s: float, c: float) -> FloatArray:
-        """Rot(θ, u) by Rodrigues from the precomputed û, û² (spec §1)."""
-        return np.eye(3) + s * self.uh + (1.0 - c) * self.uh2
-
-    def psi(self, st: _Loaded, s: float = 0.0, c: float = 1.0) -> FloatArray:
+    def psi(self, st: FloatArray, s: float = 0.0, c: float = 1.0) -> FloatArray:
         """ψ(X_θX_e) (spec §7.3; §7.4 ∇_{z_e}U = ψ(Z), no Ad factor, C6). θ = 0 gives ψ(X_e)."""
-        omc = 1.0 - c
         out = np.empty(6)
-        out[0:3] = st.b0 + s * st.b1 + omc * st.b2  # ψ_R(R_T)
-        out[3:6] = self.g4 * st.q
-        if self.coupled:
-            out[0:3] += cross3(self.g, st.q)
-            out[3:6] += self.g - st.rtg @ np.array((1.0, -s, omc))
+        kernels.law_psi(self.c, st, float(s), float(c), out)
         return out
 
-    def u_body(self, st: _Loaded) -> FloatArray:
+    def u_body(self, st: FloatArray) -> FloatArray:
         """w = Ad_{X_e⁻¹}[u; 0] = [R_eᵀu; −R_eᵀ(p_e×u)] = [R_eᵀu; (R_eᵀu)×q] (spec §7.4)."""
         out = np.empty(6)
-        out[0:3] = st.rtu
-        out[3:6] = cross3(st.rtu, st.q)
+        kernels.law_u_body(st, out)
         return out
 
 
@@ -275,27 +237,11 @@ def warped_potential(G, u, k_h: float, R: FloatArray, p: FloatArray) -> float:
     return float(ev.value(st, math.sin(th), math.cos(th)))
 
 
-def _warped_gradient(ev: _RotatedPhi, st: _Loaded, k_h: float, th: float) -> FloatArray:
-    # spec §7.3, general G: ∇U_h = ψ(T) + k_h (ψ(T)·Ad_{X_e⁻¹}[u;0]) [ψ_R(R_e); 0], since
-    # T⁻¹Ṫ = z_e + θ̇_h Ad_{X_e⁻¹}[u;0] and θ̇_h = k_h ψ_R(R_e)·ω_e. For block-diagonal G this is the
-    # printed [ψ_R(R_T) + k_h(ψ_R(R_T)·R_Tᵀu)ψ_R(R_e); g₄R_eᵀp_e] (the v-part of Ad_{X_e⁻¹}[u;0] ⊥ R_eᵀp_e).
-    if not ev.coupled:
-        # The same for block-diagonal G (the default) in scalar arithmetic: ψ(T) = [b0 + s b1 + (1−c) b2; g₄q]
-        # and Ad_{X_e⁻¹}[u;0] = [w; w×q], w = R_eᵀu, as in _RotatedPhi.psi and .u_body.
-        s, omc = math.sin(th), 1.0 - math.cos(th)
-        b00, b01, b02, b10, b11, b12, b20, b21, b22 = st.y9
-        q0, q1, q2 = st.ql
-        u0, u1, u2 = st.rtul
-        g4 = ev.g4
-        t0, t1, t2 = b00 + s * b10 + omc * b20, b01 + s * b11 + omc * b21, b02 + s * b12 + omc * b22
-        t3, t4, t5 = g4 * q0, g4 * q1, g4 * q2
-        coef = k_h * (t0 * u0 + t1 * u1 + t2 * u2
-                      + t3 * (u1 * q2 - u2 * q1) + t4 * (u2 * q0 - u0 * q2) + t5 * (u0 * q1 - u1 * q0))
-        return np.array((t0 + coef * b00, t1 + coef * b01, t2 + coef * b02, t3, t4, t5))
-    psi_t = ev.psi(st, math.sin(th), math.cos(th))
-    coef = k_h * float(psi_t @ ev.u_body(st))
-    psi_t[0:3] += coef * st.b0  # b0 = ψ_R(R_e)
-    return psi_t
+def _warped_gradient(ev: _RotatedPhi, st: FloatArray, k_h: float, th: float) -> FloatArray:
+    """∇U_h(X_e) for mode gain k_h at θ_h = ``th`` (spec §7.3, general G; kernels.law_warped_gradient)."""
+    out = np.empty(6)
+    kernels.law_warped_gradient(ev.c, st, float(k_h), float(th), out)
+    return out
 
 
 def warped_gradient(G, u, k_h: float, R: FloatArray, p: FloatArray) -> FloatArray:
@@ -665,8 +611,8 @@ class LawOutput:
 class TaskSpaceLaw:
     """Hybrid task-space law of spec §7: a_cmd = Ad_{X_e⁻¹}ż_d + ad_{z_r}z_e − ∇U_h(X_e) − K_d z_e.
 
-    Stateful only in the hybrid variable (mode h, and θ for the auxiliary variant). All constants
-    are precomputed here so that :meth:`step` does no allocation beyond a few 3-/6-vectors.
+    Stateful only in the hybrid variable (mode h, and θ for the auxiliary variant). All constants are packed here
+    into one array (kernels.L_*) for the compiled step, kernels.law_step.
     """
 
     def __init__(self, cfg: LawConfig | None = None, validate: bool = True):
@@ -695,6 +641,16 @@ class TaskSpaceLaw:
             self._home = int(np.argmin(np.abs(self._angles)))
         self._gamma = float(self.cfg.aux_gamma)
         self._k_theta = float(self.cfg.aux_k_theta)
+        modes = (np.asarray(self._k_list) if v == 'warped' else
+                 np.concatenate((self._angles, self._sin, self._cos, self._pen)) if v in ('auxiliary', 'paper')
+                 else np.zeros(0))
+        law = np.zeros(kernels.L_MODES - kernels.L_PHI)
+        law[0:6] = kd
+        law[6:13] = (float(self._ff), self._delta, self._gamma, self._k_theta, kernels.VARIANT_CODES[v],
+                     float(self.cfg.paper_printed_gradient), len(self._k_list if v == 'warped' else
+                                                                   self._angles if v in ('auxiliary', 'paper') else ()))
+        self._c = np.concatenate((self._ev.c, law, modes))
+        self._st = np.empty(kernels.LOADED_SIZE)
         self.reset()
 
     def reset(self, mode: int | None = None, theta: float | None = None) -> None:
@@ -738,71 +694,13 @@ class TaskSpaceLaw:
         zd_dot: FloatArray,
         dt: float,
     ) -> LawOutput:
-        """One control step (spec §7.5): errors, jump test first, then a_cmd; auxiliary θ flows over dt."""
-        ev = self._ev
-        rdt = R_d.T
-        r_e = rdt @ R  # spec §7.1: X_e = X_d⁻¹X
-        p_e = rdt @ (p - p_d)
-        if self._ff:  # spec §7.1: z_r = Ad_{X_e⁻¹}z_d; §7.2 also needs Ad_{X_e⁻¹}ż_d
-            z_r, zd_dot_r = _adjoint_inverse_apply_pair(r_e, p_e, z_d, zd_dot)
-        else:
-            z_r = adjoint_inverse_apply(r_e, p_e, z_d)
-        z_e = z - z_r
-        st = ev.load(r_e, p_e)
-        jumped = False
-        v = self._variant
-        if v == 'warped':
-            phi_r = ev.phi_r(st)
-            h = self._mode
-            th = self._k_list[h] * phi_r  # spec §7.3: θ_h = k_h Φ_R(R_e)
-            pot = ev.value(st, math.sin(th), math.cos(th))  # U_h = Φ(T)
-            best_u, best = pot, h
-            for i, k in enumerate(self._k_list):
-                if i != h:
-                    th_i = k * phi_r
-                    u_i = ev.value(st, math.sin(th_i), math.cos(th_i))
-                    if u_i < best_u:
-                        best_u, best = u_i, i
-            if pot - best_u >= self._delta:  # spec §7.3 jump set: U_h − min U_h' ≥ δ → h⁺ = argmin
-                h, jumped, pot = best, True, best_u
-                self._mode = h
-                th = self._k_list[h] * phi_r
-            grad = _warped_gradient(ev, st, self._k_list[h], th)
-        elif v == 'smooth':
-            th = 0.0
-            pot = ev.value(st, 0.0, 1.0)  # Φ(X_e)
-            grad = ev.psi(st)  # ψ(X_e), spec §7.3
-        elif v == 'auxiliary':
-            th = self._theta
-            pot = ev.value(st, math.sin(th), math.cos(th)) + 0.5 * self._gamma * th * th  # spec §7.4
-            u_all = ev.value(st, self._sin, self._cos) + self._pen
-            best = int(np.argmin(u_all))
-            if pot - u_all[best] >= self._delta:  # jump θ⁺ = argmin_{θ'∈Θ} U(X_e, θ')
-                th, jumped, pot = float(self._angles[best]), True, float(u_all[best])
-                self._mode = best
-            grad = ev.psi(st, math.sin(th), math.cos(th))  # ∇_{z_e}U = ψ(Z), no Ad factor (C6)
-            dtheta = float(grad @ ev.u_body(st)) + self._gamma * th  # ∂_θU = ψ(Z)·Ad_{Z⁻¹}[u;0] + γθ
-            self._theta = th - dt * self._k_theta * dtheta  # θ̇ = −k_θ∂_θU, explicit Euler
-        else:  # paper, eqs. (21)-(24) on a finite grid, ḣ = 0, γ = 0
-            u_all = ev.value(st, self._sin, self._cos)
-            h = self._mode
-            best = int(np.argmin(u_all))
-            if u_all[h] - u_all[best] >= self._delta:
-                h, jumped = best, True
-                self._mode = h
-            th = float(self._angles[h])
-            self._theta = th
-            pot = float(u_all[h])
-            s, c = float(self._sin[h]), float(self._cos[h])
-            grad = ev.psi(st, s, c)  # exact ψ(X_hX_e) (C6)
-            if self.cfg.paper_printed_gradient:
-                r_h = ev.rotation(s, c)  # printed AD_{X_h}^{-T} = blockdiag(R_h, R_h), eq. (22)
-                grad = np.concatenate((r_h @ grad[0:3], r_h @ grad[3:6]))
-        # spec §7.2: a_cmd = Ad_{X_e⁻¹}ż_d + ad_{z_r}z_e − ∇U_h(X_e) − K_d z_e
-        a_cmd = -grad - self._kd * z_e
-        if self._ff:
-            a_cmd += zd_dot_r + ad_apply(z_r, z_e)
-        return LawOutput(a_cmd, float(pot), self._mode, jumped, r_e, p_e, z_e, th)
+        """One control step (spec §7.5): errors, jump test first, then a_cmd; auxiliary θ flows over dt
+        (kernels.law_step)."""
+        a_cmd, r_e, p_e, z_e = np.empty(6), np.empty((3, 3)), np.empty(3), np.empty(6)
+        pot, mode, jumped, th, theta = kernels.law_step(self._c, self._st, R, p, z, R_d, p_d, z_d, zd_dot, float(dt),
+                                                        self._mode, self._theta, a_cmd, r_e, p_e, z_e)
+        self._mode, self._theta = mode, theta
+        return LawOutput(a_cmd, pot, mode, jumped, r_e, p_e, z_e, th)
 
 
 __all__ = [

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
 from .control_laws import LawConfig, TaskSpaceLaw
 from .robot import Friction, Kinematics, RobotModel
 from .trajectory import SquareTrajectory
@@ -83,15 +84,10 @@ def damped_pinv_solve(J: np.ndarray, b: np.ndarray, threshold: float, lambda_max
     """
     square = J.shape[0] == J.shape[1]
     if square:
-        try:
-            j_inv = np.linalg.inv(J)
-        except np.linalg.LinAlgError:
-            j_inv = None
-        if j_inv is not None:
-            f = j_inv.ravel()
-            bound_sq = f @ f          # ‖J⁻¹‖_F², so σ_min ≥ 1/sqrt(bound_sq)
-            if bound_sq * threshold * threshold <= 1.0:
-                return j_inv @ b, 1.0 / math.sqrt(bound_sq)
+        x = np.empty(J.shape[0])
+        bound_sq = kernels.inverse_solve(J, b, x)      # ‖J⁻¹‖_F² (inf: singular), so σ_min ≥ 1/sqrt(bound_sq)
+        if bound_sq * threshold * threshold <= 1.0:
+            return x, 1.0 / math.sqrt(bound_sq)
     jjt = J @ J.T
     s2_min = max(float(np.linalg.eigvalsh(jjt)[0]), 0.0)
     s_min = math.sqrt(s2_min)
@@ -112,6 +108,7 @@ class TaskSpaceController:
         self.cfg = cfg
         self.friction = friction
         self.tau_max = robot.tau_max
+        self._fc = np.vstack((friction.viscous, friction.coulomb, robot.tau_max))    # kernels.computed_torque
         self.q_hold: np.ndarray | None = None
         self.holding = cfg.startup_hold
         self.hold_started: float | None = None     # set at the first step: the start-up hold begins there
@@ -210,14 +207,16 @@ class TaskSpaceController:
                     self.hold_release_time = t
         safe = force_safe or estimate_age_s > cfg.estimate_timeout_s
         law_state = None                   # (mode, θ) before the law's step, to undo it if its torque is unusable
+        tau = np.empty(len(q))
         if safe:
-            tau = self._fallback(q, dq) + self.friction.torque(dq)
+            within = kernels.computed_torque(self._fallback(q, dq), dq, self._fc, self.friction.velocity_scale, tau)
             potential, mode, jumped, applied = math.nan, self.law.mode, False, 'safe'
         elif self.holding:
             # Joint-space hold with gravity compensation: q̈* = ω²(q_hold − q) − 2ωq̇ (critically damped).
             w = cfg.hold_bandwidth
             ddq = w * w * (self.q_hold - q) - 2.0 * w * dq
-            tau = self.robot.rnea(q, dq, ddq) + self.friction.torque(dq)
+            within = kernels.computed_torque(self.robot.rnea(q, dq, ddq), dq, self._fc, self.friction.velocity_scale,
+                                             tau)
             potential, mode, jumped, applied = math.nan, self.law.mode, False, 'hold'
         else:
             if kin is None:
@@ -233,10 +232,11 @@ class TaskSpaceController:
             except np.linalg.LinAlgError:  # a non-finite J (q not finite): the eigenvalues do not converge
                 ddq = np.full(len(q), math.nan)
             # A non-finite a_cmd or q̈* reaches τ (0·NaN = NaN in every product): τ is the one value to check.
-            tau = self.robot.rnea(q, dq, ddq) + self.friction.torque(dq)   # spec §8
+            within = kernels.computed_torque(self.robot.rnea(q, dq, ddq), dq, self._fc,   # spec §8
+                                             self.friction.velocity_scale, tau)
             potential, mode, jumped, applied = out.potential, out.mode, out.jumped, 'law'
         nonfinite = saturated = False
-        if not (np.abs(tau) <= self.tau_max).all():       # fails for NaN too: one test for the common case
+        if not within:                                    # |τ| ≤ τ_max fails for NaN too: one test for the common case
             nonfinite = not np.isfinite(tau).all()
             if nonfinite:                  # counted on the raw torque, before it is replaced or clipped
                 self.raw_nonfinite_count += 1

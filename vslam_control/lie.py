@@ -4,7 +4,8 @@ Twist ordering in this package is always z = [ω; v] (spec §1). Pinocchio order
 motions as [v; ω]; :func:`swap_twist` is the one and only place where the two
 orderings are converted.
 
-SO(3)/SE(3) exp/log come from Pinocchio. SLAM_n(3) has no library
+Exp, J_l and the SE(3) exponential of the per-step path are the compiled kernels (kernels.so3_exp, ...); the
+other SO(3)/SE(3) maps (log, Rot(θ, u) for design-time geometry, rpy) come from Pinocchio. SLAM_n(3) has no library
 implementation, so it is written here, stored as (R, p, η) with η of shape
 3×n and never as a dense (n+4)×(n+4) matrix on the per-step path. The dense
 forms (:meth:`SlamState.matrix`, :func:`algebra_matrix`, :func:`upsilon`) exist
@@ -19,30 +20,30 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from vslam_control import kernels
+
 FloatArray = np.ndarray
 
 
 # --------------------------------------------------------------------------- twist ordering
 def swap_twist(x: FloatArray) -> FloatArray:
-    """Convert between Pinocchio's [v; ω] and this package's [ω; v] (spec §1, S = Sᵀ = S⁻¹).
+    """Convert between Pinocchio's [v; ω] and this package's [ω; v] (spec §1, S = Sᵀ = S⁻¹; kernels.swap_twist).
 
     Works on the leading axis, so it converts a 6-vector or the rows of a 6×n Jacobian.
     The map is an involution: the same call converts in both directions.
     """
     x = np.asarray(x)
-    return np.concatenate((x[3:6], x[0:3]), axis=0)
+    out = np.empty_like(x)
+    kernels.swap_twist(x, out)
+    return out
 
 
 # --------------------------------------------------------------------------- SO(3)
 def cross3(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a × b for two 3-vectors.
-
-    np.cross is generic over broadcasting and axes and costs ~20 µs per call in numpy 2.x; the
-    1 kHz loops call this several times per step.
-    """
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0))
+    """a × b for two 3-vectors (kernels.cross3_into; np.cross is generic over broadcasting and slow on one pair)."""
+    out = np.empty(3)
+    kernels.cross3_into(np.asarray(a, dtype=float), np.asarray(b, dtype=float), out)
+    return out
 
 
 def hat(w: FloatArray) -> FloatArray:
@@ -61,8 +62,10 @@ def skew_part(a: FloatArray) -> FloatArray:
 
 
 def exp_so3(w: FloatArray) -> FloatArray:
-    """Exp: so(3) → SO(3)."""
-    return pin.exp3(np.asarray(w, dtype=float))
+    """Exp: so(3) → SO(3), Exp ω = I + (sinθ/θ) ω̂ + ((1−cosθ)/θ²) ω̂² (spec §1; kernels.so3_exp)."""
+    out = np.empty((3, 3))
+    kernels.so3_exp(np.asarray(w, dtype=float), out)
+    return out
 
 
 def log_so3(r: FloatArray) -> FloatArray:
@@ -71,16 +74,16 @@ def log_so3(r: FloatArray) -> FloatArray:
 
 
 def rot(theta: float, axis: FloatArray) -> FloatArray:
-    """Rot(θ, u) = I + sinθ û + (1−cosθ)û², for a unit axis u (spec §1)."""
+    """Rot(θ, u) = I + sinθ û + (1−cosθ)û², for a unit axis u (spec §1), by Pinocchio: design-time geometry (jump
+    candidates, critical points) and the study's draws, not the per-step path (that is :func:`exp_so3`)."""
     return pin.exp3(float(theta) * np.asarray(axis, dtype=float))
 
 
 def left_jacobian_so3(w: FloatArray) -> FloatArray:
-    """J_l(ω) = I + (1−cosθ)/θ² ω̂ + (θ−sinθ)/θ³ ω̂² (spec §2).
-
-    Pinocchio's Jexp3 is the right Jacobian J_r(ω) = J_l(ω)ᵀ.
-    """
-    return pin.Jexp3(np.asarray(w, dtype=float)).T
+    """J_l(ω) = I + (1−cosθ)/θ² ω̂ + (θ−sinθ)/θ³ ω̂² (spec §2; kernels.so3_left_jacobian). J_r(ω) = J_l(ω)ᵀ."""
+    out = np.empty((3, 3))
+    kernels.so3_left_jacobian(np.asarray(w, dtype=float), out)
+    return out
 
 
 def rotation_angle(r: FloatArray) -> float:
@@ -137,9 +140,10 @@ def rotation_as_sent(r: FloatArray) -> FloatArray:
 
 # --------------------------------------------------------------------------- SE(3), [ω; v] ordering
 def se3_exp(z: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """exp of a body twist z = [ω; v]: returns (Exp ω, J_l(ω) v)."""
-    m = pin.exp6(swap_twist(z))
-    return m.rotation, m.translation
+    """exp of a body twist z = [ω; v]: returns (Exp ω, J_l(ω) v) (spec §2; kernels.se3_exp)."""
+    r, p = np.empty((3, 3)), np.empty(3)
+    kernels.se3_exp(np.asarray(z, dtype=float), r, p)
+    return r, p
 
 
 def se3_log(r: FloatArray, p: FloatArray) -> FloatArray:
@@ -165,9 +169,11 @@ def adjoint(r: FloatArray, p: FloatArray) -> FloatArray:
 
 
 def adjoint_inverse_apply(r: FloatArray, p: FloatArray, z: FloatArray) -> FloatArray:
-    """Ad_{X⁻¹} z = [Rᵀω; Rᵀ(v − p×ω)] without forming the 6×6 matrix (spec §1)."""
-    w = z[0:3]
-    return np.concatenate((r.T @ w, r.T @ (z[3:6] - cross3(p, w))))
+    """Ad_{X⁻¹} z = [Rᵀω; Rᵀ(v − p×ω)] without forming the 6×6 matrix (spec §1; kernels.adjoint_inverse_apply)."""
+    out = np.empty(6)
+    kernels.adjoint_inverse_apply(np.asarray(r, dtype=float), np.asarray(p, dtype=float), np.asarray(z, dtype=float),
+                                  out)
+    return out
 
 
 def ad(z: FloatArray) -> FloatArray:
@@ -181,17 +187,10 @@ def ad(z: FloatArray) -> FloatArray:
 
 
 def ad_apply(z: FloatArray, y: FloatArray) -> FloatArray:
-    """ad_z y = [ω×ω_y; v×ω_y + ω×v_y] without forming the matrix."""
-    w0, w1, w2, v0, v1, v2 = z.tolist()
-    a0, a1, a2, b0, b1, b2 = y.tolist()
-    return np.array((
-        w1 * a2 - w2 * a1,
-        w2 * a0 - w0 * a2,
-        w0 * a1 - w1 * a0,
-        v1 * a2 - v2 * a1 + w1 * b2 - w2 * b1,
-        v2 * a0 - v0 * a2 + w2 * b0 - w0 * b2,
-        v0 * a1 - v1 * a0 + w0 * b1 - w1 * b0,
-    ))
+    """ad_z y = [ω×ω_y; v×ω_y + ω×v_y] without forming the matrix (kernels.ad_apply)."""
+    out = np.empty(6)
+    kernels.ad_apply(np.asarray(z, dtype=float), np.asarray(y, dtype=float), out)
+    return out
 
 
 def se3_matrix(r: FloatArray, p: FloatArray) -> FloatArray:

@@ -26,9 +26,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import kernels
 from .errors import ConfigError
-from .estimator import SlamEstimator, column_index
-from .lie import SlamState, cross3, exp_so3, hat, left_jacobian_so3, rot, se3_exp
+from .estimator import SlamEstimator
+from .lie import SlamState, hat, rot
 
 VARIANTS = ('hybrid', 'continuous', 'paper')
 FRAME_ORIGINS = ('anchor_centroid', 'base')
@@ -134,11 +135,6 @@ def anchor_geometry(a: np.ndarray, k_a: np.ndarray, d: np.ndarray, k_d: np.ndarr
     return _AnchorGeometry(c, lam, cand_r, cand_t, delta_o, gap, enabled, rho)
 
 
-def _vex_skew(c: np.ndarray) -> np.ndarray:
-    """vex(skew(C)) = ½[C₃₂−C₂₃, C₁₃−C₃₁, C₂₁−C₁₂]."""
-    return 0.5 * np.array([c[2, 1] - c[1, 2], c[0, 2] - c[2, 0], c[1, 0] - c[0, 1]])
-
-
 def _error_potential(r_e: np.ndarray, p_e: np.ndarray, a: np.ndarray, k_a: np.ndarray, d: np.ndarray,
                      k_d: np.ndarray) -> float:
     """U(X̃) = ½ tr((I−X̃)A(I−X̃)ᵀ) restricted to anchors and directions (spec §3)."""
@@ -198,14 +194,16 @@ def validate_observer_config(cfg: ObserverConfig) -> _AnchorGeometry | None:
 def measurement_potential(s: SlamState, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> float:
     """U = ½ Σ k ‖r − X̂b‖² from measurements only (spec §3, C3).
 
-    ``cols``: state columns of the visible map landmarks, ``y`` (3,k) their body-frame measurements, weight k_i
-    each; anchors ``a`` (m,3) seen as ``b_anchor`` (m,3), weights ``k_a``; directions ``d`` seen as ``b_dir``.
+    ``cols``: state columns (integers) of the visible map landmarks, ``y`` (3,k) their body-frame measurements,
+    weight k_i each; anchors ``a`` (m,3) seen as ``b_anchor`` (m,3), weights ``k_a``; directions ``d`` seen as
+    ``b_dir`` (kernels.measurement_potential).
     """
-    e_map = s.eta[:, cols] - s.p[:, None] - s.R @ y
-    e_anc = a - s.p - b_anchor @ s.R.T
-    e_dir = d - b_dir @ s.R.T
-    return 0.5 * float(k_i * np.sum(e_map * e_map) + np.sum(k_a * np.sum(e_anc * e_anc, axis=1))
-                       + np.sum(k_d * np.sum(e_dir * e_dir, axis=1)))
+    return kernels.measurement_potential(s.R, s.p, s.eta, np.asarray(cols, dtype=np.int64), _f64(y), float(k_i),
+                                         _f64(a), _f64(b_anchor), _f64(k_a), _f64(d), _f64(b_dir), _f64(k_d))
+
+
+def _f64(x) -> np.ndarray:
+    return np.asarray(x, dtype=float)
 
 
 def correction_origin(cfg: ObserverConfig) -> np.ndarray:
@@ -256,8 +254,8 @@ class VslamObserver(SlamEstimator):
         super().__init__(R0, p0, anchor_pos, cfg.directions)
         self._geometry_cache: dict[tuple[tuple[int, ...], int], _AnchorGeometry] = {}
         axis = np.asarray(cfg.paper_jump_axis, dtype=float)
-        self._paper_candidates = [rot(q * cfg.paper_jump_angle, axis / np.linalg.norm(axis))
-                                  for q in range(1, cfg.paper_jump_count + 1)]
+        self._paper_candidates = np.array([rot(q * cfg.paper_jump_angle, axis / np.linalg.norm(axis))
+                                           for q in range(1, cfg.paper_jump_count + 1)]).reshape(-1, 3, 3)
         self._t_last: float | None = None
         self._jump_set: tuple | None = None       # the visible anchor ids and direction count of the last frame
         self._jump_set_since = -math.inf          # when that set appeared (-inf: the first set needs no dwell)
@@ -290,11 +288,11 @@ class VslamObserver(SlamEstimator):
 
     # ------------------------------------------------------------------ flow
     def propagate(self, z: np.ndarray, dt: float) -> None:
-        """X̂ ← X̂ exp(dt V(ω, v, 0)): exact for a body twist held over dt (spec §4)."""
-        dr, dp = se3_exp(dt * z)
+        """X̂ ← X̂ exp(dt V(ω, v, 0)): exact for a body twist held over dt (spec §4; kernels.observer_propagate)."""
         s = self.state
-        s.p = s.p + s.R @ dp
-        s.R = s.R @ dr
+        r, p = np.empty((3, 3)), np.empty(3)
+        kernels.observer_propagate(s.R, s.p, z, float(dt), r, p)
+        s.R, s.p = r, p
 
     def correct(self, t: float, ids: np.ndarray, points: np.ndarray,
                 directions: np.ndarray | None = None) -> CorrectionReport:
@@ -318,10 +316,7 @@ class VslamObserver(SlamEstimator):
             cols[new] = self._append_landmarks(map_ids[new])
             init = s.p[:, None] + s.R @ y[:, new]
             s.eta = np.hstack((s.eta, init))
-        n_cols = len(cols)
-        cols = column_index(cols)          # all landmarks in view, in order: views instead of gathered copies
-
-        n_vis = n_cols
+        n_vis = len(cols)
         k_i = (cfg.k_map / n_vis if cfg.normalise_map_weights else cfg.k_map) if n_vis else 0.0
         k_a = np.full(len(a), cfg.k_anchor)
         k_d = np.full(len(d), cfg.k_direction)
@@ -362,10 +357,13 @@ class VslamObserver(SlamEstimator):
                     gain_scale = 0.999 * cfg.stability_margin * n_sub / (dt * k_o * rho)
                     k_o *= gain_scale
                     self.gain_clamps += 1
-        h = dt / n_sub
-        frame = (k_a @ a, float(np.sum(k_a)), (b_anchor.T * k_a) @ a + (b_dir.T * k_d) @ d, k_a @ b_anchor)
-        for _ in range(n_sub if dt > 0 else 0):
-            self._flow_step(h, k_o, cols, y, k_i, frame)
+        if dt > 0:
+            # The frame's anchor and direction sums of §4 (kernels.observer_flow): s_a = Σk_j a_j, Σk_j,
+            # B = Σ k_j b_j a_jᵀ + Σ k_l b_l d_lᵀ, Σ k_j b_j.
+            s.R = s.R.copy()                       # the flow updates R̂, p̂ and η̂ in place (p̂, η̂ are this frame's)
+            kernels.observer_flow(s.R, s.p, s.eta, cols, y, float(k_i), k_a @ a, float(np.sum(k_a)),
+                                  (b_anchor.T * k_a) @ a + (b_dir.T * k_d) @ d, k_a @ b_anchor, dt / n_sub, float(k_o),
+                                  n_sub)
 
         s.p = s.p + origin
         s.eta = s.eta + origin[:, None]
@@ -377,28 +375,6 @@ class VslamObserver(SlamEstimator):
         return report
 
     # ------------------------------------------------------------------ internals
-    def _flow_step(self, h, k_o, cols, y, k_i, frame: tuple) -> None:
-        """One exact step X̂ ← exp(−hΔ) X̂, Δ = −k_o Υ(M), so that X̃⁺ = X̃ exp(hΔ) (spec §4)."""
-        s = self.state
-        r, p = s.R, s.p
-        s_a, k_sum, b_mat, kb = frame
-        # Anchor and direction sums of §4 in closed form (no per-anchor work): with ε_j = a_j − p̂ − R̂b_j,
-        # Σ k_j a_j × ε_j = −s_a × p̂ − 2 vex(skew(R̂B)), B = Σ k_j b_j a_jᵀ; directions likewise.
-        w_delta = 0.5 * k_o * (cross3(s_a, p) + 2.0 * _vex_skew(r @ b_mat))      # ω_Δ (spec §4)
-        v_delta = -k_o * (s_a - k_sum * p - r @ kb)
-        has_map = isinstance(cols, slice) or len(cols) > 0
-        if has_map:
-            eps_map = s.eta[:, cols] - p[:, None] - r @ y                  # ε_i (spec §3), (3, k)
-            v_delta = v_delta - (k_o * k_i) * eps_map.sum(axis=1)
-        w_step = -h * w_delta
-        jl = left_jacobian_so3(w_step)
-        r_c = exp_so3(w_step)
-        s.R = r_c @ r
-        s.p = r_c @ p - h * (jl @ v_delta)
-        s.eta = r_c @ s.eta
-        if has_map:
-            s.eta[:, cols] -= (h * k_o * k_i) * (jl @ eps_map)           # ξ_Δ,i = k_o k_i ε_i
-
     def _geometry(self, key_ids: tuple[int, ...], n_dir: int, a, k_a, d, k_d) -> _AnchorGeometry:
         """§6 constants for the visible anchor set, cached by set (spec §12)."""
         key = (tuple(sorted(key_ids)), n_dir)
@@ -411,28 +387,24 @@ class VslamObserver(SlamEstimator):
 
     @staticmethod
     def _potential(s: SlamState, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> float:
-        return measurement_potential(s, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
+        return kernels.measurement_potential(s.R, s.p, s.eta, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
 
     def _hybrid_jump(self, u0, geom: _AnchorGeometry, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> bool:
         """Jump to the best rigid rotation of the whole estimated scene about c if it lowers U by δ_o (§6)."""
         s = self.state
-        # Map residuals are invariant under a rigid motion of the whole scene, so only anchors/directions change;
-        # the three candidates are evaluated together: R̂_j = R_jᵀR̂, p̂_j = R_jᵀ(p̂ − t_j).
-        rct = geom.candidates_R.transpose(0, 2, 1)                          # R_jᵀ, (3,3,3)
-        r_hat = rct @ s.R
-        p_hat = (rct @ (s.p - geom.candidates_t)[:, :, None])[:, :, 0]     # (3,3)
-        e_anc = a - p_hat[:, None, :] - b_anchor @ r_hat.transpose(0, 2, 1)  # (3,m,3)
-        e_dir = d - b_dir @ r_hat.transpose(0, 2, 1)                          # (3,l,3)
-        u_j = 0.5 * ((e_anc * e_anc).sum(axis=2) @ k_a + (e_dir * e_dir).sum(axis=2) @ k_d)
-        u_map = 0.5 * k_i * float(np.sum((s.eta[:, cols] - s.p[:, None] - s.R @ y) ** 2))
+        # The candidates R̂_j = R_jᵀR̂, p̂_j = R_jᵀ(p̂ − t_j), evaluated together (kernels.jump_potentials).
+        u_j = np.empty(len(geom.candidates_R))
+        u_map = kernels.jump_potentials(s.R, s.p, s.eta, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d,
+                                        geom.candidates_R, geom.candidates_t, u_j)
         best_j = int(np.argmin(u_j))
         if u0 - (u_map + float(u_j[best_j])) < geom.delta_o:
             return False
         rj, tj = geom.candidates_R[best_j], geom.candidates_t[best_j]
         # X̂⁺ = X_j⁻¹ X̂ = Ψ(R_jᵀR̂, R_jᵀ(p̂ − t_j), R_jᵀ(η̂_i − t_j))  (spec §6)
-        s.R = r_hat[best_j]
-        s.p = p_hat[best_j]
-        s.eta = rj.T @ (s.eta - tj[:, None])
+        r, p, eta = np.empty((3, 3)), np.empty(3), np.empty_like(s.eta)
+        kernels.rigid_inverse_apply(rj, tj, s.R, s.p, r, p)
+        kernels.rigid_inverse_apply_map(rj, tj, s.eta, eta)
+        s.R, s.p, s.eta = r, p, eta
         self.jumps += 1
         return True
 
@@ -442,10 +414,10 @@ class VslamObserver(SlamEstimator):
         With landmark-only measurements U_q = U for every q, so this never fires (spec §5.2, C2).
         """
         s = self.state
+        u_q = np.empty(len(self._paper_candidates))
+        kernels.paper_jump_potentials(s.R, s.p, s.eta, cols, y, k_i, self._paper_candidates, u_q)
         best_u, best_r = math.inf, None
-        for rq in self._paper_candidates:
-            e = rq @ s.eta[:, cols] - rq @ s.p[:, None] - (rq @ s.R) @ y
-            uq = 0.5 * k_i * float(np.sum(e * e))
+        for rq, uq in zip(self._paper_candidates, u_q.tolist()):
             if uq < best_u:
                 best_u, best_r = uq, rq
         if best_r is None or u0 - best_u < self.cfg.paper_delta:

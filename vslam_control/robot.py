@@ -1,7 +1,7 @@
 """Typed, ROS-free wrapper over Pinocchio for the manipulator carrying the camera (math spec §8).
 
 Everything this module returns uses the package's twist ordering z = [ω; v] (spec §1) and the LOCAL (body)
-frame of the camera. Pinocchio orders motions [v; ω]; the conversion is done only with :func:`lie.swap_twist`.
+frame of the camera. Pinocchio orders motions [v; ω]; the conversion is done only with :func:`kernels.swap_twist`.
 
 The wrapper owns one ``pin.Model`` and one ``pin.Data``. The methods are called at 1 kHz by the simulator and the
 controller, so each does the minimum number of Pinocchio passes (one forward-kinematics pass in
@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from vslam_control import lie
+from vslam_control import kernels, lie
 from vslam_control.errors import ConfigError
 
 FloatArray = np.ndarray
@@ -50,8 +50,10 @@ class Friction:
     velocity_scale: float  # rad/s
 
     def torque(self, dq: FloatArray) -> FloatArray:
-        """τ_f = viscous·q̇ + coulomb·tanh(q̇ / velocity_scale), elementwise."""
-        return self.viscous * dq + self.coulomb * np.tanh(dq / self.velocity_scale)
+        """τ_f = viscous·q̇ + coulomb·tanh(q̇ / velocity_scale), elementwise (kernels.friction_torque)."""
+        out = np.empty(len(dq))
+        kernels.friction_torque(self.viscous, self.coulomb, self.velocity_scale, dq, out)
+        return out
 
 
 @dataclass
@@ -175,14 +177,9 @@ class RobotModel:
         x = pin.updateFramePlacement(model, data, fid)
         a = pin.getFrameAcceleration(model, data, fid, pin.LOCAL)  # read right after FK (spec §8)
         pin.computeJointJacobians(model, data)
-        j = lie.swap_twist(pin.getFrameJacobian(model, data, fid, pin.LOCAL))
-        return Kinematics(
-            R=np.array(x.rotation),
-            p=np.array(x.translation),
-            J=j,
-            jdot_dq=lie.swap_twist(a.vector),
-            z=j @ dq,
-        )
+        j, jdot_dq, z = np.empty((6, self.nv)), np.empty(6), np.empty(6)
+        kernels.camera_kinematics(pin.getFrameJacobian(model, data, fid, pin.LOCAL), a.vector, dq, j, jdot_dq, z)
+        return Kinematics(R=np.array(x.rotation), p=np.array(x.translation), J=j, jdot_dq=jdot_dq, z=z)
 
     def camera_state(self, q: FloatArray, dq: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(R, p, z) of the camera at (q, q̇): what the simulator publishes (spec §8). One forward-kinematics pass

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .lie import exp_so3
+from . import kernels
 
 
 @dataclass(frozen=True)
@@ -56,15 +56,12 @@ class LandmarkSensor:
     def measure(self, R: np.ndarray, p: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
         """ids (k,) and body-frame points (k,3) of one camera frame taken at pose (R, p)."""
         cfg = self.cfg
-        y = (self.positions - p) @ R                       # rows Rᵀ(η − p)
-        rng_ = np.linalg.norm(y, axis=1)
-        safe = np.maximum(rng_, 1e-12)
-        visible = (rng_ >= cfg.min_range_m) & (rng_ <= cfg.max_range_m) & (y[:, 2] >= self._cos_fov * safe)
-        if cfg.occluder_half_angle_deg > 0:
-            visible &= (y @ self._occ_axis) < self._cos_occ * safe
+        n = len(self.ids)
+        y, rng_, visible = np.empty((n, 3)), np.empty(n), np.empty(n, dtype=np.bool_)   # rows Rᵀ(η − p)
+        kernels.landmark_view(self.positions, R, p, self._cos_fov, cfg.min_range_m, cfg.max_range_m,
+                              cfg.occluder_half_angle_deg > 0, self._occ_axis, self._cos_occ, y, rng_, visible)
         # Noise and dropouts are drawn for every landmark on every frame, visible or not, so the random
         # stream does not depend on the geometry (runs with the same seed stay comparable).
-        n = len(self.ids)
         frame_lost = self.rng.random() < cfg.frame_dropout_probability
         kept = self.rng.random(n) >= cfg.dropout_probability
         dr = self.rng.normal(size=n)
@@ -74,14 +71,10 @@ class LandmarkSensor:
         visible &= kept
         y = y[visible]
         if cfg.range_noise_m > 0 or cfg.range_noise_rel > 0 or cfg.bearing_noise_rad > 0:
-            r = rng_[visible]
-            u = y / r[:, None]
-            if cfg.bearing_noise_rad > 0:
-                # rotate each bearing by a small angle about an axis perpendicular to it
-                perp = np.cross(u, db[visible])
-                u = np.array([exp_so3(cfg.bearing_noise_rad * w) @ ui for w, ui in zip(perp, u)])
-            r = r + (cfg.range_noise_m + cfg.range_noise_rel * r) * dr[visible]
-            y = u * r[:, None]
+            noisy = np.empty_like(y)
+            kernels.landmark_noise(y, rng_[visible], dr[visible], db[visible], float(cfg.bearing_noise_rad),
+                                   float(cfg.range_noise_m), float(cfg.range_noise_rel), noisy)
+            y = noisy
         return self.ids[visible], y
 
 
@@ -123,8 +116,9 @@ class DirectionSensor:
     def measure(self, R: np.ndarray) -> np.ndarray:
         b = self.directions @ R                              # rows Rᵀd_l
         if self.noise_rad > 0 and len(b):
-            axes = np.cross(b, self.rng.normal(size=b.shape))
-            b = np.array([exp_so3(self.noise_rad * w) @ bi for w, bi in zip(axes, b)])
+            turned = np.empty_like(b)
+            kernels.rotate_by_noise(b, self.rng.normal(size=b.shape), self.noise_rad, turned)
+            b = turned
         return b
 
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import kernels
 from .config import SHARED, Scenario, xyz_rows
 from .control_laws import TaskSpaceLaw, law_config_for
 from .controller import ControllerConfig, TaskSpaceController
@@ -59,6 +60,13 @@ class ArmSimulator:
         self.velocity_clamps = 0
         self.limit_hits = 0
         self.tau_applied = np.zeros(robot.nv)        # what the actuators delivered over the last step
+        # The work array of the RK4 kernels (kernels.P_*): state, stages and the constant rows (friction, limits).
+        w = self._work = np.zeros((kernels.PLANT_ROWS, robot.nv))
+        w[kernels.P_VISC], w[kernels.P_COUL] = friction.viscous, friction.coulomb
+        w[kernels.P_TAU_MAX], w[kernels.P_V_MAX] = robot.tau_max, robot.v_max
+        w[kernels.P_Q_LO], w[kernels.P_Q_HI] = robot.q_lower, robot.q_upper
+        self._rows = tuple(w[r] for r in (kernels.P_Q, kernels.P_DQ, kernels.P_TAU, kernels.P_QS, kernels.P_TAUS,
+                                          kernels.P_DQ2, kernels.P_DQ3, kernels.P_DQ4))
 
     @property
     def t(self) -> float:
@@ -67,48 +75,28 @@ class ArmSimulator:
     def step(self, tau: np.ndarray) -> None:
         """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side.
 
-        Written for the 1 kHz loop: numpy's cost on 6-vectors is the call, not the arithmetic, so the limit
-        checks use array methods (no np.any dispatch) and clip only when a limit is exceeded.
+        The four forward-dynamics evaluations are Pinocchio's ABA; everything between them (the stage points, the
+        friction torque, the RK4 combination, the torque and joint limits) is in kernels.plant_*.
         """
         tau = np.asarray(tau, dtype=float)
-        finite = np.isfinite(tau)
-        if not finite.all():
-            tau = np.where(finite, tau, 0.0)                   # a non-finite command never reaches the arm
-        limit = self.robot.tau_max
+        scale = 1.0
         w = self.torque_fault_window
         if self.torque_limit_scale < 1.0 and (w is None or w[0] <= self.t < w[1]):
-            limit = limit * self.torque_limit_scale            # injected actuator fault
-        if (np.abs(tau) > limit).any():
-            tau = np.minimum(np.maximum(tau, -limit), limit)
-            self.torque_clamps += 1
-        self.tau_applied = tau
-        h, h2 = self.dt, 0.5 * self.dt
-        aba, friction = self.robot.aba, self.friction.torque
-
-        def accel(q, dq):
-            return aba(q, dq, tau - friction(dq))        # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13)
-
-        q, dq = self.q, self.dq
-        a1 = accel(q, dq)
-        dq2 = dq + h2 * a1
-        a2 = accel(q + h2 * dq, dq2)
-        dq3 = dq + h2 * a2
-        a3 = accel(q + h2 * dq2, dq3)
-        dq4 = dq + h * a3
-        a4 = accel(q + h * dq3, dq4)
-        q_new = q + (h / 6.0) * (dq + dq4 + 2.0 * (dq2 + dq3))
-        dq_new = dq + (h / 6.0) * (a1 + a4 + 2.0 * (a2 + a3))
-        # Limits of the URDF, as hard stops: the velocity saturates, a joint at its end stop stops there.
-        v_max = self.robot.v_max
-        if (np.abs(dq_new) > v_max).any():
-            dq_new = np.minimum(np.maximum(dq_new, -v_max), v_max)
-            self.velocity_clamps += 1
-        lo, hi = self.robot.q_lower, self.robot.q_upper
-        hit = (q_new < lo) | (q_new > hi)
-        if hit.any():
-            q_new = np.minimum(np.maximum(q_new, lo), hi)
-            dq_new = np.where(hit, 0.0, dq_new)
-            self.limit_hits += 1
+            scale = self.torque_limit_scale                    # injected actuator fault
+        work, h, vs = self._work, self.dt, self.friction.velocity_scale
+        q, dq, tau_row, q_s, tau_s, dq2, dq3, dq4 = self._rows
+        aba = self.robot.aba
+        # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13): q̈ = ABA(q, q̇, τ − F(q̇)) at each stage
+        self.torque_clamps += kernels.plant_begin(work, self.q, self.dq, tau, scale, vs)
+        kernels.plant_stage(work, aba(q, dq, tau_s), 1, h, vs)
+        kernels.plant_stage(work, aba(q_s, dq2, tau_s), 2, h, vs)
+        kernels.plant_stage(work, aba(q_s, dq3, tau_s), 3, h, vs)
+        q_new, dq_new = np.empty(len(q)), np.empty(len(q))
+        flags = kernels.plant_finish(work, aba(q_s, dq4, tau_s), h, q_new, dq_new)
+        if flags:
+            self.velocity_clamps += flags & 1
+            self.limit_hits += flags >> 1
+        self.tau_applied = tau_row.copy()
         self.q, self.dq = q_new, dq_new
         self.step_index += 1
 

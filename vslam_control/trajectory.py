@@ -6,16 +6,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import kernels
+
 _AXES = {'x': 0, 'y': 1, 'z': 2}
-
-
-def quintic(s: np.ndarray | float):
-    """Minimum-jerk time law σ(s) = 10s³ − 15s⁴ + 6s⁵ on [0, 1] and its first two derivatives.
-
-    Zero velocity and acceleration at both ends, so each corner of the square is a rest point.
-    """
-    s = np.clip(s, 0.0, 1.0)
-    return (10 * s**3 - 15 * s**4 + 6 * s**5, 30 * s**2 - 60 * s**3 + 30 * s**4, 60 * s - 180 * s**2 + 120 * s**3)
 
 
 @dataclass(frozen=True)
@@ -46,6 +39,7 @@ class SquareTrajectory:
         self.t_start = float(t_start)
         self.side_duration = float(side_duration)
         self._body_directions = self.directions @ self.R      # rows R_dᵀ d
+        self._geom = np.vstack((self.corners, self.directions, self._body_directions))   # kernels.square_reference
         self._zero = np.zeros(6)
 
     @property
@@ -54,24 +48,13 @@ class SquareTrajectory:
         return self.t_start, self.t_start + 4 * self.side_duration
 
     def sample(self, t: float) -> Reference:
+        """X_d(t), z_d, ż_d: on each side the minimum-jerk time law σ = 10x³ − 15x⁴ + 6x⁵ (zero velocity and
+        acceleration at both ends, so each corner is a rest point), in kernels.square_reference."""
         tau = (t - self.t_start) / self.side_duration
         if tau <= 0.0:
             return Reference(self.R, self.p0, self._zero, self._zero)
         if tau >= 4.0:
             return Reference(self.R, self.corners[4], self._zero, self._zero)
-        k = min(int(tau), 3)
-        # quintic() on a Python float: this runs at the control rate, scalar arithmetic beats numpy here
-        x = tau - k
-        x2 = x * x
-        s = x2 * x * (10.0 - 15.0 * x + 6.0 * x2)
-        ds = 30.0 * x2 * (1.0 - 2.0 * x + x2)
-        dds = 60.0 * x * (1.0 - 3.0 * x + 2.0 * x2)
-        d = self.directions[k]
-        body_d = self._body_directions[k]
-        p = self.corners[k] + (self.side * s) * d
-        # constant orientation: ω_d = 0, body linear velocity R_dᵀṗ_d, its derivative R_dᵀp̈_d
-        z = np.zeros(6)
-        z[3:6] = (self.side * ds / self.side_duration) * body_d
-        z_dot = np.zeros(6)
-        z_dot[3:6] = (self.side * dds / self.side_duration**2) * body_d
+        p, z, z_dot = np.empty(3), np.empty(6), np.empty(6)
+        kernels.square_reference(self._geom, tau, self.side, self.side_duration, p, z, z_dot)
         return Reference(self.R, p, z, z_dot)
