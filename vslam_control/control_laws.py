@@ -594,7 +594,7 @@ def validate_law_config(cfg: LawConfig) -> dict:
 
 
 # --------------------------------------------------------------------------- the law
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class LawOutput:
     """Result of one :meth:`TaskSpaceLaw.step` (spec §7.5)."""
 

@@ -60,7 +60,7 @@ class ControllerConfig:
     nullspace_projector: str = 'damped'      # 'damped': N = I − J⁺J; 'dynamic': N = I − J̄J, J̄ = M⁻¹Jᵀ(JM⁻¹Jᵀ)⁻¹
 
 
-@dataclass
+@dataclass(slots=True)
 class ControlOutput:
     tau: np.ndarray
     saturated: bool

@@ -238,10 +238,12 @@ def plant_finish(w, a4, h, q_out, dq_out):
 
 # --------------------------------------------------------------------------- camera kinematics (spec §8)
 @njit
-def camera_kinematics(jac_pin, acc_pin, dq, jac, jdot_dq, z):
-    """From Pinocchio's LOCAL frame Jacobian and spatial acceleration at q̈ = 0 ([v; ω]): J = S J_LOCAL,
-    J̇q̇ = S a, and the body twist z = J q̇ ([ω; v], spec §1, §8)."""
-    swap_twist(jac_pin, jac)
+def camera_kinematics(jac, acc_pin, dq, jdot_dq, z):
+    """From Pinocchio's LOCAL frame Jacobian (``jac``, turned into J = S J_LOCAL in place) and spatial acceleration at
+    q̈ = 0 ([v; ω]): J̇q̇ = S a, and the body twist z = J q̇ ([ω; v], spec §1, §8)."""
+    for c in range(jac.shape[1]):
+        for i in range(3):
+            jac[i, c], jac[3 + i, c] = jac[3 + i, c], jac[i, c]
     swap_twist(acc_pin, jdot_dq)
     matvec_into(jac, dq, z)
 
@@ -685,14 +687,29 @@ def rigid_inverse_apply_map(rj, tj, eta, out):
 
 
 @njit
-def observer_flow(r, p, eta, cols, y, k_i, s_a, k_sum, b_mat, kb, h, k_o, n_sub):
+def observer_flow(r, p, eta, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d, h, k_o, n_sub):
     """``n_sub`` exact steps X̂ ← exp(−hΔ) X̂, Δ = −k_o Υ(M), so that X̃⁺ = X̃ exp(hΔ) (spec §4), in place on R̂ (3×3),
     p̂ (3) and η̂ (3×n); the residuals of this frame are re-evaluated after each step (between frames X̃ is constant).
 
-    Anchor and direction sums in closed form (no per-anchor work): with ε_j = a_j − p̂ − R̂b_j,
-    Σ k_j a_j × ε_j = −s_a × p̂ − 2 vex(skew(R̂B)), B = Σ k_j b_j a_jᵀ (``b_mat``, directions included), s_a = Σ k_j a_j,
-    k_sum = Σ k_j, kb = Σ k_j b_j. Map landmarks: ξ_Δ,i = k_o k_i ε_i.
+    Anchor and direction sums in closed form, formed once per frame (no per-anchor work in the steps): with
+    ε_j = a_j − p̂ − R̂b_j, Σ k_j a_j × ε_j = −s_a × p̂ − 2 vex(skew(R̂B)), B = Σ k_j b_j a_jᵀ + Σ k_l b_l d_lᵀ,
+    s_a = Σ k_j a_j, k_sum = Σ k_j, kb = Σ k_j b_j. Map landmarks: ξ_Δ,i = k_o k_i ε_i.
     """
+    s_a = np.zeros(3)
+    kb = np.zeros(3)
+    b_mat = np.zeros((3, 3))
+    k_sum = 0.0
+    for j in range(a.shape[0]):
+        k_sum += k_a[j]
+        for i in range(3):
+            s_a[i] += k_a[j] * a[j, i]
+            kb[i] += k_a[j] * b_anchor[j, i]
+            for m in range(3):
+                b_mat[i, m] += b_anchor[j, i] * k_a[j] * a[j, m]
+    for j in range(d.shape[0]):
+        for i in range(3):
+            for m in range(3):
+                b_mat[i, m] += b_dir[j, i] * k_d[j] * d[j, m]
     k = cols.shape[0]
     eps = np.empty((3, k))
     rb = np.empty((3, 3))
@@ -796,3 +813,67 @@ def landmark_noise(y, ranges, dr, db, bearing_noise, range_noise, range_noise_re
         rj = ranges[j] + (range_noise + range_noise_rel * ranges[j]) * dr[j]
         for i in range(3):
             out[j, i] = u[j, i] * rj
+
+
+
+# --------------------------------------------------------------------------- frame bookkeeping (estimator.py)
+@njit
+def split_frame(ids, points, anchor_ids, anchor_pos, map_ids, y, frame_anchor_ids, a, b_anchor):
+    """Split a frame's (ids, points) into map landmarks (map_ids, y) and anchors (frame_anchor_ids, their calibrated
+    positions a, their points b_anchor), keeping the frame's order, by a binary search in the sorted anchor ids.
+    The outputs have room for every point; returns (number of map landmarks, number of anchors)."""
+    n_map = 0
+    n_anc = 0
+    m = anchor_ids.shape[0]
+    for j in range(ids.shape[0]):
+        lid = ids[j]
+        lo, hi = 0, m
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if anchor_ids[mid] < lid:
+                lo = mid + 1
+            else:
+                hi = mid
+        if lo < m and anchor_ids[lo] == lid:
+            frame_anchor_ids[n_anc] = lid
+            for i in range(3):
+                a[n_anc, i] = anchor_pos[lo, i]
+                b_anchor[n_anc, i] = points[j, i]
+            n_anc += 1
+        else:
+            map_ids[n_map] = lid
+            for i in range(3):
+                y[n_map, i] = points[j, i]
+            n_map += 1
+    return n_map, n_anc
+
+
+@njit
+def lookup_columns(keys, order, ids, out):
+    """out[j] = the state column of ids[j] (``order[i]`` for the sorted known id ``keys[i]``), or -1 if unknown."""
+    n = keys.shape[0]
+    for j in range(ids.shape[0]):
+        lid = ids[j]
+        lo, hi = 0, n
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if keys[mid] < lid:
+                lo = mid + 1
+            else:
+                hi = mid
+        out[j] = order[lo] if lo < n and keys[lo] == lid else -1
+
+
+@njit
+def all_finite(r, p, eta):
+    """Whether every entry of R̂, p̂ and η̂ is finite."""
+    for v in r.flat:
+        if not math.isfinite(v):
+            return False
+    for v in p.flat:
+        if not math.isfinite(v):
+            return False
+    for v in eta.flat:
+        if not math.isfinite(v):
+            return False
+    return True

@@ -321,9 +321,11 @@ class VslamObserver(SlamEstimator):
         k_a = np.full(len(a), cfg.k_anchor)
         k_d = np.full(len(d), cfg.k_direction)
 
+        anchor_list = anchor_ids.tolist()
+        set_key = (tuple(sorted(anchor_list)), len(d))       # the visible anchor set and the direction count
         geom = None
         if cfg.variant != 'paper' and (len(a) or len(d)):
-            geom = self._geometry(tuple(int(i) for i in anchor_ids), len(d), a, k_a, d, k_d)
+            geom = self._geometry(set_key, anchor_list, a, k_a, d, k_d)
 
         u_before = self._potential(s, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
         jumped = False
@@ -331,7 +333,6 @@ class VslamObserver(SlamEstimator):
         # lowers it by at least δ_o(S) (its gap is verified in anchor_geometry), so at most U_S/δ_o(S) jumps happen
         # per set. An anchor flickering at the edge of the view would restart that count on every frame; requiring
         # the set to be unchanged for jump_dwell_s bounds the jumps by the number of set epochs that last that long.
-        set_key = (tuple(sorted(int(i) for i in anchor_ids)), len(d))
         if set_key != self._jump_set:
             if self._jump_set is not None:
                 self._jump_set_since = t
@@ -358,12 +359,9 @@ class VslamObserver(SlamEstimator):
                     k_o *= gain_scale
                     self.gain_clamps += 1
         if dt > 0:
-            # The frame's anchor and direction sums of §4 (kernels.observer_flow): s_a = Σk_j a_j, Σk_j,
-            # B = Σ k_j b_j a_jᵀ + Σ k_l b_l d_lᵀ, Σ k_j b_j.
             s.R = s.R.copy()                       # the flow updates R̂, p̂ and η̂ in place (p̂, η̂ are this frame's)
-            kernels.observer_flow(s.R, s.p, s.eta, cols, y, float(k_i), k_a @ a, float(np.sum(k_a)),
-                                  (b_anchor.T * k_a) @ a + (b_dir.T * k_d) @ d, k_a @ b_anchor, dt / n_sub, float(k_o),
-                                  n_sub)
+            kernels.observer_flow(s.R, s.p, s.eta, cols, y, float(k_i), a, b_anchor, k_a, d, b_dir, k_d, dt / n_sub,
+                                  float(k_o), n_sub)
 
         s.p = s.p + origin
         s.eta = s.eta + origin[:, None]
@@ -375,9 +373,9 @@ class VslamObserver(SlamEstimator):
         return report
 
     # ------------------------------------------------------------------ internals
-    def _geometry(self, key_ids: tuple[int, ...], n_dir: int, a, k_a, d, k_d) -> _AnchorGeometry:
-        """§6 constants for the visible anchor set, cached by set (spec §12)."""
-        key = (tuple(sorted(key_ids)), n_dir)
+    def _geometry(self, key: tuple, key_ids: list[int], a, k_a, d, k_d) -> _AnchorGeometry:
+        """§6 constants for the visible anchor set (``key``: its sorted ids and the direction count; ``key_ids``: the
+        ids in the order of ``a``), cached by set (spec §12)."""
         geom = self._geometry_cache.get(key)
         if geom is None:
             order = np.argsort(key_ids)

@@ -56,9 +56,12 @@ class Friction:
         return out
 
 
-@dataclass
+@dataclass(slots=True)
 class Kinematics:
-    """Camera-frame kinematics at (q, q̇), all in [ω; v] ordering and the LOCAL (body) camera frame (spec §8)."""
+    """Camera-frame kinematics at (q, q̇), all in [ω; v] ordering and the LOCAL (body) camera frame (spec §8).
+
+    (The per-step records, this one, trajectory.Reference, control_laws.LawOutput and controller.ControlOutput, are
+    plain slotted dataclasses: a frozen dataclass's __init__ costs about a microsecond more per object.)"""
 
     R: FloatArray  # (3,3) camera orientation in the base frame
     p: FloatArray  # (3,) camera position in the base frame
@@ -177,9 +180,10 @@ class RobotModel:
         x = pin.updateFramePlacement(model, data, fid)
         a = pin.getFrameAcceleration(model, data, fid, pin.LOCAL)  # read right after FK (spec §8)
         pin.computeJointJacobians(model, data)
-        j, jdot_dq, z = np.empty((6, self.nv)), np.empty(6), np.empty(6)
-        kernels.camera_kinematics(pin.getFrameJacobian(model, data, fid, pin.LOCAL), a.vector, dq, j, jdot_dq, z)
-        return Kinematics(R=np.array(x.rotation), p=np.array(x.translation), J=j, jdot_dq=jdot_dq, z=z)
+        j = pin.getFrameJacobian(model, data, fid, pin.LOCAL)      # a new array: its rows are swapped in place
+        jdot_dq, z = np.empty(6), np.empty(6)
+        kernels.camera_kinematics(j, a.vector, dq, jdot_dq, z)
+        return Kinematics(np.array(x.rotation), np.array(x.translation), j, jdot_dq, z)
 
     def camera_state(self, q: FloatArray, dq: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(R, p, z) of the camera at (q, q̇): what the simulator publishes (spec §8). One forward-kinematics pass

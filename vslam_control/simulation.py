@@ -459,7 +459,6 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
     n = int(round(scn.value('simulator_node', 'duration_s') / dt))
     nj = robot.nv
 
-    t_log = np.empty(n)
     p_true, r_true = np.empty((n, 3)), np.empty((n, 3, 3))
     p_des, r_des = np.empty((n, 3)), np.empty((n, 3, 3))
     p_hat, r_hat = np.empty((n, 3)), np.empty((n, 3, 3))
@@ -481,21 +480,21 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
             ids, pts = cam.measure(kin.R, kin.p, t)
             dirs = loop.directions.measure(kin.R) if loop.directions is not None else None
             in_flight.append((delay.arrival(k), (k, ids, pts, dirs)))
-        due = []
-        while in_flight and in_flight[0][0] <= k:
-            due.append(in_flight.popleft()[1])
-        got = fusion.correct_frames(due, dt) if due else None
-        if got is not None and got.report is not None:
-            # One report per delivery step, the latest frame's: what the observer node publishes.
-            controller.note_observer_report(got.report.potential, got.measurements)
-            u_obs[k] = got.report.potential
-            if got.jumped:
-                obs_jumps.append(t)
+        if in_flight and in_flight[0][0] <= k:
+            due = []
+            while in_flight and in_flight[0][0] <= k:
+                due.append(in_flight.popleft()[1])
+            got = fusion.correct_frames(due, dt)
+            if got is not None and got.report is not None:
+                # One report per delivery step, the latest frame's: what the observer node publishes.
+                controller.note_observer_report(got.report.potential, got.measurements)
+                u_obs[k] = got.report.potential
+                if got.jumped:
+                    obs_jumps.append(t)
         rh, ph = observer.pose
         out = controller.step(t, sim.q, sim.dq, rh, ph, dt, kin)
         if out.jumped:
             ctl_jumps.append(t)
-        t_log[k] = t
         p_true[k], r_true[k] = kin.p, kin.R
         p_des[k], r_des[k] = out.reference_p, out.reference_R
         p_hat[k], r_hat[k] = ph, rh
@@ -506,6 +505,7 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         if progress is not None and k % 1000 == 0:
             progress(t)
     wall = time.perf_counter() - wall0
+    t_log = np.arange(n) * dt              # k·dt, the t of every step
     traj = controller.trajectory
     log = RunLog(
         t=t_log, p_true=p_true, R_true=r_true, p_des=p_des, R_des=r_des, p_hat=p_hat, R_hat=r_hat,

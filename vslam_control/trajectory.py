@@ -11,7 +11,7 @@ from . import kernels
 _AXES = {'x': 0, 'y': 1, 'z': 2}
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Reference:
     R: np.ndarray
     p: np.ndarray
