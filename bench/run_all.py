@@ -23,6 +23,7 @@ import controller_cost  # noqa: E402  (bench/ is not a package)
 import dds_ring  # noqa: E402
 import lockstep_throughput  # noqa: E402
 import observer_cost  # noqa: E402
+import offline_floor  # noqa: E402
 
 
 def _realtime(duration: float, composed: bool = True) -> dict:
@@ -105,6 +106,15 @@ def benchmarks_page(res: dict, args) -> str:
         f"(no computation, messages prebuilt) takes {1e6 / runs['ring_steps_per_s']:.0f} µs per step, so "
         f"{1e6 / 3000 - 1e6 / runs['ring_steps_per_s']:.0f} µs would be left for the simulator, observer and "
         f"controller; the offline loop alone needs {1e6 / (1000 * res['offline']['real_time_factor']):.0f} µs."]
+    fl = res['offline_floor']
+    lines += ['', '## Offline loop: where a step goes', '',
+              f"{fl['loop_us_per_step']:.1f} µs per 1 kHz step (paper.yaml, {res['offline']['duration_s']:g} s). Its "
+              f"floor while Pinocchio stays the robot model, the Pinocchio calls alone on the same states (camera "
+              f"kinematics: 5 calls, RNEA, 4 ABA): {fl['pinocchio_us_per_step']:.1f} µs, "
+              f"{fl['floor_real_time_factor']:.0f}× real time; the rest, {fl['python_us_per_step']:.1f} µs, is "
+              'Python (the compiled kernels and their dispatch included). Per part, inclusive (one run, each part '
+              'wrapped by a timer):', '', '| part | µs per step |', '|---|---|']
+    lines += [f'| {name.replace("  ", "&nbsp;&nbsp;")} | {us:.1f} |' for name, us in fl['sections_us_per_step'].items()]
     rt = res['realtime']
     lines += ['', '## Realtime, composed, 1 kHz', '',
               f"{rt['deadline_misses']} deadline misses in {rt['steps']} periods (a period that passed without its own "
@@ -154,6 +164,9 @@ def main() -> int:
     res['offline'] = {'duration_s': dur, 'wall_s': walls, 'real_time_factor': dur / statistics.median(walls)}
     print(f"offline loop: real-time factor {res['offline']['real_time_factor']:.2f} (runs: "
           f"{', '.join(f'{dur / w:.2f}' for w in walls)})")
+    res['offline_floor'] = offline_floor.measure(dur, repeats)
+    print(f"offline loop per step: Pinocchio calls {res['offline_floor']['pinocchio_us_per_step']:.1f} µs, Python "
+          f"{res['offline_floor']['python_us_per_step']:.1f} µs")
 
     pipe = {}
     for label, composed in (('separate', False), ('composed', True)):

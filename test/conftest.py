@@ -34,6 +34,20 @@ MACHINE_LOCK = Path(tempfile.gettempdir()) / 'vslam_control_tests.lock'
 TURNSTILE = Path(tempfile.gettempdir()) / 'vslam_control_tests.turnstile'
 
 
+def pytest_sessionstart(session):
+    """Compile (an empty cache: .ci/run starts from one) or load the numba kernels of the per-step path once, before
+    any test and before the xdist workers start (their sessionstart is trylast): otherwise every node process of the
+    first pipeline tests would compile them at its first step, tens of seconds inside a test's timeout."""
+    if hasattr(session.config, 'workerinput'):
+        return
+    from vslam_control.simulation import compile_kernels
+
+    seconds = compile_kernels()
+    reporter = session.config.pluginmanager.get_plugin('terminalreporter')
+    if reporter is not None and seconds > 5.0:
+        reporter.write_line(f'numba kernels compiled in {seconds:.1f} s (empty cache)')
+
+
 def pytest_configure(config):
     config.addinivalue_line('markers', 'alone: a pipeline run or a wall-clock loop; runs while no other test of any '
                                        'suite on this machine runs')

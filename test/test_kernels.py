@@ -135,3 +135,23 @@ def test_exp_and_left_jacobian_are_as_accurate_as_pinocchio(scale):
         kernels.so3_left_jacobian(w, jl)
         assert float(np.abs(r - r_ref).max()) <= max(1e-15, 1.5 * float(np.abs(pin.exp3(w) - r_ref).max()))
         assert float(np.abs(jl - jl_ref).max()) <= 1e-15
+
+
+def test_without_a_writable_cache_location_the_kernels_compile_in_memory():
+    """A read-only install with a read-only home (numba finds no cache location and raises at decoration): the import
+    works and the kernels compile in memory (kernels.njit's fallback)."""
+    code = ('import numba.core.caching as c\n'
+            'def unwritable(self):\n'
+            '    raise OSError("read-only file system")\n'
+            'c._CacheLocator.ensure_cache_path = unwritable\n'
+            'import numpy as np\n'
+            'from vslam_control import kernels, lie\n'
+            'r = lie.exp_so3(np.array([0.1, 0.2, 0.3]))\n'
+            'print(type(kernels.so3_exp._cache).__name__, repr(float(r[0, 0])))\n')
+    proc = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                          env=dict(os.environ, NUMBA_DISABLE_JIT='0'))
+    assert proc.returncode == 0, proc.stderr
+    kind, value = proc.stdout.split()
+    r = np.empty((3, 3))
+    kernels.so3_exp(np.array([0.1, 0.2, 0.3]), r)
+    assert kind == 'NullCache' and float(value) == r[0, 0]

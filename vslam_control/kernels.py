@@ -25,9 +25,22 @@ import math
 import numba
 import numpy as np
 
-#: The one decorator of the package's compiled code: cached on disk, IEEE semantics (fastmath off), numpy's division
-#: semantics (x / 0 gives inf or nan, as the numpy code it replaces did, instead of raising).
-njit = numba.njit(cache=True, fastmath=False, error_model='numpy', nogil=True)
+_OPTIONS = {'fastmath': False, 'error_model': 'numpy', 'nogil': True}
+
+
+def njit(fn):
+    """The one decorator of the package's compiled code: ``numba.njit(cache=True, fastmath=False,
+    error_model='numpy', nogil=True)``. IEEE semantics (fastmath off: no reassociation, no fused multiply-add);
+    numpy's division semantics (x / 0 gives inf or nan, as the numpy code it replaced did, instead of raising).
+
+    Cached on disk; where numba finds no writable cache location at all (numba raises at decoration: neither
+    $NUMBA_CACHE_DIR, nor the package's __pycache__, nor the user cache directory), the kernel compiles in memory
+    in every process instead of failing the import. With NUMBA_DISABLE_JIT=1 numba returns ``fn`` unchanged.
+    """
+    try:
+        return numba.njit(cache=True, **_OPTIONS)(fn)
+    except RuntimeError:            # "cannot cache function ...: no locator available for file ..."
+        return numba.njit(cache=False, **_OPTIONS)(fn)
 
 
 # --------------------------------------------------------------------------- twist ordering (spec §1)

@@ -451,6 +451,21 @@ def run_closed_loop(scn: Scenario, progress=None) -> RunResult:
     return ClosedLoop(scn).run(progress)
 
 
+def compile_kernels() -> float:
+    """Call every compiled kernel of the per-step path once, so that it is compiled (an empty cache) or loaded from
+    numba's cache before anything time-critical runs: a few steps of the offline loop on paper.yaml (the law from the
+    first step, the observer's jump), realistic.yaml (sensor noise) and with the paper observer and the invariant EKF.
+    Returns the seconds it took (a warm cache: about a second, most of it loading; an empty one: tens of seconds)."""
+    from .config import load_scenario
+
+    t0 = time.perf_counter()
+    short = ['simulator_node.duration_s=0.012', 'controller_node.startup_hold=false']
+    for name, extra in (('paper.yaml', []), ('realistic.yaml', []), ('paper.yaml', ['observer_node.variant=paper']),
+                        ('paper.yaml', ['observer_node.variant=inekf'])):
+        run_closed_loop(load_scenario(name, short + extra))
+    return time.perf_counter() - t0
+
+
 def _run(loop: ClosedLoop, progress) -> RunResult:
     scn, robot, sim, twist_sensor = loop.scn, loop.robot, loop.sim, loop.twist_sensor
     cam, observer, controller = loop.camera, loop.observer, loop.controller
