@@ -3,8 +3,9 @@
     python bench/controller_cost.py [--steps 2000]
 
 Times ``TaskSpaceController.step`` on the states of an offline paper.yaml run (square being drawn), then the
-Pinocchio calls one step makes (camera kinematics, RNEA, the J Jᵀ eigenvalues for the damped least squares) on the
-same states. The difference is Python and numpy overhead.
+Pinocchio calls one step makes (camera kinematics, RNEA) on the same states. The difference is Python, the compiled
+kernels (law, damped least squares, computed torque, reference) and their dispatch. (Away from singularities the
+damped least squares makes no LAPACK call: its one-inverse fast path is a kernel.)
 """
 
 from __future__ import annotations
@@ -12,8 +13,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-
-import numpy as np
 
 
 def measure(steps: int = 2000) -> dict:
@@ -45,8 +44,7 @@ def measure(steps: int = 2000) -> dict:
     t_pin = time.perf_counter()
     for _, q, dq, _, _ in states:
         robot.rnea(q, dq, dq)
-        kin = robot.kinematics(q, dq)
-        np.linalg.eigvalsh(kin.J @ kin.J.T)
+        robot.kinematics(q, dq)
     pin_cost = (time.perf_counter() - t_pin) / steps
     return {'controller_step_us': 1e6 * (total - kin_cost), 'kinematics_us': 1e6 * kin_cost,
             'pinocchio_calls_us': 1e6 * (pin_cost - kin_cost) + 1e6 * kin_cost,
@@ -60,8 +58,8 @@ def main() -> int:
     r = measure(args.steps)
     print(f"controller step (kinematics passed in): {r['controller_step_us']:.1f} µs; camera kinematics "
           f"{r['kinematics_us']:.1f} µs")
-    print(f"of kinematics + step: Pinocchio and LAPACK calls {r['pinocchio_calls_us']:.1f} µs, Python and numpy "
-          f"overhead {r['python_overhead_us']:.1f} µs")
+    print(f"of kinematics + step: Pinocchio calls {r['pinocchio_calls_us']:.1f} µs, Python and the kernels "
+          f"{r['python_overhead_us']:.1f} µs")
     return 0
 
 

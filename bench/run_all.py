@@ -87,8 +87,9 @@ def benchmarks_page(res: dict, args) -> str:
     c = res['controller']
     lines += ['', '## Controller step', '',
               f"{c['controller_step_us']:.1f} µs per step with the camera kinematics passed in "
-              f"({c['kinematics_us']:.1f} µs); of kinematics + step, Pinocchio and LAPACK calls take "
-              f"{c['pinocchio_calls_us']:.1f} µs and Python/numpy overhead {c['python_overhead_us']:.1f} µs.",
+              f"({c['kinematics_us']:.1f} µs); of kinematics + step, the Pinocchio calls take "
+              f"{c['pinocchio_calls_us']:.1f} µs and Python with the compiled kernels "
+              f"{c['python_overhead_us']:.1f} µs.",
               '', '## Loops', '', '| loop | steps per wall second | bare DDS ring | ratio |', '|---|---|---|---|',
               f"| offline closed loop (`vslam_sim`), real-time factor {res['offline']['real_time_factor']:.2f} | "
               f"{1000 * res['offline']['real_time_factor']:.0f} | - | - |"]

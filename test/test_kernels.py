@@ -155,3 +155,16 @@ def test_without_a_writable_cache_location_the_kernels_compile_in_memory():
     r = np.empty((3, 3))
     kernels.so3_exp(np.array([0.1, 0.2, 0.3]), r)
     assert kind == 'NullCache' and float(value) == r[0, 0]
+
+
+def test_a_wrong_length_raises_instead_of_reading_past_an_array():
+    """The kernels check their indices (boundscheck, as their source does as Python) and the plant checks the
+    command's length: a wrong-length input raises, as the numpy code before did, and never reads past an array."""
+    from vslam_control.config import load_scenario
+    from vslam_control.simulation import build_robot, build_simulator
+
+    with pytest.raises(IndexError):
+        kernels.friction_torque(np.ones(6), np.ones(6), 0.05, np.zeros(7), np.empty(7))
+    sim, _ = build_simulator(load_scenario('paper.yaml'), build_robot(load_scenario('paper.yaml')))
+    with pytest.raises(ValueError, match='needs 6 values'):
+        sim.step(np.zeros(5))

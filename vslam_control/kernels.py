@@ -2,17 +2,18 @@
 
 Every kernel here is written in scalar loops over numpy arrays and ``math`` functions only (no numpy calls inside,
 no BLAS: numba has none without SciPy), so the source is its own reference implementation: with
-``NUMBA_DISABLE_JIT=1`` :data:`njit` returns each function unchanged and the very same lines run as Python, with the
+``NUMBA_DISABLE_JIT=1`` :func:`njit` returns each function unchanged and the very same lines run as Python, with the
 same IEEE operations in the same order (no ``fastmath``: no reassociation and no fused multiply-adds), and the same
 libm calls (``math.tanh``, ``math.sin``, ...) as the compiled code makes. Both paths give the same bits
 (``test_kernels.py``). There is no second copy of any formula: the callers (robot.py, simulation.py, controller.py,
-control_laws.py, observer.py, lie.py, sensors.py) call these functions and keep only the Pinocchio calls and the
-bookkeeping in Python.
+control_laws.py, trajectory.py, observer.py, estimator.py, lie.py, sensors.py) call these functions and keep only
+the Pinocchio calls and the bookkeeping in Python.
 
-Compiled code is cached on disk (``cache=True``): next to this file in ``__pycache__`` when the package directory is
-writable, otherwise in numba's per-user cache directory (``$NUMBA_CACHE_DIR``, by default
-``~/.cache/numba`` for an installed, read-only package); see the README, Performance. A process compiles or loads
-a kernel the first time it calls it (lazily), so a node pays only for the kernels it uses.
+Compiled code is cached on disk (``cache=True``): in ``$NUMBA_CACHE_DIR`` if it is set; else next to this file in
+``__pycache__`` when the package directory is writable; else (a read-only install) in numba's per-user cache
+directory (``$XDG_CACHE_HOME/numba``, by default ``~/.cache/numba``); with no writable location at all, in memory
+(see :func:`njit`, and the README, Performance). A process compiles or loads a kernel the first time it calls it
+(lazily), so a node pays only for the kernels it uses; ``simulation.compile_kernels`` calls every per-step kernel.
 
 Conventions: twists are [ω; v] (spec §1); Pinocchio's [v; ω] is converted only by :func:`swap_twist`. Outputs are
 written into arrays the caller passes (returning a new array from compiled code costs more than the arithmetic).
@@ -25,13 +26,15 @@ import math
 import numba
 import numpy as np
 
-_OPTIONS = {'fastmath': False, 'error_model': 'numpy', 'nogil': True}
+_OPTIONS = {'fastmath': False, 'error_model': 'numpy', 'boundscheck': True, 'nogil': True}
 
 
 def njit(fn):
     """The one decorator of the package's compiled code: ``numba.njit(cache=True, fastmath=False,
-    error_model='numpy', nogil=True)``. IEEE semantics (fastmath off: no reassociation, no fused multiply-add);
-    numpy's division semantics (x / 0 gives inf or nan, as the numpy code it replaced did, instead of raising).
+    error_model='numpy', boundscheck=True, nogil=True)``. IEEE semantics (fastmath off: no reassociation, no fused
+    multiply-add); numpy's division semantics (x / 0 gives inf or nan, as the numpy code it replaced did, instead of
+    raising); an index out of range raises IndexError, as the same source does as Python, instead of reading or
+    writing past an array (measured: no cost beyond the noise, the kernels' time is their dispatch).
 
     Cached on disk; where numba finds no writable cache location at all (numba raises at decoration: neither
     $NUMBA_CACHE_DIR, nor the package's __pycache__, nor the user cache directory), the kernel compiles in memory

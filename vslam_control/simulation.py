@@ -79,6 +79,8 @@ class ArmSimulator:
         friction torque, the RK4 combination, the torque and joint limits) is in kernels.plant_*.
         """
         tau = np.asarray(tau, dtype=float)
+        if tau.shape != self.dq.shape:
+            raise ValueError(f'a torque command needs {len(self.dq)} values, got shape {tau.shape}')
         scale = 1.0
         w = self.torque_fault_window
         if self.torque_limit_scale < 1.0 and (w is None or w[0] <= self.t < w[1]):
