@@ -63,8 +63,9 @@ class SlamEstimator:
         return kernels.all_finite(s.R, s.p, s.eta)
 
     def _split(self, ids: np.ndarray, points: np.ndarray, directions: np.ndarray | None) -> Frame:
-        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
-        points = np.asarray(points, dtype=float).reshape(-1, 3)
+        ids = np.ascontiguousarray(ids, dtype=np.int64).reshape(-1)
+        # contiguous: one compiled signature of the frame kernels, whatever view a sensor hands over
+        points = np.ascontiguousarray(points, dtype=float).reshape(-1, 3)
         b_dir = np.zeros((0, 3)) if directions is None else np.asarray(directions, dtype=float).reshape(-1, 3)
         d = self._directions[: len(b_dir)] if len(b_dir) else np.zeros((0, 3))
         known = self._anchor_sorted_ids
