@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import kernels
 from .config import SHARED, Scenario, xyz_rows
 from .control_laws import TaskSpaceLaw, law_config_for
 from .controller import ControllerConfig, TaskSpaceController
@@ -59,6 +60,13 @@ class ArmSimulator:
         self.velocity_clamps = 0
         self.limit_hits = 0
         self.tau_applied = np.zeros(robot.nv)        # what the actuators delivered over the last step
+        # The work array of the RK4 kernels (kernels.P_*): state, stages and the constant rows (friction, limits).
+        w = self._work = np.zeros((kernels.PLANT_ROWS, robot.nv))
+        w[kernels.P_VISC], w[kernels.P_COUL] = friction.viscous, friction.coulomb
+        w[kernels.P_TAU_MAX], w[kernels.P_V_MAX] = robot.tau_max, robot.v_max
+        w[kernels.P_Q_LO], w[kernels.P_Q_HI] = robot.q_lower, robot.q_upper
+        self._rows = tuple(w[r] for r in (kernels.P_Q, kernels.P_DQ, kernels.P_TAU, kernels.P_QS, kernels.P_TAUS,
+                                          kernels.P_DQ2, kernels.P_DQ3, kernels.P_DQ4))
 
     @property
     def t(self) -> float:
@@ -67,48 +75,30 @@ class ArmSimulator:
     def step(self, tau: np.ndarray) -> None:
         """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side.
 
-        Written for the 1 kHz loop: numpy's cost on 6-vectors is the call, not the arithmetic, so the limit
-        checks use array methods (no np.any dispatch) and clip only when a limit is exceeded.
+        The four forward-dynamics evaluations are Pinocchio's ABA; everything between them (the stage points, the
+        friction torque, the RK4 combination, the torque and joint limits) is in kernels.plant_*.
         """
         tau = np.asarray(tau, dtype=float)
-        finite = np.isfinite(tau)
-        if not finite.all():
-            tau = np.where(finite, tau, 0.0)                   # a non-finite command never reaches the arm
-        limit = self.robot.tau_max
+        if tau.shape != self.dq.shape:
+            raise ValueError(f'a torque command needs {len(self.dq)} values, got shape {tau.shape}')
+        scale = 1.0
         w = self.torque_fault_window
         if self.torque_limit_scale < 1.0 and (w is None or w[0] <= self.t < w[1]):
-            limit = limit * self.torque_limit_scale            # injected actuator fault
-        if (np.abs(tau) > limit).any():
-            tau = np.minimum(np.maximum(tau, -limit), limit)
-            self.torque_clamps += 1
-        self.tau_applied = tau
-        h, h2 = self.dt, 0.5 * self.dt
-        aba, friction = self.robot.aba, self.friction.torque
-
-        def accel(q, dq):
-            return aba(q, dq, tau - friction(dq))        # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13)
-
-        q, dq = self.q, self.dq
-        a1 = accel(q, dq)
-        dq2 = dq + h2 * a1
-        a2 = accel(q + h2 * dq, dq2)
-        dq3 = dq + h2 * a2
-        a3 = accel(q + h2 * dq2, dq3)
-        dq4 = dq + h * a3
-        a4 = accel(q + h * dq3, dq4)
-        q_new = q + (h / 6.0) * (dq + dq4 + 2.0 * (dq2 + dq3))
-        dq_new = dq + (h / 6.0) * (a1 + a4 + 2.0 * (a2 + a3))
-        # Limits of the URDF, as hard stops: the velocity saturates, a joint at its end stop stops there.
-        v_max = self.robot.v_max
-        if (np.abs(dq_new) > v_max).any():
-            dq_new = np.minimum(np.maximum(dq_new, -v_max), v_max)
-            self.velocity_clamps += 1
-        lo, hi = self.robot.q_lower, self.robot.q_upper
-        hit = (q_new < lo) | (q_new > hi)
-        if hit.any():
-            q_new = np.minimum(np.maximum(q_new, lo), hi)
-            dq_new = np.where(hit, 0.0, dq_new)
-            self.limit_hits += 1
+            scale = self.torque_limit_scale                    # injected actuator fault
+        work, h, vs = self._work, self.dt, self.friction.velocity_scale
+        q, dq, tau_row, q_s, tau_s, dq2, dq3, dq4 = self._rows
+        aba = self.robot.aba
+        # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13): q̈ = ABA(q, q̇, τ − F(q̇)) at each stage
+        self.torque_clamps += kernels.plant_begin(work, self.q, self.dq, tau, scale, vs)
+        kernels.plant_stage(work, aba(q, dq, tau_s), 1, h, vs)
+        kernels.plant_stage(work, aba(q_s, dq2, tau_s), 2, h, vs)
+        kernels.plant_stage(work, aba(q_s, dq3, tau_s), 3, h, vs)
+        q_new, dq_new = np.empty(len(q)), np.empty(len(q))
+        flags = kernels.plant_finish(work, aba(q_s, dq4, tau_s), h, q_new, dq_new)
+        if flags:
+            self.velocity_clamps += flags & 1
+            self.limit_hits += flags >> 1
+        self.tau_applied = tau_row.copy()
         self.q, self.dq = q_new, dq_new
         self.step_index += 1
 
@@ -463,6 +453,21 @@ def run_closed_loop(scn: Scenario, progress=None) -> RunResult:
     return ClosedLoop(scn).run(progress)
 
 
+def compile_kernels() -> float:
+    """Call every compiled kernel of the per-step path once, so that it is compiled (an empty cache) or loaded from
+    numba's cache before anything time-critical runs: a few steps of the offline loop on paper.yaml (the law from the
+    first step, the observer's jump), realistic.yaml (sensor noise) and with the paper observer and the invariant EKF.
+    Returns the seconds it took (a warm cache: about a second, most of it loading; an empty one: tens of seconds)."""
+    from .config import load_scenario
+
+    t0 = time.perf_counter()
+    short = ['simulator_node.duration_s=0.012', 'controller_node.startup_hold=false']
+    for name, extra in (('paper.yaml', []), ('realistic.yaml', []), ('paper.yaml', ['observer_node.variant=paper']),
+                        ('paper.yaml', ['observer_node.variant=inekf'])):
+        run_closed_loop(load_scenario(name, short + extra))
+    return time.perf_counter() - t0
+
+
 def _run(loop: ClosedLoop, progress) -> RunResult:
     scn, robot, sim, twist_sensor = loop.scn, loop.robot, loop.sim, loop.twist_sensor
     cam, observer, controller = loop.camera, loop.observer, loop.controller
@@ -471,7 +476,6 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
     n = int(round(scn.value('simulator_node', 'duration_s') / dt))
     nj = robot.nv
 
-    t_log = np.empty(n)
     p_true, r_true = np.empty((n, 3)), np.empty((n, 3, 3))
     p_des, r_des = np.empty((n, 3)), np.empty((n, 3, 3))
     p_hat, r_hat = np.empty((n, 3)), np.empty((n, 3, 3))
@@ -493,21 +497,21 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
             ids, pts = cam.measure(kin.R, kin.p, t)
             dirs = loop.directions.measure(kin.R) if loop.directions is not None else None
             in_flight.append((delay.arrival(k), (k, ids, pts, dirs)))
-        due = []
-        while in_flight and in_flight[0][0] <= k:
-            due.append(in_flight.popleft()[1])
-        got = fusion.correct_frames(due, dt) if due else None
-        if got is not None and got.report is not None:
-            # One report per delivery step, the latest frame's: what the observer node publishes.
-            controller.note_observer_report(got.report.potential, got.measurements)
-            u_obs[k] = got.report.potential
-            if got.jumped:
-                obs_jumps.append(t)
+        if in_flight and in_flight[0][0] <= k:
+            due = []
+            while in_flight and in_flight[0][0] <= k:
+                due.append(in_flight.popleft()[1])
+            got = fusion.correct_frames(due, dt)
+            if got is not None and got.report is not None:
+                # One report per delivery step, the latest frame's: what the observer node publishes.
+                controller.note_observer_report(got.report.potential, got.measurements)
+                u_obs[k] = got.report.potential
+                if got.jumped:
+                    obs_jumps.append(t)
         rh, ph = observer.pose
         out = controller.step(t, sim.q, sim.dq, rh, ph, dt, kin)
         if out.jumped:
             ctl_jumps.append(t)
-        t_log[k] = t
         p_true[k], r_true[k] = kin.p, kin.R
         p_des[k], r_des[k] = out.reference_p, out.reference_R
         p_hat[k], r_hat[k] = ph, rh
@@ -518,6 +522,7 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         if progress is not None and k % 1000 == 0:
             progress(t)
     wall = time.perf_counter() - wall0
+    t_log = np.arange(n) * dt              # k·dt, the t of every step
     traj = controller.trajectory
     log = RunLog(
         t=t_log, p_true=p_true, R_true=r_true, p_des=p_des, R_des=r_des, p_hat=p_hat, R_hat=r_hat,
