@@ -245,7 +245,10 @@ class SimulatorNode(PipelineNode):
             self.safe_hold_steps += n
             age = -1
         elif self.latest_command is None:
-            tau = np.zeros(self.robot.nv)
+            # No command yet (the controller answers once it has an estimate): the drive holds the arm with the
+            # safe torque, as it does on an intrusion. Zero torque here let the heavy boom fall for as long as the
+            # start-up took (a 0.39 m lunge in a realtime run).
+            tau = safe_hold_torque(self.robot, self.sim.q, self.sim.dq, self.hold_bandwidth)
             self.stale_steps += n
             age = -1                               # no command yet
         elif self.latest_command[0] is None:
