@@ -263,13 +263,13 @@ def test_committed_study_records_reproduce(cell):
     rec = next(r for r in map(json.loads, lines[1:]) if (r['estimator'], r['controller'], r['noise'], r['run']) == cell)
     again = asdict(run_one(spec, *cell))
     # The kept cells' records come from the study's first run (commit 1dc46846ad7b); the hot-path pass since then
-    # reordered floating-point sums (closed-loop logs equal to 1e-10), so they agree to rounding, not bit for bit.
-    # The cells run again agree exactly.
-    kept = cell[0] in ('continuous', 'paper')
+    # reordered floating-point sums (closed-loop logs equal to 1e-10). The compiled kernels of issue 16 reorder them
+    # again (poses and torques within 5e-14, the controller potential 4e-12; these records within rel 3.7e-11). So
+    # every float agrees to rounding, not bit for bit; counts, flags and names agree exactly.
     for key in rec:
         if key in ('wall_s', 'cost_us_per_update'):
             continue
-        if kept and isinstance(rec[key], float):
+        if isinstance(rec[key], float):
             assert again[key] == pytest.approx(rec[key], rel=1e-9, abs=1e-12), key
         else:
             assert again[key] == rec[key], key
