@@ -27,16 +27,30 @@ import offline_floor  # noqa: E402
 import study_scaling  # noqa: E402
 
 
-def _realtime(duration: float, composed: bool = True) -> dict:
-    """Deadline misses, command age and tick lateness percentiles of a realtime run at 1 kHz (from the final
-    /simulator/status), and CPU use per process (from vslam_run_report.json)."""
+def _realtime(duration: float, composed: bool = True, rate_hz: float = 1000.0, tracking: bool = True) -> dict:
+    """One ``vslam_run --mode realtime`` at ``rate_hz`` (camera at a tenth of it, as the default 1000/100 Hz): deadline
+    misses, command age and tick lateness percentiles (the final /simulator/status), CPU per process
+    (vslam_run_report.json) and, with ``tracking``, the replay's tracking metrics of the bag. A run whose recorder lost
+    messages (an overloaded machine) still gives its numbers, with vslam_run's error line."""
     import json
+    import subprocess
+    import tempfile
 
     from rosbags.highlevel import AnyReader
 
+    from vslam_control.bag import read_run_log
+    from vslam_control.errors import ConfigError
+    from vslam_control.metrics import compute_metrics
     from vslam_control.ros.messages import status_values
 
-    _rate, _n, _wall, bag = lockstep_throughput.pipeline_rate(duration, composed, ('--mode', 'realtime'))
+    bag = Path(tempfile.mkdtemp(prefix='realtime_')) / ('composed' if composed else 'separate')
+    rate = [] if rate_hz == 1000.0 else ['--set', f'/**.control_rate_hz={rate_hz:g}',
+                                         '--set', f'/**.camera_rate_hz={rate_hz / 10:g}']
+    proc = subprocess.run([sys.executable, '-m', 'vslam_control.cli.run', '--mode', 'realtime', '--duration',
+                           str(duration), '--bag', str(bag), '--no-metrics', *(['--composed'] if composed else []),
+                           *rate], capture_output=True, text=True)
+    if not (bag / 'vslam_run_report.json').is_file():
+        raise RuntimeError(f'vslam_run failed: {proc.stderr.strip().splitlines()[-1:]}')
     last = None
     with AnyReader([bag]) as reader:
         conns = [c for c in reader.connections if c.topic == '/simulator/status']
@@ -46,25 +60,72 @@ def _realtime(duration: float, composed: bool = True) -> dict:
     ticks, steps = int(last['ticks']), int(last['step'])
     cpu = {'+'.join(p['nodes']): p['cpu_fraction'] for p in report['cpu_per_process']}
     cpu['recorder (vslam_run)'] = report['recorder_cpu']['cpu_fraction']
-    return {'steps': steps, 'ticks': ticks, 'deadline_misses': int(last['deadline_misses']),
-            'deadline_miss_fraction': int(last['deadline_misses']) / max(steps, 1),
-            'command_age_p50_steps': float(last['command_age_p50_steps']),
-            'command_age_p99_steps': float(last['command_age_p99_steps']),
-            'command_age_max_steps': int(last['command_age_max_steps']),
-            'tick_late_p50_ms': 1e3 * float(last['tick_late_p50_s']),
-            'tick_late_p99_ms': 1e3 * float(last['tick_late_p99_s']),
-            'cpu_fraction_per_process': cpu}
+    out = {'rate_hz': rate_hz, 'duration_s': duration, 'steps': steps, 'ticks': ticks,
+           'deadline_misses': int(last['deadline_misses']),
+           'deadline_miss_fraction': int(last['deadline_misses']) / max(steps, 1),
+           'early_ticks': int(last.get('early_ticks', 0)),
+           'command_age_p50_steps': float(last['command_age_p50_steps']),
+           'command_age_p99_steps': float(last['command_age_p99_steps']),
+           'command_age_max_steps': int(last['command_age_max_steps']),
+           'stale_command_steps': int(last['stale_command_steps']),
+           'tick_late_p50_ms': 1e3 * float(last['tick_late_p50_s']),
+           'tick_late_p99_ms': 1e3 * float(last['tick_late_p99_s']),
+           'cpu_fraction_per_process': cpu,
+           'error': proc.stderr.strip().splitlines()[-1] if proc.returncode else ''}
+    if tracking:
+        try:
+            log, _ = read_run_log(bag)
+        except ConfigError as exc:
+            out['error'] = out['error'] or str(exc)
+        else:
+            t = compute_metrics(log)['tracking']
+            out.update(tracking_rms_m=t['rms_position_error_m'], tracking_max_m=t['max_position_error_m'],
+                       tracking_window_s=t['window_s'])
+    return out
 
 
-TARGETS = {   # issue 6's "done when", for the page
+TARGETS = {   # issue 6's and issue 16's "done when", for the page
     'observer_speedup_vs_dense_n100': ('≥ 20', lambda v: v >= 20),
     'observer_cost_ratio_n1000_over_n100': ('≤ 12', lambda v: v <= 12),
     'observer_us_per_update_n1000': ('≤ 1000 µs', lambda v: v <= 1000),
-    'offline_real_time_factor': ('≥ 10', lambda v: v >= 10),
+    'offline_real_time_factor': ('≥ 20', lambda v: v >= 20),
+    'lockstep_composed_ratio_vs_ring': ('≥ 0.5', lambda v: v >= 0.5),
     'lockstep_processes_ratio_vs_ring': ('≥ 0.7', lambda v: v >= 0.7),
-    'composed_real_time_factor': ('≥ 3', lambda v: v >= 3),
     'realtime_deadline_miss_fraction': ('< 0.01', lambda v: v < 0.01),
+    'realtime_max_rate_hz': ('1000', lambda v: v >= 1000),
+    'realtime_command_age_p99_steps': ('≤ 1', lambda v: v <= 1),
+    'realtime_tracking_rms_m': ('≤ 0.001', lambda v: v <= 0.001),
+    'realtime_composed_tracking_rms_m': ('≤ 0.0001', lambda v: v <= 0.0001),
 }
+
+
+def floors_section(res: dict) -> list[str]:
+    """What stops the targets that are not met: the measured floors beside them, from the same run."""
+    fl, lk = res['offline_floor'], res['lockstep']
+    comp, sep = lk['composed'], lk['separate']
+    step_c, ring_c = 1e6 / comp['steps_per_s'], 1e6 / comp['ring_steps_per_s']
+    step_s, ring_s = 1e6 / sep['steps_per_s'], 1e6 / sep['ring_steps_per_s']
+    return ['', '## The floors', '',
+            '| loop | µs per step | of it: bare DDS ring | of it: Pinocchio calls | left: our Python and numba |',
+            '|---|---|---|---|---|',
+            f"| offline (`vslam_sim`) | {fl['loop_us_per_step']:.1f} | - | {fl['pinocchio_us_per_step']:.1f} | "
+            f"{fl['python_us_per_step']:.1f} |",
+            f"| lockstep, composed (one core) | {step_c:.0f} | {ring_c:.0f} | {fl['pinocchio_us_per_step']:.0f} | "
+            f"{step_c - ring_c - fl['pinocchio_us_per_step']:.0f} |",
+            f"| lockstep, separate processes (wall time; the nodes overlap on two cores) | {step_s:.0f} | {ring_s:.0f} "
+            f"| {fl['pinocchio_us_per_step']:.0f} | - |", '',
+            f"- Offline ≥ 20× real time needs ≤ 50 µs per step; Pinocchio's calls alone take "
+            f"{fl['pinocchio_us_per_step']:.1f} µs ({fl['floor_real_time_factor']:.0f}×), the numba kernels and the "
+            f"Python around them the other {fl['python_us_per_step']:.1f} µs.",
+            f"- Composed, the bare ring (prebuilt messages, no work: the DDS publishes to the recorder and the "
+            f"executor) costs {ring_c:.0f} µs per step; a ratio of 0.5 allows {ring_c:.0f} µs of work per step, "
+            f"the pipeline spends {step_c - ring_c:.0f} µs (message conversion, input checks, statuses and the "
+            f"computation). At 1 kHz in real time the composed process has 1000 µs per period for {step_c:.0f} µs "
+            'of work plus its share of its DDS threads: where that is above about 900 µs, periods are missed.',
+            f"- Separate processes: even the bare ring makes only {sep['ring_steps_per_s']:.0f} steps per second "
+            f"here (every step is several DDS hops between processes, each a wake-up of a Python executor); the "
+            f"pipeline makes {sep['steps_per_s']:.0f}. At 1 kHz the five processes ask for more CPU than two cores "
+            'have (the CPU column below), so the realtime loop is starved: its commands and estimates come late.']
 
 
 def benchmarks_page(res: dict, args) -> str:
@@ -75,7 +136,8 @@ def benchmarks_page(res: dict, args) -> str:
     lines = ['# Benchmarks', '', '<!-- written by bench/run_all.py; do not edit by hand -->', '',
              f'Produced by `{cmd}` ({res["wall_s"]:.0f} s) on {os.cpu_count()} CPUs, Python '
              f'{res["machine"]["python"]}, {res["machine"]["platform"]}. Each comparison is measured in that one run.',
-             '', '## Against the targets of issue 6', '', '| key | measured | target | met |', '|---|---|---|---|']
+             '', '## Against the targets of issues 6 and 16', '', '| key | measured | target | met |',
+             '|---|---|---|---|']
     for key, (target, ok) in TARGETS.items():
         v = res[key]
         lines.append(f'| `{key}` | {v:.3g} | {target} | {"yes" if ok(v) else "**no**"} |')
@@ -98,16 +160,11 @@ def benchmarks_page(res: dict, args) -> str:
         p = res['lockstep'][label]
         lines.append(f"| lockstep, {label} | {p['steps_per_s']:.0f} | {p['ring_steps_per_s']:.0f} | "
                      f"{p['ratio_vs_ring']:.2f} |")
-    runs = res['lockstep']['composed']
     lines += ['', 'Medians of the runs; each run: ' + '; '.join(
         f"{label} {', '.join(f'{v:.0f}' for v in res['lockstep'][label]['runs_steps_per_s'])} "
         f"(ring {', '.join(f'{v:.0f}' for v in res['lockstep'][label]['runs_ring_steps_per_s'])})"
         for label in ('separate', 'composed')) + '. Offline real-time factors: '
-        + ', '.join(f"{res['offline']['duration_s'] / w:.2f}" for w in res['offline']['wall_s']) + '.', '',
-        f"What 3× real time leaves: at 3000 steps/s a step has {1e6 / 3000:.0f} µs; the composed bare ring alone "
-        f"(no computation, messages prebuilt) takes {1e6 / runs['ring_steps_per_s']:.0f} µs per step, so "
-        f"{1e6 / 3000 - 1e6 / runs['ring_steps_per_s']:.0f} µs would be left for the simulator, observer and "
-        f"controller; the offline loop alone needs {1e6 / (1000 * res['offline']['real_time_factor']):.0f} µs."]
+        + ', '.join(f"{res['offline']['duration_s'] / w:.2f}" for w in res['offline']['wall_s']) + '.']
     fl = res['offline_floor']
     lines += ['', '## Offline loop: where a step goes', '',
               f"{fl['loop_us_per_step']:.1f} µs per 1 kHz step (paper.yaml, {res['offline']['duration_s']:g} s). Its "
@@ -117,21 +174,32 @@ def benchmarks_page(res: dict, args) -> str:
               'Python (the compiled kernels and their dispatch included). Per part, inclusive (one run, each part '
               'wrapped by a timer):', '', '| part | µs per step |', '|---|---|']
     lines += [f'| {name.replace("  ", "&nbsp;&nbsp;")} | {us:.1f} |' for name, us in fl['sections_us_per_step'].items()]
-    rt = res['realtime']
-    lines += ['', '## Realtime, composed, 1 kHz', '',
-              f"{rt['deadline_misses']} deadline misses in {rt['steps']} periods (a period that passed without its own "
-              f"tick: the loop overran and the arm was integrated through it at the next tick). "
-              f"Command age p50 / p99 / max: {rt['command_age_p50_steps']:g} / {rt['command_age_p99_steps']:g} / "
-              f"{rt['command_age_max_steps']} steps (0: the torque answering state k was in before tick k). "
-              f"Tick lateness p50 / p99: {rt['tick_late_p50_ms']:.3f} / {rt['tick_late_p99_ms']:.3f} ms.", '',
-              '| process | CPU (share of one core over its lifetime) |', '|---|---|']
-    lines += [f'| {name} | {100 * v:.0f} % |' for name, v in rt['cpu_fraction_per_process'].items()]
-    sp = res['realtime_separate']
-    lines += ['', f"For comparison, separate processes (nodes in parallel on the two cores): {sp['deadline_misses']} "
-              f"deadline misses in {sp['steps']} periods, command age p50 / p99 / max "
-              f"{sp['command_age_p50_steps']:g} / {sp['command_age_p99_steps']:g} / {sp['command_age_max_steps']} "
-              'steps, '
-              'CPU ' + ', '.join(f'{n} {100 * v:.0f} %' for n, v in sp['cpu_fraction_per_process'].items()) + '.', '']
+    lines += floors_section(res)
+    rt, sp = res['realtime'], res['realtime_separate']
+    lines += ['', '## Realtime, 1 kHz, 20 s, the paper square', '',
+              'A deadline miss is a period that passed without its own tick (the loop overran; the arm was integrated '
+              'through it at the next tick). Command age: the steps between the joint state a torque answers and the '
+              'tick that first applies it (0: in before the next tick, as in lockstep). Tracking: the replay of the '
+              'bag, RMS and max of the camera position error in the square window.', '',
+              '| layout | misses | command age p50 / p99 / max | stale-command steps | tracking RMS / max [mm] | '
+              'CPU per process |', '|---|---|---|---|---|---|']
+    for label, r in (('composed', rt), ('separate processes', sp)):
+        track = (f"{1e3 * r['tracking_rms_m']:.3f} / {1e3 * r['tracking_max_m']:.3f}" if 'tracking_rms_m' in r
+                 else 'n/a')
+        lines.append(f"| {label} | {r['deadline_misses']} of {r['steps']} ({100 * r['deadline_miss_fraction']:.1f} %) "
+                     f"| {r['command_age_p50_steps']:g} / {r['command_age_p99_steps']:g} / "
+                     f"{r['command_age_max_steps']} | {r['stale_command_steps']} | {track} | "
+                     + ', '.join(f'{n} {100 * v:.0f} %' for n, v in r['cpu_fraction_per_process'].items()) + ' |')
+    errors = [f"{label}: `{r['error']}`" for label, r in (('composed', rt), ('separate', sp)) if r['error']]
+    if errors:
+        lines += ['', 'vslam_run reported: ' + '; '.join(errors) + ' (the numbers above are from the bag it left).']
+    sweep = res['realtime_rate_sweep']
+    lines += ['', '### Composed realtime at lower rates (camera at a tenth of the rate)', '',
+              '| rate [Hz] | simulated s | deadline misses | fraction | command age p99 |', '|---|---|---|---|---|']
+    lines += [f"| {hz} | {r['duration_s']:g} | {r['deadline_misses']} of {r['steps']} | "
+              f"{r['deadline_miss_fraction']:.4f} | {r['command_age_p99_steps']:g} |"
+              for hz, r in sorted(sweep.items(), key=lambda kv: int(kv[0]))]
+    lines.append('')
     if 'study_scaling' in res:
         lines += [study_scaling.page_section(res['study_scaling']), '']
     return '\n'.join(lines)
@@ -183,12 +251,25 @@ def main() -> int:
                        'runs_steps_per_s': rates, 'runs_ring_steps_per_s': rings}
         print(f'lockstep {label}: {rate:.0f} steps/s, bare ring {ring:.0f} steps/s, ratio {rate / ring:.2f}')
     res['lockstep'] = pipe
-    rt = _realtime(5.0 if q else 20.0)
+    rt_dur = 5.0 if q else 20.0
+    rt = _realtime(rt_dur)
     res['realtime'] = rt
-    res['realtime_separate'] = _realtime(5.0 if q else 20.0, composed=False)     # not a target: for comparison
+    res['realtime_separate'] = _realtime(rt_dur, composed=False)
     print(f"realtime composed: {rt['deadline_misses']} deadline misses in {rt['steps']} periods, command age p50/p99 "
-          f"{rt['command_age_p50_steps']:g}/{rt['command_age_p99_steps']:g} steps, "
-          f"CPU {rt['cpu_fraction_per_process']}")
+          f"{rt['command_age_p50_steps']:g}/{rt['command_age_p99_steps']:g} steps, tracking RMS "
+          f"{rt.get('tracking_rms_m', float('nan')):.3g} m, CPU {rt['cpu_fraction_per_process']}")
+    sp = res['realtime_separate']
+    print(f"realtime separate: {sp['deadline_misses']} deadline misses, command age p50/p99 "
+          f"{sp['command_age_p50_steps']:g}/{sp['command_age_p99_steps']:g}, tracking RMS "
+          f"{sp.get('tracking_rms_m', float('nan')):.3g} m {sp['error']}")
+    # The highest rate composed realtime holds: the 1 kHz run above and shorter runs at lower rates.
+    sweep = {1000: rt}
+    for hz in (750, 500, 250):
+        sweep[hz] = _realtime(3.0 if q else 10.0, rate_hz=float(hz), tracking=False)
+        print(f"realtime composed at {hz} Hz: miss fraction {sweep[hz]['deadline_miss_fraction']:.4f}")
+    res['realtime_rate_sweep'] = {hz: {k: r[k] for k in ('duration_s', 'steps', 'deadline_misses',
+                                                          'deadline_miss_fraction', 'command_age_p99_steps')}
+                                  for hz, r in sweep.items()}
 
     # Studies on a Dask cluster (issue 17): 1 and 2 workers on localhost, the per-task cost, the 100-worker estimate.
     res['study_scaling'] = (study_scaling.measure(runs=2, duration=3.0, noop=400, local=False) if q
@@ -201,9 +282,13 @@ def main() -> int:
         'observer_cost_ratio_n1000_over_n100': us['structured'][1000] / us['structured'][100],
         'observer_us_per_update_n1000': us['structured'][1000],
         'offline_real_time_factor': res['offline']['real_time_factor'],
+        'lockstep_composed_ratio_vs_ring': pipe['composed']['ratio_vs_ring'],
         'lockstep_processes_ratio_vs_ring': pipe['separate']['ratio_vs_ring'],
-        'composed_real_time_factor': pipe['composed']['steps_per_s'] / 1000.0,
         'realtime_deadline_miss_fraction': rt['deadline_miss_fraction'],
+        'realtime_max_rate_hz': max([hz for hz, r in sweep.items() if r['deadline_miss_fraction'] < 0.01], default=0),
+        'realtime_command_age_p99_steps': rt['command_age_p99_steps'],
+        'realtime_tracking_rms_m': sp.get('tracking_rms_m', float('nan')),
+        'realtime_composed_tracking_rms_m': rt.get('tracking_rms_m', float('nan')),
         'wall_s': time.monotonic() - t_start,
     })
     Path(args.out).write_text(json.dumps(res, indent=2, default=str) + '\n')

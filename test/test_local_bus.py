@@ -70,13 +70,19 @@ def test_reused_message_serialises_like_a_fresh_one(local_subscriber, rng):
     ref = _FakeDdsPublisher(m.msg_class('JointState'))
     pub = CountedPublisher(_FakeDdsPublisher(m.msg_class('JointState')), {}, '/joint_states', bus)
     first = pub.message()
-    # A message an in-process subscriber may still hold is never refilled; otherwise one object is reused.
-    assert (pub.message() is first) is (not local_subscriber)
+    assert pub.message() is first                      # nothing published yet: one object
+    if local_subscriber:
+        # A message whose in-process deliveries have not run yet is never refilled; once they ran it is reused.
+        pub.publish(m.make_joint_state(0, names, [1.0] * 3, into=first))
+        second = pub.message()
+        assert second is not first
+        bus.run(10)
+        assert pub.message() is first and not bus.in_flight
     for k in range(3):
         q, dq, tau = rng.normal(size=(3, 3))
         pub.publish(m.make_joint_state(k * 1000, names, q, dq, tau, into=pub.message()))
         ref.publish(m.make_joint_state(k * 1000, names, q, dq, tau))
-    assert pub._pub.sent == ref.sent
+    assert pub._pub.sent[-3:] == ref.sent
 
 
 def test_quaternion_round_trip_is_exact_for_any_scale(rng):
@@ -90,3 +96,19 @@ def test_quaternion_round_trip_is_exact_for_any_scale(rng):
         m.quaternion_to_rotation(0.0, 0.0, 0.0, 0.0)
     with pytest.raises(m.MessageError):
         m.quaternion_to_rotation(float('nan'), 0.0, 0.0, 1.0)
+
+
+def test_pooled_messages_are_not_refilled_before_their_subscribers_ran():
+    """A publisher that publishes again before the bus ran (lockstep bursts, a realtime tick that integrates missed
+    periods) must not overwrite what a composed subscriber has still to read: each callback sees its own values."""
+    bus = LocalBus(ALL_FOUR)
+    seen: list = []
+    bus.subscribe('/joint_states', lambda msg: seen.append((msg.header.stamp.nanosec, list(msg.position))))
+    pub = CountedPublisher(_FakeDdsPublisher(m.msg_class('JointState')), {}, '/joint_states', bus)
+    for k in range(6):
+        pub.publish(m.make_joint_state(k, ['a'], [float(k)], into=pub.message()))
+        if k == 3:
+            bus.run(2)                        # part of the queue runs in between
+    bus.run(10)
+    assert seen == [(k, [float(k)]) for k in range(6)]
+    assert not bus.in_flight and len(pub._pool) <= 4

@@ -62,22 +62,27 @@ def test_overrun_periods_are_integrated_counted_and_not_published(realtime_simul
 
 
 def test_every_wall_clock_period_is_a_step_whatever_the_tick_delays(realtime_simulator):
-    """At any speed: after each tick the arm has made one step per period the wall clock made (at least one step per
-    tick), every step is a tick or a counted miss, and each tick publishes exactly one state."""
+    """At any speed: after each tick the arm has made one step per period the wall clock made, never more (an early
+    tick, which the executor fires when a timer fell behind, steps nothing and is counted), every step is a tick or a
+    counted miss, and each tick that steps publishes exactly one state."""
     node, wall = realtime_simulator
     dt = node.clock_steps.dt
     node.latest_command = (0, np.zeros(node.robot.nv))
     rng = np.random.default_rng(3)
     sent = node.published['/joint_states']
+    early = 0
     for i in range(400):
         # early (timer jitter), on time, a little late, or an overrun of several periods
         wall[0] += dt * float(rng.choice([0.3, 1.0, 1.02, 1.7, 4.5, 12.25]))
         k_before = node.sim.step_index
         node._on_tick()
         elapsed = int((wall[0] - node._t0) / dt)
-        assert node.sim.step_index == max(k_before + 1, elapsed), i
+        assert node.sim.step_index == max(k_before, elapsed), i          # never ahead of the wall clock
+        early += node.sim.step_index == k_before
+        assert node.early_ticks == early, i
         assert node.sim.step_index == node.ticks + node.deadline_misses, i
-        assert node.published['/joint_states'] - sent == node.ticks == i + 1
+        assert node.published['/joint_states'] - sent == node.ticks == i + 1 - early
+    assert early > 20                                                   # the early ticks were exercised
     assert node.deadline_misses > 100 and node.ticks < node.sim.step_index     # the overruns were exercised
     stats = node._tick_percentiles()
-    assert stats['ticks'] == 400
+    assert stats['ticks'] == 400 - early

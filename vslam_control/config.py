@@ -293,6 +293,10 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('hold_bandwidth', 'float', 5.0, 'natural frequency of the joint-space hold [rad/s]', min=0.0, max=1e3),
         _p('estimate_timeout_s', 'float', 0.05, 'safe mode (gravity compensation + joint damping) when the pose '
            'estimate is older than this [s]', min=0.0, max=1e6),
+        _p('delay_compensation', 'bool', True, 'realtime: carry an older pose estimate to the step of the joint '
+           'state and predict the state to the step at which the torque will act (command_delay.py)'),
+        _p('delay_max_steps', 'int', 20, 'realtime: predict the state at most this many control steps ahead',
+           min=0, max=1000),
         _p('reference_xyz', 'float[]', [], 'start corner of the square in the base frame (empty: start pose) [m]',
            length=(0, 3)),
         _p('reference_rpy', 'float[]', [], 'orientation of the reference (empty: start orientation) [rad]',

@@ -402,6 +402,11 @@ def law_config(scn: Scenario):
     return law_config_for(v['variant'], **kw)
 
 
+def build_nominal_friction(scn: Scenario, robot: RobotModel) -> Friction:
+    """The controller's nominal friction model (its parameters, or the URDF's)."""
+    return _friction(robot, 'controller_node', scn.sections['controller_node'])
+
+
 def build_controller(scn: Scenario, robot: RobotModel, q_start: np.ndarray) -> TaskSpaceController:
     """The controller; the reference starts at the camera pose of ``q_start`` unless reference_xyz/rpy are set."""
     v = scn.sections['controller_node']
@@ -419,7 +424,7 @@ def build_controller(scn: Scenario, robot: RobotModel, q_start: np.ndarray) -> T
                            estimate_timeout_s=v['estimate_timeout_s'], rehold_potential=v['rehold_potential'],
                            nullspace_stiffness=v['nullspace_stiffness'], nullspace_damping=v['nullspace_damping'],
                            nullspace_posture=v['nullspace_posture'], nullspace_projector=v['nullspace_projector'])
-    return TaskSpaceController(robot, law, traj, cfg, _friction(robot, 'controller_node', v))
+    return TaskSpaceController(robot, law, traj, cfg, build_nominal_friction(scn, robot))
 
 
 # --------------------------------------------------------------------------- the offline loop

@@ -14,10 +14,19 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 
 import numpy as np
 
-from ..simulation import build_controller, build_measurement_delay, build_robot, command_joints, command_order
+from ..command_delay import DelayCompensator, StampClock, transport
+from ..simulation import (
+    build_controller,
+    build_measurement_delay,
+    build_nominal_friction,
+    build_robot,
+    command_joints,
+    command_order,
+)
 from . import messages as m
 from .intrusion import CONFLICT, Intrusion
 from .node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
@@ -51,6 +60,13 @@ class ControllerNode(PipelineNode):
         self.joined = False               # lockstep: the first joint state fixes the step (mid-run restarts)
         self.last_status_k = -1
         self.wall = WallBound(self.steps.dt)
+        # realtime: the estimate carried to the joint state's step, the state predicted to the step the torque
+        # will act at (command_delay.py); the delay is timed from the joint states' stamps
+        self.compensate = self.mode == 'realtime' and bool(self.scn.value('controller_node', 'delay_compensation'))
+        self.compensator = DelayCompensator(self.robot, build_nominal_friction(self.scn, self.robot), self.steps.dt,
+                                            int(self.scn.value('controller_node', 'delay_max_steps')))
+        self.stamp_clock = StampClock()
+        self.last_tau: np.ndarray | None = None
         self.intrusion: str | None = None   # latched: safe mode for the rest of the run
         self.deactivated = False            # lifecycle: inactive after having been active → safe mode
         self._last_holding: bool | None = None
@@ -134,8 +150,15 @@ class ControllerNode(PipelineNode):
             # answer every joint state at once with the latest estimate (none yet: nothing to answer with)
             self.wall.seen(k)
             self.k_next = k + 1
+            self.stamp_clock.note(k * self.steps.dt, time.monotonic())
+            if not self.compensate:
+                if self.latest_pose is not None:
+                    self._answer(k, q, dq, self.latest_pose)
+                return
+            kin = self.robot.kinematics(q, dq)
+            self.compensator.note_pose(k, kin.R, kin.p)
             if self.latest_pose is not None:
-                self._answer(k, q, dq, self.latest_pose)
+                self._answer_ahead(k, q, dq, kin)
             return
         if not self.joined:
             self.joined, self.k_next = True, k
@@ -243,11 +266,29 @@ class ControllerNode(PipelineNode):
             self.controller.note_observer_report(*report)
         self._compute(k, q, dq, pose, kin)
 
-    def _compute(self, k: int, q, dq, pose, kin=None) -> None:
+    def _answer_ahead(self, k: int, q, dq, kin) -> None:
+        """realtime with delay compensation: the latest estimate carried to step k, then (q, q̇), the estimate and
+        the reference to the step the torque will act at, k + a (a: the state's age now, from the stamps)."""
+        if self.controller is None:
+            self.controller = build_controller(self.scn, self.robot, q)
+        comp, dt = self.compensator, self.steps.dt
+        R_hat, p_hat = comp.estimate_at(*self.latest_pose, self.latest_pose_k, k)
+        a = self.stamp_clock.age_steps(k * dt, time.monotonic(), dt) if self.last_tau is not None else 0
+        if a > 0:
+            q, dq, a = comp.predict(q, dq, self.last_tau, a)
+            ahead = self.robot.kinematics(q, dq)
+            R_hat, p_hat = transport(R_hat, p_hat, kin.R, kin.p, ahead.R, ahead.p)
+            kin = ahead
+        self._compute(k, q, dq, (R_hat, p_hat), kin, ahead_steps=a)
+
+    def _compute(self, k: int, q, dq, pose, kin=None, ahead_steps: int = 0) -> None:
         ctl = self.controller
         age = (k - self.latest_pose_k) * self.steps.dt if self.mode == 'realtime' else 0.0
-        out = ctl.step(k * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt, kin, estimate_age_s=age,
-                       force_safe=self.intrusion is not None or self.deactivated)
+        # The command keeps the stamp k of the state it answers (the drive times its age by it); a state predicted
+        # ahead is controlled at its own time.
+        out = ctl.step((k + ahead_steps) * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt, kin,
+                       estimate_age_s=age, force_safe=self.intrusion is not None or self.deactivated)
+        self.last_tau = out.tau
         if out.safe_mode != self._last_safe:
             self._last_safe = out.safe_mode
             why = ('(intrusion)' if self.intrusion is not None else '(deactivated)' if self.deactivated

@@ -39,6 +39,12 @@ def ns_from_stamp(stamp) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+def _finite(values) -> bool:
+    """Every value of a short sequence of floats is finite: on a handful of values math.isfinite is about five
+    times cheaper than np.isfinite(...).all() (per-step message checks)."""
+    return all(map(math.isfinite, values))
+
+
 def fill_stamp(stamp, ns: int) -> None:
     stamp.sec, stamp.nanosec = divmod(int(ns), 1_000_000_000)
 
@@ -58,14 +64,14 @@ def quaternion_to_rotation(x: float, y: float, z: float, w: float) -> np.ndarray
 def pose_to_arrays(pose) -> tuple[np.ndarray, np.ndarray]:
     """geometry_msgs/Pose → (R, p)."""
     o, t = pose.orientation, pose.position
-    p = np.array((t.x, t.y, t.z), dtype=float)
-    if not np.all(np.isfinite(p)):
+    xyz = (t.x, t.y, t.z)
+    if not _finite(xyz):
         raise MessageError('pose position is not finite')
-    return quaternion_to_rotation(o.x, o.y, o.z, o.w), p
+    return quaternion_to_rotation(o.x, o.y, o.z, o.w), np.array(xyz, dtype=float)
 
 
 def fill_pose(pose, R: np.ndarray, p: np.ndarray) -> None:
-    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in p)
+    pose.position.x, pose.position.y, pose.position.z = np.asarray(p, dtype=float).tolist()
     (pose.orientation.x, pose.orientation.y, pose.orientation.z,
      pose.orientation.w) = rotation_to_quaternion(R)
 
@@ -87,10 +93,10 @@ def make_pose_stamped(ns: int, frame_id: str, R: np.ndarray, p: np.ndarray, into
 def twist_to_array(twist) -> np.ndarray:
     """geometry_msgs/Twist → z = [ω; v] (spec §1 ordering; the message names its fields, no swap needed)."""
     a, v = twist.angular, twist.linear
-    z = np.array((a.x, a.y, a.z, v.x, v.y, v.z), dtype=float)
-    if not np.all(np.isfinite(z)):
+    z = (a.x, a.y, a.z, v.x, v.y, v.z)
+    if not _finite(z):
         raise MessageError('twist is not finite')
-    return z
+    return np.array(z, dtype=float)
 
 
 def make_twist_stamped(ns: int, frame_id: str, z: np.ndarray, into=None):
@@ -101,7 +107,7 @@ def make_twist_stamped(ns: int, frame_id: str, z: np.ndarray, into=None):
     fill_stamp(msg.header.stamp, ns)
     msg.header.frame_id = frame_id
     t = msg.twist
-    t.angular.x, t.angular.y, t.angular.z, t.linear.x, t.linear.y, t.linear.z = (float(v) for v in z)
+    t.angular.x, t.angular.y, t.angular.z, t.linear.x, t.linear.y, t.linear.z = np.asarray(z, dtype=float).tolist()
     return msg
 
 
@@ -155,7 +161,7 @@ def joint_vector(msg, field: str, names: list[str], ignore_extra: bool = False, 
             if unknown:
                 raise MessageError(f'JointState has unknown joints {unknown}')
         out = values[[index[n] for n in names]]
-    if not np.all(np.isfinite(out) | (nan_ok & np.isnan(out))):
+    if not _finite(out.tolist()) and not (nan_ok and np.all(np.isfinite(out) | np.isnan(out))):
         raise MessageError(f'JointState {field} is not finite')
     return out
 
@@ -167,7 +173,7 @@ def command_vector(msg, order: np.ndarray) -> np.ndarray:
     data = np.asarray(msg.data, dtype=float)
     if data.shape != (len(order),):
         raise MessageError(f'command has {data.size} values for {len(order)} joints')
-    if not np.all(np.isfinite(data)):
+    if not _finite(data.tolist()):
         raise MessageError('command is not finite')
     out = np.empty(len(order))
     out[order] = data

@@ -223,11 +223,17 @@ class LocalBus:
 
     BATCH = 64          # in-process callbacks between two non-blocking DDS polls
 
+    #: per-step topics whose composed subscribers only read the message inside their callback (audited: they
+    #: convert it to arrays at once), so a publisher may refill a message once its deliveries have run
+    POOLED = frozenset({'/joint_states', '/ee_twist', '/ground_truth/ee_pose', '/vslam/pose', '/effort_command',
+                        '/controller/desired_pose'})
+
     def __init__(self, node_names, topics: tuple[Topic, ...] = TOPICS):
         self.nodes = frozenset(node_names)
         self._publisher = {t.name: t.publisher for t in topics}
         self._callbacks: dict[str, list[Callable]] = {}
         self._queue: deque = deque()
+        self.in_flight: dict[int, int] = {}      # id(message) → deliveries not yet run
 
     def carries(self, topic: str) -> bool:
         return self._publisher.get(topic) in self.nodes
@@ -242,8 +248,12 @@ class LocalBus:
         return len(self._callbacks.get(topic, ()))
 
     def deliver(self, topic: str, msg) -> None:
-        for cb in self._callbacks.get(topic, ()):
-            self._queue.append((cb, msg))
+        callbacks = self._callbacks.get(topic, ())
+        if callbacks:
+            key = id(msg)
+            self.in_flight[key] = self.in_flight.get(key, 0) + len(callbacks)
+            for cb in callbacks:
+                self._queue.append((cb, msg))
 
     @property
     def pending(self) -> bool:
@@ -251,11 +261,19 @@ class LocalBus:
 
     def run(self, limit: int) -> int:
         """Call up to ``limit`` queued callbacks (in publish order); returns how many ran."""
-        queue = self._queue
+        queue, in_flight = self._queue, self.in_flight
         n = 0
         while queue and n < limit:
             cb, msg = queue.popleft()
-            cb(msg)
+            try:
+                cb(msg)
+            finally:
+                key = id(msg)
+                left = in_flight[key] - 1
+                if left:
+                    in_flight[key] = left
+                else:
+                    del in_flight[key]
             n += 1
         return n
 
@@ -276,14 +294,25 @@ class CountedPublisher:
         self._pub, self._counts, self._topic = pub, counts, topic
         self._bus = bus if bus is not None and bus.carries(topic) else None
         self._scratch = None
+        self._pool: list = []
         counts[topic] = 0
 
     def message(self):
         """A message to fill and publish: one kept by this publisher and refilled each time (publish serialises at
-        once, so DDS keeps no reference to it), or a fresh one while in-process subscribers may still hold the
-        last one (the bus hands over references)."""
-        if self._bus is not None and self._bus.local_subscribers(self._topic):
-            return self._pub.msg_type()
+        once, so DDS keeps no reference to it). While in-process subscribers may still hold one (the bus hands over
+        references): on a pooled topic (LocalBus.POOLED) one of a few kept messages whose deliveries have all run,
+        otherwise a fresh one. (Building the nested message objects costs about 10 µs a message.)"""
+        bus = self._bus
+        if bus is not None and bus.local_subscribers(self._topic):
+            if self._topic not in LocalBus.POOLED:
+                return self._pub.msg_type()
+            for msg in self._pool:
+                if id(msg) not in bus.in_flight:
+                    return msg
+            msg = self._pub.msg_type()
+            if len(self._pool) < 4:
+                self._pool.append(msg)
+            return msg
         if self._scratch is None:
             self._scratch = self._pub.msg_type()
         return self._scratch
@@ -421,26 +450,56 @@ class InputGate:
 HOLD_STEPS = DATA.depth
 
 
+_KERNELS_WARM: list[float] = []
+
+
+def warm_kernels(logger=None) -> float:
+    """Compile or load every numba kernel of the per-step path once per process (simulation.compile_kernels), at
+    configure: a realtime node that met them at its first step stalled for as long as that took (under a second
+    from a warm cache, 17-24 s from an empty one, when the drive held the arm for the whole start-up). Returns the
+    seconds it took the first time (0 afterwards)."""
+    if _KERNELS_WARM:
+        return 0.0
+    from ..simulation import compile_kernels
+
+    seconds = compile_kernels()
+    _KERNELS_WARM.append(seconds)
+    if logger is not None:
+        logger.info(f'compiled kernels ready in {seconds:.2f} s')
+    return seconds
+
+
 class WallBound:
     """realtime: the newest step a message may claim now. The pipeline's stamps follow the wall clock; the bound
     is the wall clock plus the smallest lag seen so far (the largest k − t/dt over accepted messages), plus a
-    slack. The first message is taken on trust (no origin before it)."""
+    slack. The first message is taken on trust (no origin before it), and for ``start_s`` after it the slack is
+    ``start_s``: the first message is often an old one (the transient-local history a late subscriber is sent
+    first), and with the normal slack the fresh ones behind it were all dropped as future (1643 joint states in the
+    first 2.5 s of a realtime run) until the history had raised the bound."""
 
-    def __init__(self, unit_s: float, slack_s: float = 0.25):
+    def __init__(self, unit_s: float, slack_s: float = 0.25, start_s: float = 2.0):
         import time
         self._now = time.monotonic
         self.unit_s = unit_s
         self.slack = slack_s / unit_s
+        self.start_slack = max(start_s, slack_s) / unit_s
+        self.start_s = start_s
         self.offset: float | None = None
+        self._first: float | None = None
 
     def hi(self) -> int:
         if self.offset is None:
             return 2 ** 62
-        return int(self._now() / self.unit_s + self.offset + self.slack)
+        now = self._now()
+        slack = self.start_slack if now - self._first < self.start_s else self.slack
+        return int(now / self.unit_s + self.offset + slack)
 
     def seen(self, k: int) -> None:
-        off = k - self._now() / self.unit_s
+        now = self._now()
+        off = k - now / self.unit_s
         if self.offset is None or off > self.offset:
+            if self._first is None:
+                self._first = now
             self.offset = off
 
 
@@ -545,6 +604,8 @@ class PipelineNode(LifecycleNode):
                 self.get_logger().error(f'configure failed: {self.configure_error}')
             self._release()
             return TransitionCallbackReturn.FAILURE
+        if getattr(self, 'mode', '') == 'realtime':
+            warm_kernels(self.get_logger())
         self.configure_error = ''
         return TransitionCallbackReturn.SUCCESS
 

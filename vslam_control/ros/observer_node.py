@@ -86,7 +86,7 @@ class ObserverNode(PipelineNode):
             z = m.twist_to_array(msg.twist)
         except m.MessageError as exc:
             return gate.drop(topic, 'malformed', str(exc))
-        if np.any(np.abs(z) > MAX_RATE):
+        if max(map(abs, z.tolist())) > MAX_RATE:
             return gate.drop(topic, 'implausible', f'|z| > {MAX_RATE:g}')
         if not gate.accept(topic, k, lo, hi, digest(z)):
             return

@@ -78,6 +78,7 @@ class SimulatorNode(PipelineNode):
         # realtime bookkeeping
         self.latest_command: tuple[int, np.ndarray] | None = None
         self.deadline_misses = 0
+        self.early_ticks = 0               # realtime: timer callbacks before their period (skipped)
         self.command_age_max = 0
         self.stale_steps = 0
         # per tick, for the percentiles of the final status: how late it fired, the age of the command it used
@@ -237,7 +238,13 @@ class SimulatorNode(PipelineNode):
         dt = self.clock_steps.dt
         now = time.monotonic() - self._t0
         k = self.sim.step_index
-        n = max(int(now / dt) - k, 1)              # steps the wall clock has made since the last tick
+        n = int(now / dt) - k                      # steps the wall clock has made since the last tick
+        if n < 1:
+            # Early: the executor fires a timer that fell behind several times in a row. Stepping here would run
+            # the arm ahead of the wall clock (seconds ahead after a stall: the controller's answers then looked
+            # hundreds of steps stale), so the tick waits for its period.
+            self.early_ticks += 1
+            return
         self.deadline_misses += n - 1
         late = now - (k + n) * dt                  # how far into its period the tick came
         if self.intrusion is not None or time.monotonic() < self.untrusted_until:
@@ -275,6 +282,7 @@ class SimulatorNode(PipelineNode):
         # forward_command carries no stamp: the age of a command, and so stale commands, cannot be measured (NaN)
         unstamped = self.command_interface == 'forward_command' and self.mode == 'realtime'
         vals = {'mode': self.mode, 'step': k, 'done': final, 'deadline_misses': self.deadline_misses,
+                'early_ticks': self.early_ticks,
                 'wall_lag_s': lag, 'command_interface': self.command_interface,
                 'command_age_max_steps': math.nan if unstamped else self.command_age_max,
                 'stale_command_steps': math.nan if unstamped else self.stale_steps,
