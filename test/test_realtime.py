@@ -86,3 +86,28 @@ def test_every_wall_clock_period_is_a_step_whatever_the_tick_delays(realtime_sim
     assert node.deadline_misses > 100 and node.ticks < node.sim.step_index     # the overruns were exercised
     stats = node._tick_percentiles()
     assert stats['ticks'] == 400 - early
+
+
+def test_wall_bound_lets_fresh_states_through_behind_an_old_first_one():
+    """The first message a realtime node gets is often an old one (the transient-local history a late subscriber is
+    sent first). For the first 2 s the bound allows 2 s beyond the best lag seen, so the fresh states behind it are
+    taken; afterwards the normal 0.25 s slack holds; a stamp hours ahead is refused throughout."""
+    from vslam_control.ros.node_common import WallBound
+
+    dt = 1e-3
+    t = [100.0]
+    wb = WallBound(dt)
+    wb._now = lambda: t[0]
+    assert wb.hi() == 2 ** 62                             # nothing seen: the first message is taken on trust
+    k_fresh = lambda: int(round((t[0] - 99.5) / dt))     # noqa: E731  the arm's step now (its clock started at 99.5 s)
+    wb.seen(0)                                           # step 0, 500 steps old when it arrives
+    assert k_fresh() <= wb.hi() and 10 ** 7 > wb.hi()
+    t[0] += 0.01
+    wb.seen(k_fresh())                                   # fresh: the best lag is now about 0
+    t[0] += 2.5                                          # past the start: the normal slack
+    assert k_fresh() + 200 <= wb.hi() < k_fresh() + 300
+    # with the normal slack from the start, the fresh state behind the old first one would have been refused
+    strict = WallBound(dt, start_s=0.0)
+    strict._now = lambda: t[0]
+    strict.seen(k_fresh() - 500)
+    assert k_fresh() > strict.hi()

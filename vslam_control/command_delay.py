@@ -97,8 +97,9 @@ class DelayCompensator:
 
     def predict(self, q: FloatArray, dq: FloatArray, tau_held: FloatArray, steps: int
                 ) -> tuple[FloatArray, FloatArray, int]:
-        """(q, q̇) after ``steps`` periods (capped at ``max_steps``) of the arm under ``tau_held``: one
-        semi-implicit Euler step of the model's forward dynamics per period, τ − F(q̇) as the plant applies it."""
+        """(q, q̇) after ``steps`` periods (capped at ``max_steps``) of the arm under ``tau_held``: per period one
+        second-order Taylor step of the model's forward dynamics (q += hq̇ + h²q̈/2, q̇ += hq̈), τ − F(q̇) as the
+        plant applies it."""
         n = min(max(int(steps), 0), self.max_steps)
         self.last_steps = n
         if n == 0:
@@ -106,8 +107,9 @@ class DelayCompensator:
         self.predicted += 1
         model = self.robot.model
         q, dq = np.array(q, dtype=float), np.array(dq, dtype=float)
+        h = self.dt
         for _ in range(n):
             ddq = self.robot.aba(q, dq, tau_held - self.friction.torque(dq))
-            dq = dq + self.dt * ddq
-            q = pin.integrate(model, q, self.dt * dq)
+            q = pin.integrate(model, q, h * dq + (0.5 * h * h) * ddq)
+            dq = dq + h * ddq
         return q, dq, n
