@@ -834,6 +834,19 @@ def landmark_noise(y, ranges, dr, db, bearing_noise, range_noise, range_noise_re
 
 # --------------------------------------------------------------------------- frame bookkeeping (estimator.py)
 @njit
+def lower_bound(sorted_keys, x):
+    """The first index i with sorted_keys[i] >= x (len(sorted_keys) if none): a binary search."""
+    lo, hi = 0, sorted_keys.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if sorted_keys[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit
 def split_frame(ids, points, anchor_ids, anchor_pos, map_ids, y, frame_anchor_ids, a, b_anchor):
     """Split a frame's (ids, points) into map landmarks (map_ids, y) and anchors (frame_anchor_ids, their calibrated
     positions a, their points b_anchor), keeping the frame's order, by a binary search in the sorted anchor ids.
@@ -843,13 +856,7 @@ def split_frame(ids, points, anchor_ids, anchor_pos, map_ids, y, frame_anchor_id
     m = anchor_ids.shape[0]
     for j in range(ids.shape[0]):
         lid = ids[j]
-        lo, hi = 0, m
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if anchor_ids[mid] < lid:
-                lo = mid + 1
-            else:
-                hi = mid
+        lo = lower_bound(anchor_ids, lid)
         if lo < m and anchor_ids[lo] == lid:
             frame_anchor_ids[n_anc] = lid
             for i in range(3):
@@ -870,13 +877,7 @@ def lookup_columns(keys, order, ids, out):
     n = keys.shape[0]
     for j in range(ids.shape[0]):
         lid = ids[j]
-        lo, hi = 0, n
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if keys[mid] < lid:
-                lo = mid + 1
-            else:
-                hi = mid
+        lo = lower_bound(keys, lid)
         out[j] = order[lo] if lo < n and keys[lo] == lid else -1
 
 
