@@ -62,10 +62,7 @@ class ObserverNode(PipelineNode):
         self.pub_pose = self.counted_publisher(m.msg_class('PoseStamped'), '/vslam/pose')
         self.pub_map = self.counted_publisher(m.msg_class('PointCloud2'), '/vslam/map')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/vslam/status')
-        # realtime: the newest twist only. A backlog of twists taken in order (a starved process) made the estimate
-        # fall behind the arm by up to a quarter second, and the controller into safe mode; the newest one is
-        # integrated from the previous one's stamp (a zero-order hold over the skipped periods).
-        self.subscribe(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist, latest_only=self.mode == 'realtime')
+        self.subscribe(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist)
         self.subscribe(m.msg_class('PointCloud2'), '/landmarks', self._on_landmarks)
 
     def apply_scenario(self, scn, changed) -> None:
