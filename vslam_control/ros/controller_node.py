@@ -66,6 +66,7 @@ class ControllerNode(PipelineNode):
         self.compensator = DelayCompensator(self.robot, build_nominal_friction(self.scn, self.robot), self.steps.dt,
                                             int(self.scn.value('controller_node', 'delay_max_steps')))
         self.stamp_clock = StampClock()
+        self.drive_in_process = self.bus is not None and self.bus.carries('/joint_states')
         self.last_tau: np.ndarray | None = None
         self.intrusion: str | None = None   # latched: safe mode for the rest of the run
         self.deactivated = False            # lifecycle: inactive after having been active → safe mode
@@ -273,7 +274,11 @@ class ControllerNode(PipelineNode):
             self.controller = build_controller(self.scn, self.robot, q)
         comp, dt = self.compensator, self.steps.dt
         R_hat, p_hat = comp.estimate_at(*self.latest_pose, self.latest_pose_k, k)
-        a = self.stamp_clock.age_steps(k * dt, time.monotonic(), dt) if self.last_tau is not None else 0
+        # Composed with the simulator, the answer is handed over before the executor can run the next tick: the age
+        # is 0 by construction (the simulator measures p99 0), and the wall-clock estimate, which cannot see how late
+        # that tick will be, would predict a step too far after a late tick.
+        a = 0 if self.last_tau is None or self.drive_in_process else self.stamp_clock.age_steps(
+            k * dt, time.monotonic(), dt)
         if a > 0:
             q, dq, a = comp.predict(q, dq, self.last_tau, a)
             ahead = self.robot.kinematics(q, dq)
@@ -320,9 +325,13 @@ class ControllerNode(PipelineNode):
                     'command_interface': self.command_interface, 'command_joints': ','.join(self.command_joints),
                     'safe_mode': out.safe_mode, 'estimate_age_s': age,
                     'intrusion': self.intrusion or '', 'deactivated': self.deactivated, **self.input_status()}
-            self.pub_status.publish(m.make_status(ns, CONTROLLER_STATUS, vals, level=1 if out.holding else 0,
-                                                  message='start-up hold' if out.holding else ''))
-            self.report_health(ns, {**vals, 'estimate_timeout_s': ctl.cfg.estimate_timeout_s})
+            holding, timeout = out.holding, ctl.cfg.estimate_timeout_s
+
+            def report() -> None:
+                self.pub_status.publish(m.make_status(ns, CONTROLLER_STATUS, vals, level=1 if holding else 0,
+                                                      message='start-up hold' if holding else ''))
+                self.report_health(ns, {**vals, 'estimate_timeout_s': timeout})
+            self.later(report)
 
 
 def main(args: list[str] | None = None) -> int:

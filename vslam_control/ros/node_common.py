@@ -179,6 +179,7 @@ def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | No
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
+            run_slack()                  # reports put off by realtime nodes are published before the flush
             for node in nodes:
                 node.flush()             # every node, so that composed nodes also reach the recorder
             executor.shutdown()
@@ -205,8 +206,26 @@ def spin(executor, context=None, stop: list | None = None, bus: LocalBus | None 
         if bus is not None and bus.pending:
             bus.run(LocalBus.BATCH)
             executor.spin_once(timeout_sec=0.0)
+        elif SLACK:
+            # Reporting deferred by realtime nodes (PipelineNode.later): one item, then DDS and the timers again,
+            # so a tick that falls due is late by one item at most, never by the whole camera step's reporting.
+            SLACK.popleft()()
+            executor.spin_once(timeout_sec=0.0)
         else:
             executor.spin_once(timeout_sec=0.1)
+
+
+#: Work a realtime node has put off until the loop is idle (PipelineNode.later), in order; run_nodes drains it
+#: before the nodes flush at shutdown.
+SLACK: deque = deque()
+
+
+def run_slack() -> int:
+    n = 0
+    while SLACK:
+        SLACK.popleft()()
+        n += 1
+    return n
 
 
 class LocalBus:
@@ -234,9 +253,30 @@ class LocalBus:
         self._callbacks: dict[str, list[Callable]] = {}
         self._queue: deque = deque()
         self.in_flight: dict[int, int] = {}      # id(message) → deliveries not yet run
+        self._clock_source = None                # the TimeSource of share_clock
 
     def carries(self, topic: str) -> bool:
         return self._publisher.get(topic) in self.nodes
+
+    def share_clock(self, node) -> bool:
+        """Realtime: ``node``'s simulated-time clock follows /clock from the bus, through one TimeSource for the
+        process, instead of its own /clock subscription over DDS. In realtime every period's /clock reaches every
+        composed node's depth-1 subscription: four DDS deliveries and executor dispatches a period, about 0.15 ms of
+        the 1 ms (in lockstep the bus's batches let those subscriptions drop most of them, which is cheaper than
+        this, so lockstep keeps them). False if /clock is not published in this process or the node is on wall
+        time."""
+        from rclpy.time_source import TimeSource
+
+        own = getattr(node, '_time_source', None)        # rclpy keeps a node's TimeSource there (no public getter)
+        if not self.carries('/clock') or own is None or not own.ros_time_is_active:
+            return False
+        if self._clock_source is None:
+            self._clock_source = TimeSource()
+            self._clock_source.ros_time_is_active = True  # (no node: it subscribes to nothing itself)
+            self.subscribe('/clock', self._clock_source.clock_callback)
+        own.detach_node()                                 # drops the node's own /clock subscription
+        self._clock_source.attach_clock(node.get_clock())
+        return True
 
     def subscribe(self, topic: str, callback: Callable) -> None:
         self._callbacks.setdefault(topic, []).append(callback)
@@ -615,6 +655,8 @@ class PipelineNode(LifecycleNode):
                 self._make_subscription(*spec)
         self.active = True
         self.activate()
+        if self.bus is not None and getattr(self, 'mode', '') == 'realtime':
+            self.bus.share_clock(self)
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -798,6 +840,18 @@ class PipelineNode(LifecycleNode):
         """Subscribers over DDS plus the composed ones on the bus."""
         local = self.bus.local_subscribers(topic) if self.bus is not None else 0
         return self.count_subscribers(topic) + local
+
+    def later(self, fn: Callable[[], None]) -> None:
+        """Reporting off the realtime critical path: in realtime ``fn`` runs when the spin loop is idle (after the
+        step's torque, in order, one item between two polls of DDS and the timers), in lockstep at once.
+
+        A camera step of the composed realtime loop did all its reporting at once (the observer's status and map,
+        the controller's and the simulator's statuses, the heartbeats: about a millisecond) and so overran that
+        period: a deadline miss at every camera frame. The messages keep the stamps of their step."""
+        if getattr(self, 'mode', 'lockstep') == 'realtime':
+            SLACK.append(fn)
+        else:
+            fn()
 
     def flush(self, timeout_s: float = 6.0) -> bool:
         """Wait until every subscriber (the recorder too) has acknowledged what was published.

@@ -187,17 +187,19 @@ class ObserverNode(PipelineNode):
                 'late_frames_uncompensated': self.fusion.uncompensated,
                 'mode': 'corrected' if n else 'dead_reckoning', **self.input_status()}
         ns = self.steps.ns(k)
-        self.pub_status.publish(m.make_status(ns, OBSERVER_STATUS, vals, level=0 if n else 1,
-                                              message='' if n else 'no landmarks visible: velocity only'))
-        self.report_health(ns, vals)
+
+        def report() -> None:
+            self.pub_status.publish(m.make_status(ns, OBSERVER_STATUS, vals, level=0 if n else 1,
+                                                  message='' if n else 'no landmarks visible: velocity only'))
+            self.report_health(ns, vals)
+        self.later(report)
         self.frames_done += 1
         return True
 
     def _publish_map(self, k: int) -> None:
         if self.frames_done % MAP_EVERY_FRAMES == 0 and self.observer.landmark_ids:
-            self.pub_map.publish(m.make_point_cloud(self.steps.ns(k), self.base_frame,
-                                                    np.array(self.observer.landmark_ids),
-                                                    self.observer.map_positions()))
+            ns, ids, pts = self.steps.ns(k), np.array(self.observer.landmark_ids), self.observer.map_positions()
+            self.later(lambda: self.pub_map.publish(m.make_point_cloud(ns, self.base_frame, ids, pts)))
 
     def _publish_pose(self, k: int) -> None:
         R, p = self.observer.pose

@@ -26,7 +26,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from ..controller import safe_hold_torque
 from ..simulation import build_robot, build_simulator, command_order
 from . import messages as m
-from .node_common import PipelineNode, StepClock, digest, request_stop, run_node
+from .node_common import PipelineNode, StepClock, digest, request_stop, run_node, run_slack
 from .topics import COMMAND_TOPIC, SIMULATOR_STATUS, topics_for
 
 TICK_HISTORY = 100_000     # realtime ticks kept for the final percentiles (100 s at 1 kHz, 1.6 MB)
@@ -292,8 +292,16 @@ class SimulatorNode(PipelineNode):
                 'torque_clamps': self.sim.torque_clamps}
         if final and self.mode == 'realtime':
             vals.update(self._tick_percentiles())
-        self.pub_status.publish(m.make_status(self.clock_steps.ns(k), SIMULATOR_STATUS, vals))
-        self.report_health(self.clock_steps.ns(k), vals)
+        ns = self.clock_steps.ns(k)
+
+        def report() -> None:
+            self.pub_status.publish(m.make_status(ns, SIMULATOR_STATUS, vals))
+            self.report_health(ns, vals)
+        if final:
+            run_slack()            # what was put off comes before the final status (the last one of the run)
+            report()
+        else:
+            self.later(report)
 
     def _tick_percentiles(self) -> dict:
         """p50/p99 of the command age (steps, ticks that had a command) and of the tick lateness (s)."""
