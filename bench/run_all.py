@@ -176,7 +176,7 @@ def benchmarks_page(res: dict, args) -> str:
     lines += [f'| {name.replace("  ", "&nbsp;&nbsp;")} | {us:.1f} |' for name, us in fl['sections_us_per_step'].items()]
     lines += floors_section(res)
     rt, sp = res['realtime'], res['realtime_separate']
-    lines += ['', '## Realtime, 1 kHz, 20 s, the paper square', '',
+    lines += ['', f"## Realtime, 1 kHz, {rt['duration_s']:g} s, the paper square", '',
               'A deadline miss is a period that passed without its own tick (the loop overran; the arm was integrated '
               'through it at the next tick). Command age: the steps between the joint state a torque answers and the '
               'tick that first applies it (0: in before the next tick, as in lockstep). Tracking: the replay of the '
