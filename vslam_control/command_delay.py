@@ -84,9 +84,8 @@ class DelayCompensator:
 
     def note_pose(self, k: int, R: FloatArray, p: FloatArray) -> None:
         self._poses[k] = (R, p)
-        if len(self._poses) > self._history:
-            for j in sorted(self._poses)[: len(self._poses) - self._history]:
-                del self._poses[j]
+        while len(self._poses) > self._history:           # the oldest first (steps come in order)
+            del self._poses[next(iter(self._poses))]
 
     def estimate_at(self, R_hat: FloatArray, p_hat: FloatArray, k_est: int, k: int) -> tuple[FloatArray, FloatArray]:
         """The estimate of step ``k_est`` carried to step ``k`` (unchanged if either pose is not known)."""
