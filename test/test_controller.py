@@ -357,7 +357,7 @@ def test_controller_status_publishes_the_raw_counter(robot, monkeypatch):
                            base_frame='base_link', pub_cmd=Pub(), pub_des=Pub(), pub_status=Pub(),
                            command_order=None, command_interface='joint_state',
                            command_joints=list(robot.joint_names),
-                           gate=SimpleNamespace(total=0, summary=lambda: ''), intrusion=None, deactivated=False, report_health=lambda ns, values: None,
+                           gate=SimpleNamespace(total=0, summary=lambda: ''), intrusion=None, deactivated=False, report_health=lambda ns, values: None, later=lambda fn: fn(),
                            input_status=lambda: {'dropped_messages': 0, 'drops': '', 'intrusions': 0},
                            get_logger=lambda: SimpleNamespace(warning=print, info=print))
     pose = robot.camera_pose(Q0)

@@ -54,7 +54,8 @@ class StatusNode:
             fusion=fusion, observer=fusion.estimator, steps=StepClock(scn), t_last_measured=None, frames_done=0,
             gate=SimpleNamespace(drop=lambda *a: True, total=0, summary=lambda: ''),
             input_status=lambda: {'dropped_messages': 0, 'drops': '', 'intrusions': 0},
-            pub_status=SimpleNamespace(publish=self.published.append), report_health=lambda ns, values: None)
+            pub_status=SimpleNamespace(publish=self.published.append), report_health=lambda ns, values: None,
+            later=lambda fn: fn())
 
     def correct(self, k, frames):
         ObserverNode._correct(self.node, k, frames)
