@@ -105,3 +105,33 @@ def test_stamp_clock_follows_a_drifting_source_within_two_windows():
     for k in range(300, 600):                                    # the source's clock now runs 5 ms later
         clock.note(k * dt, 10.0 + k * dt + 0.006)
     assert clock.offset_s == pytest.approx(10.006)
+
+
+def test_ahead_keeps_a_perfect_estimate_perfect_and_predicts_only_with_a_torque(arm):
+    """The composition the controller acts on: an estimate that equals the kinematics at its step is carried and
+    predicted to exactly the kinematic pose of the predicted state; with no torque sent yet, or 0 steps, nothing is
+    predicted and only the carrying applies."""
+    scn, robot = arm
+    sim, _ = build_simulator(scn, robot)
+    comp = DelayCompensator(robot, build_nominal_friction(scn, robot), scn.control_dt)
+    tau = robot.gravity(np.array(sim.q)) + 0.05 * robot.tau_max
+    states = []
+    for _ in range(4):
+        sim.step(tau)
+        states.append((np.array(sim.q), np.array(sim.dq)))
+    for k, (q, dq) in enumerate(states):
+        kin = robot.kinematics(q, dq)
+        comp.note_pose(k, kin.R, kin.p)
+    q, dq = states[-1]
+    kin = robot.kinematics(q, dq)
+    R_est, p_est = robot.camera_pose(states[0][0])           # a perfect estimate of step 0
+    q2, dq2, R2, p2, kin2, a = comp.ahead(q, dq, kin, R_est, p_est, 0, 3, tau, 5)
+    assert a == 5 and not np.allclose(q2, q)
+    R_fk, p_fk = robot.camera_pose(q2)
+    np.testing.assert_allclose(R2, R_fk, atol=1e-12)
+    np.testing.assert_allclose(p2, p_fk, atol=1e-12)
+    np.testing.assert_allclose(kin2.p, p_fk, atol=1e-12)
+    for held, steps in ((None, 5), (tau, 0)):
+        q3, _, R3, p3, kin3, a3 = comp.ahead(q, dq, kin, R_est, p_est, 0, 3, held, steps)
+        assert a3 == 0 and q3 is q and kin3 is kin
+        np.testing.assert_allclose(p3, kin.p, atol=1e-12)      # carried to step 3 only

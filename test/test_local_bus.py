@@ -112,3 +112,22 @@ def test_pooled_messages_are_not_refilled_before_their_subscribers_ran():
     bus.run(10)
     assert seen == [(k, [float(k)]) for k in range(6)]
     assert not bus.in_flight and len(pub._pool) <= 4
+
+
+def test_realtime_reporting_is_put_off_in_order_and_lockstep_reporting_is_not():
+    """PipelineNode.later: realtime work waits in SLACK (the spin loop runs it when idle, a slice at a time), in the
+    order it was put off; lockstep work runs at once (a lockstep step must not depend on the loop being idle)."""
+    from types import SimpleNamespace
+
+    from vslam_control.ros.node_common import SLACK, PipelineNode, run_slack
+
+    SLACK.clear()
+    ran: list = []
+    PipelineNode.later(SimpleNamespace(mode='lockstep'), lambda: ran.append('lockstep'))
+    assert ran == ['lockstep'] and not SLACK
+    rt = SimpleNamespace(mode='realtime')
+    for i in range(3):
+        PipelineNode.later(rt, lambda i=i: ran.append(i))
+    assert ran == ['lockstep'] and len(SLACK) == 3
+    assert run_slack(1) == 1 and ran == ['lockstep', 0]
+    assert run_slack() == 2 and ran == ['lockstep', 0, 1, 2] and not SLACK

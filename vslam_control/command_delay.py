@@ -27,7 +27,7 @@ import math
 import numpy as np
 import pinocchio as pin
 
-from .robot import Friction, RobotModel
+from .robot import Friction, Kinematics, RobotModel
 
 FloatArray = np.ndarray
 
@@ -93,6 +93,23 @@ class DelayCompensator:
             return R_hat, p_hat
         self.transported += 1
         return transport(R_hat, p_hat, *self._poses[k_est], *self._poses[k])
+
+    def ahead(self, q: FloatArray, dq: FloatArray, kin: Kinematics, R_hat: FloatArray, p_hat: FloatArray,
+              k_est: int, k: int, tau_held: FloatArray | None, steps: int
+              ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, Kinematics, int]:
+        """What the controller acts on for the joint state (q, q̇) of step k with kinematics ``kin``, given the
+        estimate of step ``k_est``: that estimate carried to k, then the state, the estimate and the kinematics
+        predicted ``steps`` periods ahead under ``tau_held`` (none yet, or 0 steps: carried only). Returns
+        (q, q̇, R̂, p̂, kinematics, the steps predicted)."""
+        R_hat, p_hat = self.estimate_at(R_hat, p_hat, k_est, k)
+        if tau_held is None:
+            return q, dq, R_hat, p_hat, kin, 0
+        q2, dq2, a = self.predict(q, dq, tau_held, steps)
+        if a == 0:
+            return q, dq, R_hat, p_hat, kin, 0
+        kin2 = self.robot.kinematics(q2, dq2)
+        R_hat, p_hat = transport(R_hat, p_hat, kin.R, kin.p, kin2.R, kin2.p)
+        return q2, dq2, R_hat, p_hat, kin2, a
 
     def predict(self, q: FloatArray, dq: FloatArray, tau_held: FloatArray, steps: int
                 ) -> tuple[FloatArray, FloatArray, int]:

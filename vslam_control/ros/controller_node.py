@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from ..command_delay import DelayCompensator, StampClock, transport
+from ..command_delay import DelayCompensator, StampClock
 from ..simulation import (
     build_controller,
     build_measurement_delay,
@@ -272,18 +272,13 @@ class ControllerNode(PipelineNode):
         the reference to the step the torque will act at, k + a (a: the state's age now, from the stamps)."""
         if self.controller is None:
             self.controller = build_controller(self.scn, self.robot, q)
-        comp, dt = self.compensator, self.steps.dt
-        R_hat, p_hat = comp.estimate_at(*self.latest_pose, self.latest_pose_k, k)
+        dt = self.steps.dt
         # Composed with the simulator, the answer is handed over before the executor can run the next tick: the age
         # is 0 by construction (the simulator measures p99 0), and the wall-clock estimate, which cannot see how late
         # that tick will be, would predict a step too far after a late tick.
-        a = 0 if self.last_tau is None or self.drive_in_process else self.stamp_clock.age_steps(
-            k * dt, time.monotonic(), dt)
-        if a > 0:
-            q, dq, a = comp.predict(q, dq, self.last_tau, a)
-            ahead = self.robot.kinematics(q, dq)
-            R_hat, p_hat = transport(R_hat, p_hat, kin.R, kin.p, ahead.R, ahead.p)
-            kin = ahead
+        age = 0 if self.drive_in_process else self.stamp_clock.age_steps(k * dt, time.monotonic(), dt)
+        q, dq, R_hat, p_hat, kin, a = self.compensator.ahead(q, dq, kin, *self.latest_pose, self.latest_pose_k, k,
+                                                             self.last_tau, age)
         self._compute(k, q, dq, (R_hat, p_hat), kin, ahead_steps=a)
 
     def _compute(self, k: int, q, dq, pose, kin=None, ahead_steps: int = 0) -> None:

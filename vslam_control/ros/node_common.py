@@ -209,7 +209,7 @@ def spin(executor, context=None, stop: list | None = None, bus: LocalBus | None 
         elif SLACK:
             # Reporting deferred by realtime nodes (PipelineNode.later): one item, then DDS and the timers again,
             # so a tick that falls due is late by one item at most, never by the whole camera step's reporting.
-            SLACK.popleft()()
+            run_slack(1)
             executor.spin_once(timeout_sec=0.0)
         else:
             executor.spin_once(timeout_sec=0.1)
@@ -220,9 +220,10 @@ def spin(executor, context=None, stop: list | None = None, bus: LocalBus | None 
 SLACK: deque = deque()
 
 
-def run_slack() -> int:
+def run_slack(limit: int | None = None) -> int:
+    """Run what was put off, oldest first: all of it, or at most ``limit`` items. Returns how many ran."""
     n = 0
-    while SLACK:
+    while SLACK and (limit is None or n < limit):
         SLACK.popleft()()
         n += 1
     return n
