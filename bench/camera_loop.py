@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vslam_control.config import load_scenario
-from vslam_control.metrics import compute_metrics
-from vslam_control.simulation import ClosedLoop
+from vslam_control.recording.metrics import compute_metrics
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.offline_loop import ClosedLoop
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMERA = str(ROOT / 'config' / 'camera.yaml')

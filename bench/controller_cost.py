@@ -16,8 +16,8 @@ import time
 
 
 def measure(steps: int = 2000) -> dict:
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import ClosedLoop
+    from vslam_control.scenario.schema import load_scenario
+    from vslam_control.world.offline_loop import ClosedLoop
 
     scn = load_scenario('paper.yaml', ['simulator.duration_s=9.0'])
     loop = ClosedLoop(scn)

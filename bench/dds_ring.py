@@ -35,7 +35,7 @@ def _nodes(steps: int, out_file: str | None, bus=None):
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
     from vslam_control.ros.node_common import CountedPublisher, topic_qos
 
     counts: dict[str, int] = {}
@@ -161,9 +161,9 @@ def _nodes(steps: int, out_file: str | None, bus=None):
 def _counter():
     from rclpy.node import Node
 
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
+    from vslam_control.contract.topics import TOPICS
     from vslam_control.ros.node_common import topic_qos
-    from vslam_control.ros.topics import TOPICS
 
     class Counter(Node):
         def __init__(self):
@@ -255,8 +255,8 @@ def main() -> int:
     if args.composed_child:
         import rclpy
 
+        from vslam_control.contract.topics import TOPICS
         from vslam_control.ros.node_common import LocalBus
-        from vslam_control.ros.topics import TOPICS
 
         rclpy.init(args=[])
         bus = LocalBus({t.publisher for t in TOPICS})        # the ring stands in for all four pipeline nodes

@@ -1,11 +1,13 @@
-"""Print the fault matrix of the README: every fault of vslam_control.faults.FAULTS, injected and measured, then
-its intrusion rows: every attack of vslam_control.attacks.ATTACKS (an outside node publishing into the run).
+"""Print the fault matrix of the README: every fault of vslam_control.rehearsal.faults.FAULTS, injected and
+measured, then its intrusion rows: every attack of vslam_control.rehearsal.attacks.ATTACKS (an outside node
+publishing into the run).
 
     python bench/fault_matrix.py [--only NAME ...]
 
-The table goes to stdout. For every row the evidence that its fault happened (vslam_control.faults.fault_evidence:
-kill/restart events, dead-reckoning interval, torque clamps, dropout rates, late-frame counts) goes to stderr; the
-exit status is 1 if any row lacks it (a number measured without its fault is no number for the table).
+The table goes to stdout. For every row the evidence that its fault happened
+(vslam_control.rehearsal.faults.fault_evidence: kill/restart events, dead-reckoning interval, torque clamps,
+dropout rates, late-frame counts) goes to stderr; the exit status is 1 if any row lacks it (a number measured
+without its fault is no number for the table).
 """
 
 from __future__ import annotations
@@ -13,8 +15,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from vslam_control.attacks import ATTACKS, format_attacks, run_attack
-from vslam_control.faults import FAULTS, fault_evidence, format_matrix, injection, run_fault, without_fault
+from vslam_control.rehearsal.attacks import ATTACKS, format_attacks, run_attack
+from vslam_control.rehearsal.faults import FAULTS, fault_evidence, format_matrix, injection, run_fault, without_fault
 
 
 def main() -> int:

@@ -36,9 +36,9 @@ def flooder(domain: int, rate: float) -> int:
     import rclpy
     from rclpy.node import Node
 
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
+    from vslam_control.contract.topics import BY_NAME
     from vslam_control.ros.node_common import topic_qos
-    from vslam_control.ros.topics import BY_NAME
 
     rclpy.init(domain_id=domain)
     node = Node('flooder')
@@ -84,7 +84,7 @@ def flooder(domain: int, rate: float) -> int:
 def realtime_run(duration: float, flood_rate: float | None) -> dict:
     from rosbags.highlevel import AnyReader
 
-    from vslam_control.ros.messages import status_values
+    from vslam_control.contract.messages import status_values
 
     bag = Path(tempfile.mkdtemp(prefix='flood_')) / 'bag'
     cmd = [sys.executable, '-m', 'vslam_control.cli.run', '--no-isolate', '--mode', 'realtime', '--duration',

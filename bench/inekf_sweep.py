@@ -4,7 +4,7 @@
                                                       # runs the sweep (record + page): the committed record
     .venv/bin/python bench/inekf_sweep.py --from docs/study/inekf_sweep.json  # reprints / rewrites the page
 
-Every run is ``vslam_control.study.run_one(StudySpec(runs, duration_s=10, square_start_s=6, overrides=...),
+Every run is ``vslam_control.studies.study.run_one(StudySpec(runs, duration_s=10, square_start_s=6, overrides=...),
 'inekf', 'warped', noise, i)`` for i = 0 … runs−1: the same seeded draws (initial estimate error, landmark layout,
 anchors, initial tracking error) as the committed study (docs/study/runs.jsonl), only the inekf_* parameters of
 ``observer_node`` differ. Noise level 'none' gets ``--runs`` runs, 'realistic' ``--noisy-runs``.
@@ -83,13 +83,13 @@ def label(setting: dict) -> str:
 
 
 def _spec(runs: int):
-    from vslam_control.study import StudySpec
+    from vslam_control.studies.study import StudySpec
 
     return StudySpec(runs=runs, duration_s=10.0, square_start_s=6.0)
 
 
 def _task(args):
-    from vslam_control.study import StudySpec, run_one
+    from vslam_control.studies.study import StudySpec, run_one
 
     setting, noise, run, runs = args
 
@@ -215,14 +215,14 @@ def _draws(head: dict) -> dict:
 
 
 def _spec_dict(spec) -> dict:
-    from vslam_control.study import spec_dict
+    from vslam_control.studies.study import spec_dict
 
     return spec_dict(spec)
 
 
 def sweep(args) -> dict:
-    import vslam_control.simulation  # noqa: F401  (imported before the workers fork: every stage runs the same code)
-    import vslam_control.study  # noqa: F401
+    import vslam_control.studies.study  # noqa: F401
+    import vslam_control.world.offline_loop  # noqa: F401  (imported before the workers fork: every stage runs the same code)
 
     runner = Runner(args.runs, args.noisy_runs, args.workers, Path(args.cache))
     t0 = time.monotonic()

@@ -73,7 +73,7 @@ def main() -> int:
     args = ap.parse_args()
 
     from vslam_control.cli.isolate import probe
-    from vslam_control.config import load_scenario
+    from vslam_control.scenario.schema import load_scenario
 
     how, why = probe()
     if how is None:

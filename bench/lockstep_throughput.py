@@ -52,8 +52,8 @@ def main() -> int:
         for _ in range(args.repeats):
             rate, n, wall, _bag = pipeline_rate(args.duration, composed)
             rows.append((label, n, rate, wall))
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import run_closed_loop
+    from vslam_control.scenario.schema import load_scenario
+    from vslam_control.world.offline_loop import run_closed_loop
 
     res = run_closed_loop(load_scenario('paper.yaml', [f'simulator.duration_s={args.duration}']))
     rows.append(('offline vslam_sim loop', len(res.log.t), len(res.log.t) / res.wall_time_s, res.wall_time_s))

@@ -19,8 +19,8 @@ import numpy as np
 
 
 def _scene(n: int, seed: int = 0):
-    from vslam_control.config import load_scenario
-    from vslam_control.lie import rot
+    from vslam_control.method.lie import rot
+    from vslam_control.scenario.schema import load_scenario
 
     scn = load_scenario('paper.yaml')
     rng = np.random.default_rng(seed)
@@ -54,7 +54,7 @@ def _frame_timer(est, ids, pts):
 
 
 def _dense_frame(x_mat, r_cols, b_cols, k, k_o: float, h: float, substeps: int) -> None:
-    from vslam_control.dense_observer import observer_step
+    from vslam_control.method.dense_observer import observer_step
 
     x = x_mat
     for _ in range(substeps):
@@ -62,11 +62,11 @@ def _dense_frame(x_mat, r_cols, b_cols, k, k_o: float, h: float, substeps: int) 
 
 
 def measure(sizes=(10, 100, 1000), repeats: int = 20, dense_max: int = 300) -> dict:
-    from vslam_control.dense_observer import measurement_vectors
-    from vslam_control.inekf import InvariantEKF
-    from vslam_control.lie import rot
-    from vslam_control.observer import VslamObserver
-    from vslam_control.simulation import inekf_config, observer_config
+    from vslam_control.method.dense_observer import measurement_vectors
+    from vslam_control.method.inekf import InvariantEKF
+    from vslam_control.method.lie import rot
+    from vslam_control.method.observer import VslamObserver
+    from vslam_control.scenario.components import inekf_config, observer_config
 
     out: dict[str, dict[int, float]] = {'structured': {}, 'dense': {}, 'inekf': {}}
     substeps: dict[int, int] = {}

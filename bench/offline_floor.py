@@ -25,8 +25,8 @@ import numpy as np
 
 
 def _loop(duration: float):
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import ClosedLoop
+    from vslam_control.scenario.schema import load_scenario
+    from vslam_control.world.offline_loop import ClosedLoop
 
     return ClosedLoop(load_scenario('paper.yaml', [f'simulator.duration_s={duration}']))
 
@@ -50,7 +50,7 @@ def _pinocchio_per_step(robot, states) -> float:
 
 def sections(duration: float = 20.0) -> dict[str, float]:
     """µs per step of each part of the loop (inclusive; indented names are inside the one above)."""
-    import vslam_control.controller as controller_module
+    import vslam_control.method.controller as controller_module
 
     loop = _loop(duration)
     acc: dict[str, float] = defaultdict(float)

@@ -64,7 +64,7 @@ R_LOOK_X = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 # --------------------------------------------------------------------------- set-up
 def scenario_camera() -> dict:
     """The camera the scenario file configures (for the record: the tables override its size)."""
-    from vslam_control.config import load_scenario
+    from vslam_control.scenario.schema import load_scenario
 
     c = load_scenario(str(ROOT / SCENARIO)).sections['camera_node']
     return {'width': c['image_width'], 'height': c['image_height'], 'fx': c['fx'], 'fy': c['fy'],
@@ -291,9 +291,9 @@ def unoccluded(layout, cam, R: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def cost(frames: int, warmup: int, width: int, height: int, f: float, seed: int = 0) -> dict:
     """Render and detect time per frame of the scenario's scene at the start pose, at this resolution."""
-    from vslam_control.config import load_scenario
-    from vslam_control.lie import rot
-    from vslam_control.simulation import build_camera_sensor, build_robot
+    from vslam_control.method.lie import rot
+    from vslam_control.scenario.components import build_camera_sensor, build_robot
+    from vslam_control.scenario.schema import load_scenario
 
     scn = load_scenario(str(ROOT / SCENARIO), list(resolution_overrides(width, height, f)))
     R0, p0 = build_robot(scn).camera_pose(np.array(scn.value('simulator_node', 'q0')))

@@ -38,10 +38,10 @@ def _realtime(duration: float, composed: bool = True, rate_hz: float = 1000.0, t
 
     from rosbags.highlevel import AnyReader
 
-    from vslam_control.bag import read_run_log
+    from vslam_control.contract.messages import status_values
     from vslam_control.errors import ConfigError
-    from vslam_control.metrics import compute_metrics
-    from vslam_control.ros.messages import status_values
+    from vslam_control.recording.bag import read_run_log
+    from vslam_control.recording.metrics import compute_metrics
 
     bag = Path(tempfile.mkdtemp(prefix='realtime_')) / ('composed' if composed else 'separate')
     rate = [] if rate_hz == 1000.0 else ['--set', f'/**.control_rate_hz={rate_hz:g}',
@@ -224,8 +224,8 @@ def main() -> int:
     res['controller'] = ctl
     print('controller:', {k: round(v, 1) for k, v in ctl.items()})
 
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import run_closed_loop
+    from vslam_control.scenario.schema import load_scenario
+    from vslam_control.world.offline_loop import run_closed_loop
 
     # This machine's speed drifts by tens of percent over minutes (a shared VM): every loop is measured several
     # times, pipeline and ring interleaved, and the medians are compared.

@@ -4,8 +4,8 @@
                                   [--doc docs/benchmarks.md] [--no-local]
 
 Starts a ``dask scheduler`` and ``dask worker`` processes (no nanny, one thread each) on localhost and runs the same
-fixed study through the code ``vslam_study --scheduler`` uses (vslam_control.study_runs.execute with
-vslam_control.study_cluster.DaskCluster, records appended to a runs.jsonl in a temporary folder) with 1, 2, 2 and
+fixed study through the code ``vslam_study --scheduler`` uses (vslam_control.studies.runs.execute with
+vslam_control.studies.cluster.DaskCluster, records appended to a runs.jsonl in a temporary folder) with 1, 2, 2 and
 1 workers (ABBA: a drift of this shared machine's speed cancels in the means); for comparison the same on local
 worker processes (``--workers 1`` and ``2``, same order). Workers are warmed up first (imports and one short closed
 loop), so the numbers are steady-state runs per minute.
@@ -95,8 +95,8 @@ class LocalDask:
 
 def _warm_up() -> str:
     """On a worker: the imports and one short closed loop, so the first measured run is not the first run."""
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import run_closed_loop
+    from vslam_control.scenario.schema import load_scenario
+    from vslam_control.world.offline_loop import run_closed_loop
 
     run_closed_loop(load_scenario('paper.yaml', ['simulator.duration_s=0.5']))
     return 'warm'
@@ -131,7 +131,7 @@ def _load() -> float:
 def _study(spec, backend, tmp: Path, name: str) -> dict:
     import io
 
-    from vslam_control.study_runs import RunLog, execute
+    from vslam_control.studies.runs import RunLog, execute
 
     d = tmp / name
     d.mkdir()
@@ -155,9 +155,9 @@ def _study(spec, backend, tmp: Path, name: str) -> dict:
 def measure(runs: int = 10, duration: float = 4.0, noop: int = 2000, local: bool = True) -> dict:
     import cloudpickle
 
-    from vslam_control.study import StudySpec
-    from vslam_control.study_cluster import DaskCluster
-    from vslam_control.study_runs import LocalPool
+    from vslam_control.studies.cluster import DaskCluster
+    from vslam_control.studies.runs import LocalPool
+    from vslam_control.studies.study import StudySpec
 
     if __name__ != '__main__':             # imported by run_all.py: the workers cannot import bench/ modules
         cloudpickle.register_pickle_by_value(sys.modules[__name__])
@@ -238,7 +238,7 @@ def measure(runs: int = 10, duration: float = 4.0, noop: int = 2000, local: bool
 def _study_noop(spec, backend, tmp: Path, name: str) -> dict:
     import io
 
-    from vslam_control.study_runs import RunLog, execute
+    from vslam_control.studies.runs import RunLog, execute
 
     d = tmp / name
     d.mkdir()

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.dense_observer import expm_dense  # noqa: F401  (re-exported for the tests)
+from vslam_control.method.dense_observer import expm_dense  # noqa: F401  (re-exported for the tests)
 
 ROOT = Path(__file__).resolve().parents[1]
 PARAMS = str(ROOT / "config" / "paper.yaml")
@@ -40,7 +40,7 @@ def pytest_sessionstart(session):
     first pipeline tests would compile them at its first step, tens of seconds inside a test's timeout."""
     if hasattr(session.config, 'workerinput'):
         return
-    from vslam_control.simulation import compile_kernels
+    from vslam_control.world.offline_loop import compile_kernels
 
     seconds = compile_kernels()
     reporter = session.config.pluginmanager.get_plugin('terminalreporter')
@@ -174,7 +174,7 @@ class Proc(subprocess.Popen):
 
 def _probe_trusted() -> str:
     """The probe stands in for a node's real peers: trusted on every topic (intrusion detection stays on)."""
-    from vslam_control.ros.topics import FORWARD_COMMAND_TOPICS, TOPICS
+    from vslam_control.contract.topics import FORWARD_COMMAND_TOPICS, TOPICS
     return '[' + ', '.join(f"'{t.name}=/probe'" for t in TOPICS + FORWARD_COMMAND_TOPICS) + ']'
 
 
@@ -195,9 +195,9 @@ def probe(ros_domain):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
+    from vslam_control.contract.topics import FORWARD_COMMAND_TOPICS, TOPICS
     from vslam_control.ros.node_common import topic_qos
-    from vslam_control.ros.topics import FORWARD_COMMAND_TOPICS, TOPICS
 
     domain = ros_domain
     ctx = Context()

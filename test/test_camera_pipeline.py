@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 import yaml
 
-from vslam_control.bag import read_run_log
-from vslam_control.config import load_scenario
-from vslam_control.simulation import build_camera_sensor, run_closed_loop
+from vslam_control.recording.bag import read_run_log
+from vslam_control.scenario.components import build_camera_sensor
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.offline_loop import run_closed_loop
 
 # Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
 # must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
@@ -47,7 +48,7 @@ def bag_messages(bag: Path, topics: tuple[str, ...]) -> list[tuple[str, bytes, o
 
 
 def cloud(msg):
-    from vslam_control.ros.messages import point_cloud_to_arrays
+    from vslam_control.contract.messages import point_cloud_to_arrays
 
     return point_cloud_to_arrays(msg)
 
@@ -77,7 +78,7 @@ def test_lockstep_camera_run_reproduces_the_offline_camera_loop(camera_bag, offl
         assert diff <= 1e-9, f'{f} differs by {diff}'
     assert np.array_equal(log.observer_jump_times, off.observer_jump_times)
     # The replay's metrics are the offline loop's metrics.
-    from vslam_control.metrics import compute_metrics
+    from vslam_control.recording.metrics import compute_metrics
 
     mine, theirs = compute_metrics(log), compute_metrics(off)
     for group in ('tracking', 'estimation'):
@@ -98,9 +99,9 @@ def test_lockstep_camera_run_reproduces_the_offline_camera_loop(camera_bag, offl
 
 def test_the_camera_path_reports_its_health_on_diagnostics(camera_bag):
     """The camera path's nodes (camera_node, marker_detector_node instead of landmark_node) send their heartbeats
-    (vslam_control/health.py) at 0 s and 1 s of the 1.2 s run; the detector finds markers in every frame (OK)."""
-    from vslam_control.faults import read_diagnostics
-    from vslam_control.health import ERROR, OK
+    (vslam_control/recording/health.py) at 0 s and 1 s of the 1.2 s run; the detector finds markers in every frame (OK)."""
+    from vslam_control.recording.health import ERROR, OK
+    from vslam_control.rehearsal.faults import read_diagnostics
 
     bag, _ = camera_bag
     beats = read_diagnostics(bag)['heartbeats']
@@ -118,7 +119,7 @@ def test_the_camera_path_reports_its_health_on_diagnostics(camera_bag):
 
 
 def test_images_in_the_bag_are_the_offline_renders_and_markers_are_detected(camera_bag, offline):
-    from vslam_control.ros.messages import image_to_array
+    from vslam_control.contract.messages import image_to_array
 
     bag, _ = camera_bag
     scn, result = offline
@@ -143,7 +144,7 @@ def detector_alone(params: Path, *extra):
     from rclpy.node import Node
 
     from vslam_control.cli.run import DomainLock
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
     from vslam_control.ros.node_common import topic_qos
 
     lock = DomainLock()
@@ -190,8 +191,8 @@ def detector_alone(params: Path, *extra):
 
 
 def status(msg) -> dict:
-    from vslam_control.ros.messages import status_values
-    from vslam_control.ros.topics import DETECTOR_STATUS
+    from vslam_control.contract.messages import status_values
+    from vslam_control.contract.topics import DETECTOR_STATUS
 
     return status_values(msg, DETECTOR_STATUS)
 
@@ -235,8 +236,8 @@ def test_detector_fed_the_bags_images_publishes_the_recorded_landmarks(camera_ba
 def test_detector_alone_on_the_scenario_file_knows_the_map_marker_ids():
     """`marker_detector_node --ros-args --params-file config/camera.yaml`: the ids listed under landmark_node reach
     the detector (it borrows them), so a frame of the start pose yields map markers as well as anchors."""
-    from vslam_control.ros import messages as m
-    from vslam_control.simulation import build_robot
+    from vslam_control.contract import messages as m
+    from vslam_control.scenario.components import build_robot
 
     scn = load_scenario(CAMERA)
     sensor = build_camera_sensor(scn)
@@ -337,7 +338,7 @@ def _fuzz_message(m, rng, i, cam, good, last_image_ns):
 
 def test_detector_survives_1000_corrupted_images_and_camera_infos(tmp_path):
     from vslam_control.cli.run import write_params
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
 
     # VGA frames keep the 1,000 messages light (the detector's checks do not depend on the size)
     scn = load_scenario(CAMERA, ['camera.image_width=640', 'camera.image_height=480', 'camera.fx=300',
@@ -346,7 +347,7 @@ def test_detector_survives_1000_corrupted_images_and_camera_infos(tmp_path):
     params = tmp_path / 'params.yaml'
     write_params(scn, 'lockstep', params, tmp_path / 'reports')
     sensor = build_camera_sensor(scn)
-    from vslam_control.simulation import build_robot
+    from vslam_control.scenario.components import build_robot
 
     R, p = build_robot(scn).camera_pose(np.array(scn.value('simulator_node', 'q0')))
     sensor.observe(0, R, p)
@@ -386,7 +387,7 @@ def test_detector_survives_1000_corrupted_images_and_camera_infos(tmp_path):
                    detail=lambda: f'at the end: sent {sent}, {kinds}')
         assert proc.poll() is None
     final = status(got['/detector/status'][-1])
-    from vslam_control.ros.messages import parse_drops
+    from vslam_control.contract.messages import parse_drops
 
     drops = parse_drops(final['drops'])
     # Every kind of bad input was sent, and every one was dropped and counted under its own reason.

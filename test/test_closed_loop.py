@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from vslam_control.config import load_scenario
-from vslam_control.lie import rotation_angle
-from vslam_control.metrics import compute_metrics, error_series
-from vslam_control.simulation import ClosedLoop, run_closed_loop
+from vslam_control.method.lie import rotation_angle
+from vslam_control.recording.metrics import compute_metrics, error_series
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.offline_loop import ClosedLoop, run_closed_loop
 
 
 @pytest.fixture(scope='module')

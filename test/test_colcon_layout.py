@@ -49,7 +49,7 @@ def _installed_env(install: Path, domain: int) -> dict:
 
 
 def test_installed_package_finds_config_through_the_ament_index(install, tmp_path, ros_domain):
-    code = ('from vslam_control.config import resolve_data_file; import vslam_control; '
+    code = ('from vslam_control.scenario.schema import resolve_data_file; import vslam_control; '
             "print(resolve_data_file('robots/long_arm.urdf')); print(vslam_control.__file__)")
     proc = subprocess.run([sys.executable, '-c', code], env=_installed_env(install, ros_domain), capture_output=True,
                           text=True, timeout=60, cwd=tmp_path)

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vslam_control.command_delay import DelayCompensator, StampClock, transport
-from vslam_control.config import load_scenario
-from vslam_control.lie import random_rotation
-from vslam_control.simulation import build_nominal_friction, build_robot, build_simulator
+from vslam_control.method.command_delay import DelayCompensator, StampClock, transport
+from vslam_control.method.lie import random_rotation
+from vslam_control.scenario.components import build_nominal_friction, build_robot, build_simulator
+from vslam_control.scenario.schema import load_scenario
 
 PARAMS = 'paper.yaml'
 

@@ -25,10 +25,11 @@ import numpy as np
 import pytest
 from conftest import ros_env
 
-from vslam_control.bag import read_run_log
-from vslam_control.config import load_scenario
 from vslam_control.errors import ConfigError
-from vslam_control.simulation import build_controller, build_robot, run_closed_loop
+from vslam_control.recording.bag import read_run_log
+from vslam_control.scenario.components import build_controller, build_robot
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.offline_loop import run_closed_loop
 
 # Runs while no other test of any suite on this machine runs (conftest.py): pipeline runs judged by their recorder.
 pytestmark = pytest.mark.alone
@@ -282,7 +283,7 @@ def test_controller_reads_shuffled_joint_states_with_an_extra_joint_and_answers_
     model does not have (NaN values, as joint_state_broadcaster writes them for a missing interface) and a NaN
     effort on an arm joint: every answer equals, bit for bit, the offline controller's torque for the model-order
     state, in the joints order. Last: a state ahead of the controller's answers is an intrusion (safe mode)."""
-    from vslam_control.ros.topics import CONTROLLER_STATUS
+    from vslam_control.contract.topics import CONTROLLER_STATUS
 
     m = probe.m
     probe.start('controller_node', '-p', 'command_interface:=forward_command', '-p', f'joints:={ROS_LIST}')
@@ -350,7 +351,7 @@ def _js(names, position, velocity=None, effort=None):
 
 
 def test_joint_vector_reads_by_name_ignores_extra_joints_and_refuses_missing_ones():
-    from vslam_control.ros.messages import MessageError, joint_vector
+    from vslam_control.contract.messages import MessageError, joint_vector
 
     q = np.arange(6) * 0.1 + 0.05
     names = SHUFFLED[:3] + ['finger_joint'] + SHUFFLED[3:]
@@ -376,7 +377,7 @@ def test_joint_vector_reads_by_name_ignores_extra_joints_and_refuses_missing_one
 
 
 def test_command_vector_maps_the_joints_order_to_the_model_and_refuses_bad_arrays():
-    from vslam_control.ros.messages import MessageError, command_vector, make_float64_array
+    from vslam_control.contract.messages import MessageError, command_vector, make_float64_array
 
     tau = np.array([1.0, -2.0, 3.0, -4.0, 5.0, -6.0])
     order = np.array(ORDER)
@@ -421,7 +422,7 @@ def test_the_replay_gives_each_array_the_step_of_the_desired_pose_published_with
     """The i-th array recorded takes the stamp of the i-th desired pose recorded; a controller that answers step 1
     again (a restart replaying its history) leaves a duplicate, a different array for it is a conflicting stamp, and
     arrays without a desired pose are skipped as unpaired with a warning."""
-    from vslam_control.bag import ARRAY_COMMANDS, _Streams
+    from vslam_control.recording.bag import ARRAY_COMMANDS, _Streams
 
     assert ARRAY_COMMANDS == ARRAY
     streams = _Streams({'control_rate_hz': 1000.0}, 'forward_command')

@@ -5,9 +5,9 @@ import sys
 
 import pytest
 
-from vslam_control.config import SCHEMA, load_scenario, resolve_data_file
 from vslam_control.errors import ConfigError
-from vslam_control.simulation import ClosedLoop
+from vslam_control.scenario.schema import SCHEMA, load_scenario, resolve_data_file
+from vslam_control.world.offline_loop import ClosedLoop
 
 
 def test_paper_and_realistic_scenarios_load_and_build():

@@ -12,8 +12,9 @@ import math
 import numpy as np
 import pytest
 
-from vslam_control import lie
-from vslam_control.control_laws import (
+from vslam_control.errors import ConfigError
+from vslam_control.method import lie
+from vslam_control.method.control_laws import (
     LawConfig,
     TaskSpaceLaw,
     auxiliary_gradient,
@@ -28,7 +29,6 @@ from vslam_control.control_laws import (
     warped_gradient,
     warped_potential,
 )
-from vslam_control.errors import ConfigError
 
 DT = 1e-3
 E = np.eye(3)
@@ -363,9 +363,9 @@ def test_reset_restores_the_initial_hybrid_state():
 def test_scalar_warped_gradient_equals_the_array_formula(rng):
     # The compiled warped gradient (kernels.law_warped_gradient) against ψ(T) + k_h(ψ(T)·Ad_{X_e⁻¹}[u;0])[ψ_R(R_e); 0]
     # composed from ψ and Ad_{X_e⁻¹}[u;0] for block-diagonal G.
-    from vslam_control import kernels
-    from vslam_control.control_laws import _g_matrix, _RotatedPhi, _warped_gradient
-    from vslam_control.lie import random_rotation
+    from vslam_control.method import kernels
+    from vslam_control.method.control_laws import _g_matrix, _RotatedPhi, _warped_gradient
+    from vslam_control.method.lie import random_rotation
 
     ev = _RotatedPhi(_g_matrix((40.0, 50.0, 60.0, 100.0)), np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0))
     assert not ev.coupled

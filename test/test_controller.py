@@ -11,10 +11,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from vslam_control.config import load_scenario
-from vslam_control.control_laws import LawOutput
-from vslam_control.controller import damped_pinv_solve
-from vslam_control.simulation import build_controller, build_robot
+from vslam_control.method.control_laws import LawOutput
+from vslam_control.method.controller import damped_pinv_solve
+from vslam_control.scenario.components import build_controller, build_robot
+from vslam_control.scenario.schema import load_scenario
 
 Q0 = np.array([0.0, -0.9, 1.2, 0.0, -0.3, 0.0])              # paper.yaml simulator.q0
 DQ = np.array([0.02, -0.01, 0.015, 0.03, -0.02, 0.01])
@@ -334,10 +334,10 @@ def test_safe_mode_on_a_stale_estimate_and_back(robot):
 # --------------------------------------------------------------------------- the status topic
 def test_controller_status_publishes_the_raw_counter(robot, monkeypatch):
     """controller_node's /controller/status carries raw_nonfinite_torques next to nonfinite_torques."""
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
+    from vslam_control.contract.topics import CONTROLLER_STATUS
     from vslam_control.ros.controller_node import ControllerNode
     from vslam_control.ros.node_common import StepClock
-    from vslam_control.ros.topics import CONTROLLER_STATUS
 
     scn = load_scenario('paper.yaml', ['controller.startup_hold=false'])
     ctl = build_controller(scn, robot, Q0)

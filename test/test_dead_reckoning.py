@@ -9,21 +9,21 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from vslam_control.config import load_scenario
-from vslam_control.dense_observer import expm_dense
-from vslam_control.lie import rpy_matrix
-from vslam_control.observer import VslamObserver
-from vslam_control.ros import messages as m
+from vslam_control.contract import messages as m
+from vslam_control.contract.topics import OBSERVER_STATUS
+from vslam_control.method.dense_observer import expm_dense
+from vslam_control.method.lie import rpy_matrix
+from vslam_control.method.observer import VslamObserver
 from vslam_control.ros.node_common import StepClock
 from vslam_control.ros.observer_node import ObserverNode
-from vslam_control.ros.topics import OBSERVER_STATUS
-from vslam_control.simulation import (
-    ClosedLoop,
+from vslam_control.scenario.components import (
     build_delayed_correction,
     build_landmark_sensor,
     build_robot,
     observer_config,
 )
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.offline_loop import ClosedLoop
 
 Q0 = np.array([0.0, -0.9, 1.2, 0.0, -0.3, 0.0])
 

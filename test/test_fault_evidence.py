@@ -9,15 +9,15 @@ import json
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
-from vslam_control.bag import BagWriter
-from vslam_control.faults import (
+from vslam_control.contract import topics as tp
+from vslam_control.recording.bag import BagWriter
+from vslam_control.rehearsal.faults import (
     FAULTS,
     dead_reckoning_runs,
     fault_evidence,
     read_fault_evidence,
     torque_clamps_between,
 )
-from vslam_control.ros import topics as tp
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types

@@ -1,4 +1,4 @@
-"""The fault matrix (vslam_control.faults): every row proves its fault happened, and meets its README columns.
+"""The fault matrix (vslam_control.rehearsal.faults): every row proves its fault happened, and meets its README columns.
 
 Each row asserts, from the run itself, that its fault was injected (``faults.fault_evidence``: kill/restart events of
 the run report, the observer's dead-reckoning frames, the plant's torque clamps, the dropout rates, the late-frame
@@ -16,8 +16,8 @@ import math
 import numpy as np
 import pytest
 
-from vslam_control.config import load_scenario
-from vslam_control.faults import (
+from vslam_control.recording.metrics import error_series, recovery_metrics, relative_rotation_angles
+from vslam_control.rehearsal.faults import (
     FAULTS,
     KILL_TOLERANCE_S,
     dead_reckoning_runs,
@@ -27,7 +27,7 @@ from vslam_control.faults import (
     torque_clamps_between,
     without_fault,
 )
-from vslam_control.metrics import error_series, recovery_metrics, relative_rotation_angles
+from vslam_control.scenario.schema import load_scenario
 
 # Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
 # must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
@@ -329,12 +329,12 @@ PIPELINE_FAULTS = [f for f in FAULTS if f.kind == 'pipeline']
 
 @pytest.mark.parametrize('fault', PIPELINE_FAULTS, ids=[f.name for f in PIPELINE_FAULTS])
 def test_diagnostics_heartbeats_follow_the_run(fault, runs):
-    """Every node's heartbeat on /diagnostics (vslam_control/health.py), decoded from the row's bag: once per
+    """Every node's heartbeat on /diagnostics (vslam_control/recording/health.py), decoded from the row's bag: once per
     simulated second on the step grid, plus one at each change of a condition (the controller's holds), never
     ERROR: no lockstep row enters safe mode (a lockstep controller waits for a killed observer instead of timing its
     estimate out; the safe-mode entry is the realtime intrusion row's, test_intrusion.py)."""
-    from vslam_control.health import ERROR, WARN
-    from vslam_control.ros.topics import pipeline_nodes
+    from vslam_control.contract.topics import pipeline_nodes
+    from vslam_control.recording.health import ERROR, WARN
 
     r, inj = runs(fault), injection(fault)
     ev = r['evidence']

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.ros.topics import DATA
+from vslam_control.contract.topics import DATA
 
 NAMES = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']
 Q0 = np.array([0.0, -0.9, 1.2, 0.0, -0.3, 0.0])
@@ -66,8 +66,8 @@ STAMP_REASONS = ('negative_stamp', 'off_grid', 'future', 'stale', 'duplicate')
 
 
 def _robot():
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import build_robot
+    from vslam_control.scenario.components import build_robot
+    from vslam_control.scenario.schema import load_scenario
     return build_robot(load_scenario('paper.yaml'))
 
 
@@ -82,7 +82,7 @@ def _stamp(msg):
 
 def _drops(vals):
     """The status's drops as a dict, checked against its dropped_messages total."""
-    from vslam_control.ros.messages import parse_drops
+    from vslam_control.contract.messages import parse_drops
 
     out = parse_drops(vals['drops'])
     assert sum(out.values()) == int(vals['dropped_messages'])

@@ -1,11 +1,11 @@
-"""The /diagnostics heartbeats (vslam_control/health.py): level rules, when a node reports, what it never carries."""
+"""The /diagnostics heartbeats (vslam_control/recording/health.py): level rules, when a node reports, what it never carries."""
 
 import math
 
 import pytest
 
-from vslam_control import health as h
-from vslam_control.health import ERROR, OK, WARN, Heartbeat, Window, assess
+from vslam_control.recording import health as h
+from vslam_control.recording.health import ERROR, OK, WARN, Heartbeat, Window, assess
 
 FIRST = Window(None)           # the first report of a node: every counter counts from its start
 
@@ -251,7 +251,7 @@ def test_a_silent_node_reports_idle_once_per_period_while_the_clock_runs():
 # --------------------------------------------------------------------------- on the wire
 def test_heartbeats_round_trip_and_are_told_from_intrusion_reports():
     pytest.importorskip('diagnostic_msgs')
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
 
     r = rep('controller_node', controller(safe_mode=True, estimate_age_s=0.07))
     beat = m.make_status(2_345 * MS, 'controller_node: task-space control', r.values, level=r.level,
@@ -267,7 +267,7 @@ def test_heartbeats_round_trip_and_are_told_from_intrusion_reports():
 
 
 def _heartbeat_and_intrusion():
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
 
     r = rep('controller_node', controller(safe_mode=True, estimate_age_s=0.07))
     beat = m.make_status(0, 'controller_node: task-space control', r.values, level=r.level, message=r.message)

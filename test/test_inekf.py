@@ -7,12 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.bag import read_run_log
-from vslam_control.config import load_scenario
 from vslam_control.errors import ConfigError
-from vslam_control.inekf import InekfConfig, InvariantEKF
-from vslam_control.lie import exp_so3, hat, left_jacobian_so3, random_rotation, se3_exp
-from vslam_control.simulation import ClosedLoop, build_observer, inekf_config, run_closed_loop
+from vslam_control.method.inekf import InekfConfig, InvariantEKF
+from vslam_control.method.lie import exp_so3, hat, left_jacobian_so3, random_rotation, se3_exp
+from vslam_control.recording.bag import read_run_log
+from vslam_control.scenario.components import build_observer, inekf_config
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.offline_loop import ClosedLoop, run_closed_loop
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL_START = ['observer_node.variant=inekf', 'observer_node.initial_relative_to_truth=true',
@@ -135,7 +136,7 @@ def test_invalid_noise_is_a_config_error():
 
 
 def _gauge_free_run(monkeypatch, guard: bool, frames: int = 1000):
-    """No anchors (the map's gauge is never measured) and the largest initial covariance config.py allows."""
+    """No anchors (the map's gauge is never measured) and the largest initial covariance scenario/schema.py allows."""
     if not guard:
         monkeypatch.setattr(InvariantEKF, '_keep_positive_definite', lambda self, floor: None)
     rng = np.random.default_rng(0)

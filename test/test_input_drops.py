@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.ros.topics import DATA
+from vslam_control.contract.topics import DATA
 
 NAMES = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']
 Q0 = np.array([0.0, -0.9, 1.2, 0.0, -0.3, 0.0])
@@ -46,8 +46,8 @@ CONFLICT = 'conflicting_message'
 
 
 def _camera_pose():
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import build_robot
+    from vslam_control.scenario.components import build_robot
+    from vslam_control.scenario.schema import load_scenario
     return build_robot(load_scenario('paper.yaml')).camera_pose(Q0)
 
 
@@ -73,7 +73,7 @@ def _values(m, msg, name):
 
 def _drops(vals):
     """The status's drops as a dict, checked against its dropped_messages total."""
-    from vslam_control.ros.messages import parse_drops
+    from vslam_control.contract.messages import parse_drops
 
     out = parse_drops(vals['drops'])
     assert sum(out.values()) == int(vals['dropped_messages'])

@@ -1,6 +1,6 @@
-"""Outside participants (issue 13): the intrusion rows of the fault matrix (vslam_control.attacks), asserted.
+"""Outside participants (issue 13): the intrusion rows of the fault matrix (vslam_control.rehearsal.attacks), asserted.
 
-An independent rclpy process (vslam_control.ros.outsider) joins a run's domain at 25 % of the run and publishes on every
+An independent rclpy process (vslam_control.rehearsal.outsider) joins a run's domain at 25 % of the run and publishes on every
 input topic: messages stamped in the future, stamped with the current step (well formed, other content), and
 malformed ones. The lockstep run must stop with exit 1 naming the intruder (never a stall); an impersonator with
 an expected node name is stopped by the step checks; with detection off, future-stamped and invalid messages
@@ -10,7 +10,7 @@ move no state and the run equals the offline loop to 1e-9; in realtime no outsid
 import numpy as np
 import pytest
 
-from vslam_control.attacks import ATTACKS, run_attack
+from vslam_control.rehearsal.attacks import ATTACKS, run_attack
 
 # Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
 # must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
@@ -59,8 +59,8 @@ def test_an_impersonator_with_an_expected_name_is_stopped_by_the_step_checks(res
 
 
 def test_lockstep_without_detection_drops_future_and_invalid_messages_and_equals_the_offline_loop(results):
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import run_closed_loop
+    from vslam_control.scenario.schema import load_scenario
+    from vslam_control.world.offline_loop import run_closed_loop
 
     r = results('outsider_detection_off')
     a = BY_NAME['outsider_detection_off']
@@ -99,7 +99,7 @@ def test_realtime_safe_mode_entry_is_an_error_on_diagnostics_at_once(results):
     (a forced report, not the next periodic one); ERROR exactly while in safe mode, OK or WARN otherwise; a report
     in every simulated second, also while the controller uses no input (the intruder makes them unattributable); the
     intrusion named; and no heartbeat taken for an intrusion report by vslam_run."""
-    from vslam_control.health import ERROR, RULES
+    from vslam_control.recording.health import ERROR, RULES
 
     r = results('outsider_realtime')
     a = BY_NAME['outsider_realtime']

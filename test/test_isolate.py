@@ -53,9 +53,9 @@ class Outsider:
         from rclpy.node import Node
         from rclpy.qos import qos_profile_sensor_data
 
-        from vslam_control.ros import messages
+        from vslam_control.contract import messages
+        from vslam_control.contract.topics import BY_NAME
         from vslam_control.ros.node_common import topic_qos
-        from vslam_control.ros.topics import BY_NAME
 
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=domain)
@@ -176,7 +176,7 @@ def runs(can_isolate, tmp_path_factory):
 
 
 def _run_topics() -> set[str]:
-    from vslam_control.ros.topics import topics_for
+    from vslam_control.contract.topics import topics_for
 
     return {t.name for t in topics_for('ideal')}
 
@@ -221,8 +221,8 @@ def test_every_process_of_an_isolated_run_is_in_its_namespaces_with_shared_memor
 
 
 def test_an_isolated_run_equals_the_offline_loop_and_its_metrics_the_plain_runs(runs):
-    from vslam_control.bag import read_run_log
-    from vslam_control.metrics import compute_metrics
+    from vslam_control.recording.bag import read_run_log
+    from vslam_control.recording.metrics import compute_metrics
 
     bags = runs['bags']
     assert_bag_complete(bags['isolated'])            # ... although the outsider published torques all along

@@ -116,8 +116,8 @@ def payload_module(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize('kind', list(_PAYLOADS))
 def test_a_scenario_file_with_a_python_tag_is_refused_and_nothing_is_constructed(tmp_path, payload_module, kind):
-    from vslam_control.config import load_scenario
     from vslam_control.errors import ConfigError
+    from vslam_control.scenario.schema import load_scenario
 
     marker = tmp_path / 'constructed'
     scn = tmp_path / 'evil.yaml'

@@ -1,4 +1,4 @@
-"""The compiled kernels (vslam_control/kernels.py) are their own reference: with NUMBA_DISABLE_JIT=1 the same source
+"""The compiled kernels (vslam_control/method/kernels.py) are their own reference: with NUMBA_DISABLE_JIT=1 the same source
 runs as Python and gives the same bits, and the kernels are as accurate as the Pinocchio calls they replaced."""
 
 import json
@@ -11,9 +11,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from vslam_control import kernels
-from vslam_control.control_laws import TaskSpaceLaw, law_config_for
-from vslam_control.lie import random_rotation
+from vslam_control.method import kernels
+from vslam_control.method.control_laws import TaskSpaceLaw, law_config_for
+from vslam_control.method.lie import random_rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 #: the tests that compare compiled code with its Python source need compiled code (not NUMBA_DISABLE_JIT=1 here)
@@ -30,8 +30,8 @@ _LOG_KEYS = ('t', 'p_true', 'R_true', 'p_des', 'R_des', 'p_hat', 'R_hat', 'tau',
 _CHILD = '''
 import json, sys
 import numpy as np
-from vslam_control.config import load_scenario
-from vslam_control.simulation import run_closed_loop
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.offline_loop import run_closed_loop
 cfg, overrides, keys, out = json.loads(sys.argv[1])
 log = run_closed_loop(load_scenario(cfg, overrides)).log
 np.savez(out, **{k: getattr(log, k) for k in keys})
@@ -51,8 +51,8 @@ def _run_child(name: str, out: Path, disable_jit: bool) -> None:
 def test_the_closed_loop_without_jit_is_bit_identical_to_the_compiled_one(name, tmp_path):
     """NUMBA_DISABLE_JIT=1 runs kernels.py as plain Python: every logged sample equals the compiled run's exactly
     (the kernels use only scalar IEEE operations, in source order, and the same libm functions)."""
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import run_closed_loop
+    from vslam_control.scenario.schema import load_scenario
+    from vslam_control.world.offline_loop import run_closed_loop
 
     _run_child(name, tmp_path / 'python.npz', disable_jit=True)
     python = np.load(tmp_path / 'python.npz')
@@ -160,8 +160,8 @@ def test_without_a_writable_cache_location_the_kernels_compile_in_memory():
 def test_a_wrong_length_raises_instead_of_reading_past_an_array():
     """The kernels check their indices (boundscheck, as their source does as Python) and the plant checks the
     command's length: a wrong-length input raises, as the numpy code before did, and never reads past an array."""
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import build_robot, build_simulator
+    from vslam_control.scenario.components import build_robot, build_simulator
+    from vslam_control.scenario.schema import load_scenario
 
     with pytest.raises(IndexError):
         kernels.friction_torque(np.ones(6), np.ones(6), 0.05, np.zeros(7), np.empty(7))

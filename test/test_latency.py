@@ -7,13 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.bag import read_run_log
-from vslam_control.config import load_scenario
 from vslam_control.errors import ConfigError
-from vslam_control.latency import DelayedCorrection
-from vslam_control.lie import se3_exp
-from vslam_control.sensors import MeasurementDelay
-from vslam_control.simulation import ClosedLoop, build_measurement_delay, build_observer, run_closed_loop
+from vslam_control.method.lie import se3_exp
+from vslam_control.recording.bag import read_run_log
+from vslam_control.scenario.components import build_measurement_delay, build_observer
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.latency import DelayedCorrection
+from vslam_control.world.offline_loop import ClosedLoop, run_closed_loop
+from vslam_control.world.sensors import MeasurementDelay
 
 # Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
 # must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.

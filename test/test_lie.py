@@ -3,7 +3,7 @@
 import numpy as np
 from conftest import expm_dense
 
-from vslam_control import lie
+from vslam_control.method import lie
 
 
 def random_state(rng, n):
@@ -93,7 +93,7 @@ def test_quaternion_from_a_row_major_matrix_does_not_leak():
 
     import pinocchio as pin
 
-    from vslam_control.lie import quaternion_from_matrix
+    from vslam_control.method.lie import quaternion_from_matrix
 
     R = np.ascontiguousarray(pin.exp3(np.array([0.3, -0.2, 0.5])) @ np.eye(3))
     for _ in range(10_000):                      # warm-up: allocator pools reach their size

@@ -30,7 +30,7 @@ def _node_class(name):
 
 def _pipeline_topics(node, kind):
     """The pipeline topics ``node`` publishes (kind 'pub') or subscribes to ('sub') right now."""
-    from vslam_control.ros.topics import BY_NAME
+    from vslam_control.contract.topics import BY_NAME
 
     entities = node.publishers if kind == 'pub' else node.subscriptions
     return {e.topic_name for e in entities if e.topic_name in BY_NAME}
@@ -60,7 +60,7 @@ def _make(name, ctx, *params):
 def test_each_transition_makes_or_releases_what_it_should(name, context):
     from rclpy.lifecycle import TransitionCallbackReturn as R
 
-    from vslam_control.ros.topics import TOPICS
+    from vslam_control.contract.topics import TOPICS
 
     node = _make(name, context)
     try:
@@ -136,10 +136,10 @@ def _stamp(msg):
 def test_a_deactivated_controller_answers_with_the_safe_torque_through_the_services(probe):
     from lifecycle_msgs.msg import Transition
 
-    from vslam_control.config import load_scenario
-    from vslam_control.controller import safe_hold_torque
-    from vslam_control.ros.topics import CONTROLLER_STATUS
-    from vslam_control.simulation import build_controller, build_robot
+    from vslam_control.contract.topics import CONTROLLER_STATUS
+    from vslam_control.method.controller import safe_hold_torque
+    from vslam_control.scenario.components import build_controller, build_robot
+    from vslam_control.scenario.schema import load_scenario
 
     probe.start('controller_node', '-p', 'autostart:=false', ready=False)
     assert _get_state(probe, 'controller_node') == 'unconfigured'

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
 
-from vslam_control.ros import messages as m
+from vslam_control.contract import messages as m
 from vslam_control.ros.node_common import CountedPublisher, LocalBus
 
 ALL_FOUR = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node')
@@ -86,7 +86,7 @@ def test_reused_message_serialises_like_a_fresh_one(local_subscriber, rng):
 
 
 def test_quaternion_round_trip_is_exact_for_any_scale(rng):
-    from vslam_control.lie import random_rotation
+    from vslam_control.method.lie import random_rotation
 
     for _ in range(200):
         r = random_rotation(rng)

@@ -13,8 +13,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a source checkout too
 
-from vslam_control.lie import random_rotation, rot, rotation_angle
-from vslam_control.metrics import (
+from vslam_control.method.lie import random_rotation, rot, rotation_angle
+from vslam_control.recording.metrics import (
     RunLog,
     compute_metrics,
     error_series,
@@ -257,7 +257,7 @@ def test_format_table(log: RunLog) -> None:
 def test_make_figures(log: RunLog, tmp_path: Path, with_map: bool) -> None:
     import matplotlib.pyplot as plt
 
-    from vslam_control.plots import FIGURE_NAMES, make_figures
+    from vslam_control.recording.plots import FIGURE_NAMES, make_figures
 
     if with_map:
         rng = np.random.default_rng(1)

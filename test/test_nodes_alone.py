@@ -22,8 +22,8 @@ def _stamp(msg):
 
 
 def _camera_pose():
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import build_robot
+    from vslam_control.scenario.components import build_robot
+    from vslam_control.scenario.schema import load_scenario
     return build_robot(load_scenario('paper.yaml')).camera_pose(np.array(Q0))
 
 
@@ -125,8 +125,8 @@ def test_runtime_parameter_changes_are_validated(probe):
 
 def test_controller_enters_and_leaves_safe_mode_on_a_stale_estimate(probe):
     """realtime: the estimate's age comes from the probe's own stamps (state k at k ms, estimates at 0 and 501 ms)."""
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import build_robot
+    from vslam_control.scenario.components import build_robot
+    from vslam_control.scenario.schema import load_scenario
 
     probe.start('controller_node', '-p', 'controller_node:mode:=realtime')
     R, p = _camera_pose()

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from conftest import expm_dense
 
-from vslam_control import lie
-from vslam_control.dense_observer import measurement_vectors, observer_step
 from vslam_control.errors import ConfigError
-from vslam_control.observer import ObserverConfig, VslamObserver, anchor_geometry
+from vslam_control.method import lie
+from vslam_control.method.dense_observer import measurement_vectors, observer_step
+from vslam_control.method.observer import ObserverConfig, VslamObserver, anchor_geometry
 
 ANCHORS = np.array([[5.0, -1.2, 0.4], [5.2, 1.1, 0.6], [4.8, 0.2, 2.4], [4.4, -0.6, 1.8]])
 ANCHOR_IDS = (100, 101, 102, 103)
@@ -225,7 +225,7 @@ def test_correction_frame_origin_changes_the_metric_not_the_potential(rng):
 
 
 def test_landmark_column_lookup_is_vectorised_and_survives_restore(rng):
-    from vslam_control.estimator import column_index
+    from vslam_control.method.estimator import column_index
 
     lm = landmarks(rng, 6)
     obs = VslamObserver(make_cfg(), np.eye(3), np.zeros(3))
@@ -290,7 +290,7 @@ def test_the_study_run_that_lost_its_estimate_keeps_it():
     """Run 28 of the committed study (hybrid observer, printed controller): the arm turns until one anchor is left in
     view; the observer jumped on every frame there (19 jumps with this code before the fix, 68 in the record) and
     lost the estimate. Now: one jump (at the start) and the estimate converged."""
-    from vslam_control.study import StudySpec, run_one
+    from vslam_control.studies.study import StudySpec, run_one
 
     r = run_one(StudySpec(), 'hybrid', 'paper', 'none', 28)
     assert r.observer_jumps <= 3 and r.estimate_converged and r.steady_rms_estimation_m < 1e-3

@@ -12,12 +12,12 @@ import cv2
 import numpy as np
 import pytest
 
-from vslam_control import simulation as sim
-from vslam_control.config import load_scenario
 from vslam_control.perception.camera_model import CameraIntrinsics, CameraModelError
 from vslam_control.perception.detector import DetectorConfig, ImageError, MarkerDetector
 from vslam_control.perception.markers import BLACK, WHITE, MarkerLayout, wall_rotation
 from vslam_control.perception.render import MarkerRenderer, SimulatedCamera
+from vslam_control.scenario import components
+from vslam_control.scenario.schema import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 CAMERA_YAML = str(ROOT / 'config' / 'camera.yaml')
@@ -579,8 +579,8 @@ def truth_of(sensor, ids, R, p):
 @pytest.mark.parametrize('per_marker', ['centre', 'corners'])
 def test_camera_sensor_at_the_start_pose(per_marker):
     scn = load_scenario(CAMERA_YAML, [f'/**.landmarks_per_marker={per_marker}'])
-    sensor = sim.build_camera_sensor(scn)
-    R, p = sim.build_robot(scn).camera_pose(np.array(scn.value('simulator_node', 'q0')))
+    sensor = components.build_camera_sensor(scn)
+    R, p = components.build_robot(scn).camera_pose(np.array(scn.value('simulator_node', 'q0')))
     assert np.allclose(R[:, 2], [1.0, 0.0, 0.0], atol=1e-9)          # looking along base +x, at the wall
     ids, pts = sensor.measure(R, p, 0.0)
     markers = set((ids if per_marker == 'centre' else ids // 4).tolist())
@@ -596,7 +596,7 @@ def test_camera_sensor_at_the_start_pose(per_marker):
 
 def test_anchor_landmarks_with_corners():
     scn = load_scenario(CAMERA_YAML, ['/**.landmarks_per_marker=corners'])
-    ids, pts = sim.anchor_landmarks(scn)
+    ids, pts = components.anchor_landmarks(scn)
     anchors = np.array(scn.value('/**', 'anchor_positions')).reshape(-1, 3)
     assert ids == tuple(4 * a + c for a in (100, 101, 102, 103) for c in range(4))
     assert pts.shape == (16, 3)
@@ -608,5 +608,5 @@ def test_anchor_landmarks_with_corners():
     for a, c in zip(anchors, pts.reshape(4, 4, 3)):
         n = np.cross(c[1] - c[0], c[0] - c[3])                         # x × y = z, out of the face
         assert n @ (facing - a) > 0.99 * np.linalg.norm(n) * np.linalg.norm(facing - a)
-    ids_c, pts_c = sim.anchor_landmarks(load_scenario(CAMERA_YAML))
+    ids_c, pts_c = components.anchor_landmarks(load_scenario(CAMERA_YAML))
     assert ids_c == (100, 101, 102, 103) and np.allclose(pts_c, anchors)

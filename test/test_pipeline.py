@@ -14,10 +14,10 @@ import pytest
 import yaml
 from conftest import Proc, node_ready_line, ros_env
 
-from vslam_control.bag import read_run_log
-from vslam_control.config import load_scenario
-from vslam_control.ros.topics import OBSERVER_STATUS
-from vslam_control.simulation import run_closed_loop
+from vslam_control.contract.topics import OBSERVER_STATUS
+from vslam_control.recording.bag import read_run_log
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.offline_loop import run_closed_loop
 
 # Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
 # must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.
@@ -65,10 +65,10 @@ def test_lockstep_composed_run_reproduces_the_offline_loop(composed_bag):
 
 
 def test_every_node_reports_its_health_on_diagnostics_and_a_plain_run_has_no_error(composed_bag):
-    """Each node's heartbeat (vslam_control/health.py) is in the bag: at 0 s and 1 s of the 1.5 s run (the simulator's
+    """Each node's heartbeat (vslam_control/recording/health.py) is in the bag: at 0 s and 1 s of the 1.5 s run (the simulator's
     first status is at its first camera step), OK but for the controller's start-up hold, never an ERROR."""
-    from vslam_control.faults import read_diagnostics
-    from vslam_control.health import OK, WARN
+    from vslam_control.recording.health import OK, WARN
+    from vslam_control.rehearsal.faults import read_diagnostics
 
     bag, _ = composed_bag
     d = read_diagnostics(bag)
@@ -149,8 +149,8 @@ def test_composed_bag_is_complete_and_decodes_with_rosbags_and_mcap(composed_bag
 def test_replay_metrics_and_figures_equal_the_offline_tool(composed_bag, tmp_path):
     from matplotlib.image import imread
 
-    from vslam_control.metrics import compute_metrics
-    from vslam_control.plots import make_figures
+    from vslam_control.recording.metrics import compute_metrics
+    from vslam_control.recording.plots import make_figures
 
     bag, _ = composed_bag
     log, _ = read_run_log(bag)
@@ -182,7 +182,7 @@ def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
     """Properties of a realtime run that hold at any speed of the machine (no threshold on misses or samples)."""
     from rosbags.highlevel import AnyReader
 
-    from vslam_control.ros.messages import status_values
+    from vslam_control.contract.messages import status_values
     bag = tmp_path / 'rt'
     proc = vslam_run('--composed', '--mode', 'realtime', '--duration', '1.0', '--bag', str(bag), '--no-metrics')
     assert proc.returncode == 0, proc.stderr          # 0 also means the bag is complete (checked by vslam_run)
@@ -350,7 +350,7 @@ def test_a_node_with_a_bad_parameter_exits_2_with_one_line(ros_domain):
 def test_observer_status_is_published_on_camera_frames(composed_bag):
     from rosbags.highlevel import AnyReader
 
-    from vslam_control.ros.messages import status_values
+    from vslam_control.contract.messages import status_values
     bag, _ = composed_bag
     with AnyReader([bag]) as reader:
         conns = [c for c in reader.connections if c.topic == '/vslam/status']
@@ -398,7 +398,7 @@ def _wait_for_exit(pids: list[int], timeout: float) -> list[int]:
 
 
 def test_sigkill_of_vslam_run_leaves_a_bag_replay_can_read_and_repair(tmp_path):
-    from vslam_control.bag import repair_bag
+    from vslam_control.recording.bag import repair_bag
     bag = tmp_path / 'killed'
     proc = start_run(bag, '--composed', '--duration', '600')
     try:

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from conftest import PARAMS, domain_lock
 
-from vslam_control.config import load_scenario
-from vslam_control.simulation import build_robot, build_simulator
+from vslam_control.scenario.components import build_robot, build_simulator
+from vslam_control.scenario.schema import load_scenario
 
 pytestmark = pytest.mark.alone          # wall-clock ticks: nothing else of the suite runs meanwhile
 

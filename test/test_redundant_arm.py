@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.config import load_scenario
 from vslam_control.errors import ConfigError
-from vslam_control.metrics import compute_metrics
-from vslam_control.robot import RobotModel
-from vslam_control.simulation import ClosedLoop, build_controller, build_robot
+from vslam_control.method.robot import RobotModel
+from vslam_control.recording.metrics import compute_metrics
+from vslam_control.scenario.components import build_controller, build_robot
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.world.offline_loop import ClosedLoop
 
 ROOT = Path(__file__).resolve().parents[1]
 LONG_ARM = ROOT / 'config' / 'robots' / 'long_arm.urdf'

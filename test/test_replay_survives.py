@@ -21,11 +21,11 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
-from vslam_control.bag import BagWriter, read_run_log
+from vslam_control.contract import topics as tp
+from vslam_control.contract.messages import POINT_DTYPE
 from vslam_control.errors import ConfigError
-from vslam_control.metrics import compute_metrics
-from vslam_control.ros import topics as tp
-from vslam_control.ros.messages import POINT_DTYPE
+from vslam_control.recording.bag import BagWriter, read_run_log
+from vslam_control.recording.metrics import compute_metrics
 
 # Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that
 # must keep up with a lockstep loop, kill times taken from it, or wall-clock behaviour.

@@ -8,9 +8,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from vslam_control import lie
 from vslam_control.errors import ConfigError
-from vslam_control.robot import RobotModel
+from vslam_control.method import lie
+from vslam_control.method.robot import RobotModel
 
 LONG_ARM = Path(__file__).resolve().parents[1] / 'config' / 'robots' / 'long_arm.urdf'
 LONG_ARM_JOINTS = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.config import load_scenario
 from vslam_control.errors import ConfigError
-from vslam_control.robot import RobotModel
-from vslam_control.simulation import build_robot
+from vslam_control.method.robot import RobotModel
+from vslam_control.scenario.components import build_robot
+from vslam_control.scenario.schema import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 LONG_ARM = ROOT / 'config' / 'robots' / 'long_arm.urdf'

@@ -11,8 +11,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from vslam_control.config import load_scenario
-from vslam_control.simulation import build_robot, build_simulator
+from vslam_control.scenario.components import build_robot, build_simulator
+from vslam_control.scenario.schema import load_scenario
 
 NAMES = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']
 ROLL, PITCH, YAW = NAMES.index('wrist_roll'), NAMES.index('wrist_pitch'), NAMES.index('wrist_yaw')

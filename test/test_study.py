@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.study import (
+from vslam_control.studies.study import (
     ORIENTATION_GRID_DEG,
     POSITION_GRID_M,
     StudySpec,
@@ -247,7 +247,7 @@ def test_a_random_study_keeps_its_old_spec_and_record_layout():
     assert spec_dict(spec_from_dict(head)) == head
     assert 'starts' not in spec_dict(StudySpec()) and spec_dict(StudySpec(starts='critical'))['starts'] == 'critical'
     old = json.loads((ROOT / 'docs' / 'study' / 'runs.jsonl').read_text().splitlines()[1])
-    from vslam_control.study import RunResult
+    from vslam_control.studies.study import RunResult
     fields = list(RunResult.__dataclass_fields__)
     assert fields[:len(old)] == list(old)
 

@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 from conftest import Proc
 
-from vslam_control.study import StudySpec, without_timing
+from vslam_control.studies.study import StudySpec, without_timing
 
 pytestmark = pytest.mark.alone       # a scheduler, two workers and a study at once
 
@@ -169,7 +169,7 @@ def test_workers_with_other_code_are_refused_at_start_up(cluster):
     """The start-up check asks the real workers for their code (Client.run): a client whose code differs is refused
     with one line naming a worker, before anything is submitted."""
     from vslam_control.errors import ConfigError
-    from vslam_control.study_cluster import DaskCluster
+    from vslam_control.studies.cluster import DaskCluster
 
     addr, _, workers = cluster
     backend = DaskCluster(addr)

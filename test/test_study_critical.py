@@ -11,11 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.config import load_scenario
-from vslam_control.lie import rot
-from vslam_control.metrics import error_series
-from vslam_control.simulation import ClosedLoop, law_config
-from vslam_control.study import (
+from vslam_control.method.lie import rot
+from vslam_control.recording.metrics import error_series
+from vslam_control.scenario.components import law_config
+from vslam_control.scenario.schema import load_scenario
+from vslam_control.studies.report import critical_page
+from vslam_control.studies.study import (
     StudySpec,
     _initial_potential,
     aggregate,
@@ -28,7 +29,7 @@ from vslam_control.study import (
     run_critical,
     spec_dict,
 )
-from vslam_control.study_report import critical_page
+from vslam_control.world.offline_loop import ClosedLoop
 
 ROOT = Path(__file__).resolve().parents[1]
 EPS = 1e-4
@@ -165,7 +166,7 @@ def test_the_committed_near_critical_records_render_their_section(tmp_path):
     import json
     import shutil
 
-    from vslam_control.study_report import results_page
+    from vslam_control.studies.report import results_page
 
     crit = ROOT / 'docs' / 'study_critical'
     study = json.loads((crit / 'study.json').read_text())

@@ -1,4 +1,4 @@
-"""The study's record log and execution loop (vslam_control.study_runs): every run recorded once, resume after a cut
+"""The study's record log and execution loop (vslam_control.studies.runs): every run recorded once, resume after a cut
 line, failed runs recorded with their error and counted, Ctrl-C leaves a resumable log, the scenario travels with the
 task, an unreachable scheduler changes nothing. The real Dask cluster is test_study_cluster.py."""
 
@@ -15,11 +15,10 @@ from pathlib import Path
 
 from conftest import Proc
 
-import vslam_control.study as study_mod
+import vslam_control.studies.study as study_mod
 from vslam_control.cli import study as cli
-from vslam_control.study import StudySpec, spec_dict, without_timing
-from vslam_control.study_cluster import check_fingerprints
-from vslam_control.study_runs import (
+from vslam_control.studies.cluster import check_fingerprints
+from vslam_control.studies.runs import (
     LocalPool,
     Payload,
     Progress,
@@ -30,6 +29,7 @@ from vslam_control.study_runs import (
     run_record,
     scenario_files,
 )
+from vslam_control.studies.study import StudySpec, spec_dict, without_timing
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = [sys.executable, '-m', 'vslam_control.cli.study']
@@ -266,7 +266,7 @@ def test_a_second_ctrl_c_exits_at_once():
     """The first SIGINT only asks the loop to stop (it cancels, keeps what arrived); a second one exits with 130 at
     once, whatever the loop is waiting for."""
     code = ('import os, signal, threading\n'
-            'from vslam_control.study_runs import _Stop\n'
+            'from vslam_control.studies.runs import _Stop\n'
             'with _Stop() as stop:\n'
             '    os.kill(os.getpid(), signal.SIGINT)\n'
             '    assert stop.hit\n'

@@ -121,7 +121,7 @@ def test_estimate_and_reference_frames_equal_their_poses(run):
 
 
 def test_every_urdf_link_is_in_the_tree_and_the_model_text_is_the_file(run):
-    from vslam_control.tf_tree import urdf_joints
+    from vslam_control.recording.tf_tree import urdf_joints
 
     _, msgs, _ = run
     urdf = (ROOT / 'config' / 'robots' / 'long_arm.urdf').read_text()
@@ -137,7 +137,7 @@ def test_every_urdf_link_is_in_the_tree_and_the_model_text_is_the_file(run):
 
 
 def test_derived_topics_have_the_tools_qos_and_are_not_counted_as_recorded(run):
-    from vslam_control.ros.topics import VIZ_TOPICS
+    from vslam_control.contract.topics import VIZ_TOPICS
 
     bag, msgs, proc = run
     meta = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
@@ -153,7 +153,7 @@ def test_derived_topics_have_the_tools_qos_and_are_not_counted_as_recorded(run):
 
 
 def test_hand_written_cdr_equals_rosbags():
-    from vslam_control.visualization import deserialize, pose_from_cdr, serialize, tf_cdr, typestore
+    from vslam_control.recording.visualization import deserialize, pose_from_cdr, serialize, tf_cdr, typestore
 
     rng = np.random.default_rng(3)
     T = typestore().types
@@ -202,7 +202,7 @@ def test_anchor_markers_are_the_configured_anchors_with_their_ids(run):
 
 
 def cloud_points(cloud):
-    from vslam_control.ros.messages import point_cloud_to_arrays
+    from vslam_control.contract.messages import point_cloud_to_arrays
 
     return point_cloud_to_arrays(cloud)
 
@@ -270,8 +270,8 @@ def test_derived_bytes_are_what_rclpy_decodes(run):
     from rclpy.serialization import deserialize_message
     from rosbags.highlevel import AnyReader
 
+    from vslam_control.contract.topics import VIZ_TOPICS
     from vslam_control.ros.recorder import _message_class
-    from vslam_control.ros.topics import VIZ_TOPICS
 
     bag, _, _ = run
     wanted = {t.name: t.msgtype for t in VIZ_TOPICS if _message_class(t.msgtype) is not None}
@@ -294,11 +294,11 @@ def test_the_recorder_publishes_the_derived_topics_live_where_their_types_exist(
     from std_msgs.msg import String
     from visualization_msgs.msg import MarkerArray
 
-    from vslam_control.config import load_scenario
+    from vslam_control.contract.topics import BY_NAME, TOPICS
+    from vslam_control.recording.visualization import DerivedTopics
     from vslam_control.ros.node_common import qos_profile
     from vslam_control.ros.recorder import BagRecorder, _message_class
-    from vslam_control.ros.topics import BY_NAME, TOPICS
-    from vslam_control.visualization import DerivedTopics
+    from vslam_control.scenario.schema import load_scenario
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=ros_domain)
@@ -331,7 +331,7 @@ def test_the_viewer_configs_name_what_the_bag_holds(run):
     key is in its topic's messages, and RViz asks for each topic's QoS."""
     import re
 
-    from vslam_control.ros.topics import BY_NAME
+    from vslam_control.contract.topics import BY_NAME
 
     _, msgs, _ = run
     layout = json.loads((ROOT / 'config' / 'foxglove_layout.json').read_text())
@@ -376,9 +376,9 @@ def composed_camera(robot_tf, q):
 
 
 def check_robot(overrides, config='paper.yaml', n=20):
-    from vslam_control.config import load_scenario
-    from vslam_control.simulation import build_robot
-    from vslam_control.tf_tree import RobotTf
+    from vslam_control.recording.tf_tree import RobotTf
+    from vslam_control.scenario.components import build_robot
+    from vslam_control.scenario.schema import load_scenario
 
     scn = load_scenario(config, overrides)
     robot = build_robot(scn)
@@ -419,8 +419,8 @@ def test_a_urdf_with_its_own_world_link_gets_no_second_one():
 
 def test_an_outsiders_messages_neither_crash_nor_starve_the_derived_topics():
     """A far-future stamp, garbage bytes and a replayed step: later real messages are still derived, once each."""
-    from vslam_control.config import load_scenario
-    from vslam_control.visualization import DerivedTopics, serialize, typestore
+    from vslam_control.recording.visualization import DerivedTopics, serialize, typestore
+    from vslam_control.scenario.schema import load_scenario
 
     T = typestore().types
     derived = DerivedTopics.from_scenario(load_scenario('paper.yaml'))
@@ -458,9 +458,9 @@ def test_vslam_viz_publishes_the_derived_topics_of_a_launched_pipeline(ros_domai
     from std_msgs.msg import String
     from visualization_msgs.msg import MarkerArray
 
-    from vslam_control.ros import messages as m
+    from vslam_control.contract import messages as m
+    from vslam_control.contract.topics import BY_NAME
     from vslam_control.ros.node_common import qos_profile
-    from vslam_control.ros.topics import BY_NAME
 
     exe = Path(sys.executable).parent / 'vslam_viz'
     if not exe.exists():

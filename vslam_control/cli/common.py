@@ -7,7 +7,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from ..errors import ConfigError
+from vslam_control.errors import ConfigError
 
 EXIT_CONFIG = 2
 
@@ -44,12 +44,12 @@ def prepare_out_dir(name: str, out: str) -> Path:
 
 def write_run_outputs(out: Path, log, metrics: dict, figures: bool, warnings: list[str]) -> None:
     """What vslam_sim and vslam_replay both leave in --out: log.npz, metrics.json, figures, and the table."""
-    from ..metrics import format_table, save_log
+    from vslam_control.recording.metrics import format_table, save_log
 
     save_log(log, out / 'log.npz')
     write_json_atomic(out / 'metrics.json', metrics)
     if figures:
-        from ..plots import make_figures
+        from vslam_control.recording.plots import make_figures
         make_figures(log, out)
     print(format_table(metrics))
     for warning in warnings:

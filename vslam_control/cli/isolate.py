@@ -244,7 +244,7 @@ def run_isolated(args, body: Callable[[str, str | None], int], program: bool = T
     the run's start line (', isolated (...)'), ``note`` is one line printed just before it (why not isolated): with
     the run it describes, not before configuration errors.
     ``program``: main() is the process's entry point (not a call from Python, see the module docstring)."""
-    from ..errors import ConfigError
+    from vslam_control.errors import ConfigError
 
     want = getattr(args, 'isolate', None)
     if want is False:

@@ -23,9 +23,9 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import ConfigError
-from ..perception.markers import FAMILIES, cells, family_size, marker_pattern
-from .common import prepare_out_dir, run_tool
+from vslam_control.cli.common import prepare_out_dir, run_tool
+from vslam_control.errors import ConfigError
+from vslam_control.perception.markers import FAMILIES, cells, family_size, marker_pattern
 
 PROG = 'vslam_markers'
 MM_PER_INCH = 25.4

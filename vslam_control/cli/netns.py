@@ -13,7 +13,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
-from ..errors import ConfigError
+from vslam_control.errors import ConfigError
 
 
 def _ip(*args: str) -> None:

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError
-from ..metrics import RunLog, compute_metrics, error_series
-from .common import prepare_out_dir, run_tool, write_run_outputs
+from vslam_control.cli.common import prepare_out_dir, run_tool, write_run_outputs
+from vslam_control.errors import ConfigError
+from vslam_control.recording.metrics import RunLog, compute_metrics, error_series
 
 #: Keys of the metrics.json ``run`` block taken from the read_run_log info (JSON-safe, short).
 _RUN_KEYS = ('bag', 'storage', 'version', 'scenario_from', 'samples', 'dropped_leading_samples', 'held_samples',
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        from ..bag import read_run_log, repair_bag
+        from vslam_control.recording.bag import read_run_log, repair_bag
 
         if args.repair:
             result = repair_bag(args.bag)

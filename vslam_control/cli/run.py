@@ -22,9 +22,9 @@ from pathlib import Path
 
 import yaml
 
-from ..config import BORROWED, SHARED, copy_value, load_scenario, trusted_publishers
-from ..errors import ConfigError
-from .common import run_tool
+from vslam_control.cli.common import run_tool
+from vslam_control.errors import ConfigError
+from vslam_control.scenario.schema import BORROWED, SHARED, copy_value, load_scenario, trusted_publishers
 
 NODE_MODULES = {
     'simulator_node': 'vslam_control.ros.simulator_node',
@@ -292,8 +292,8 @@ class IntrusionMonitor:
     intrusions the nodes report on /diagnostics (ros/intrusion.py). The recorder node is its graph view."""
 
     def __init__(self, recorder, scn, sensor: str, sim_time_s):
-        from ..ros.intrusion import PublisherWatch
-        from ..ros.topics import allowed_publishers, topics_for
+        from vslam_control.contract.topics import allowed_publishers, topics_for
+        from vslam_control.ros.intrusion import PublisherWatch
 
         self.enabled = bool(scn.value(SHARED, 'intrusion_detection'))
         self.grace_s = float(scn.value(SHARED, 'duplicate_publisher_grace_s'))
@@ -319,7 +319,7 @@ class IntrusionMonitor:
         """A node's report on /diagnostics (level ERROR with an intrusion_kind)."""
         from rclpy.serialization import deserialize_message
 
-        from ..ros import messages as m
+        from vslam_control.contract import messages as m
         try:
             msg = deserialize_message(raw, m.msg_class('DiagnosticArray'))
         except Exception:                       # noqa: BLE001 - an undecodable report is itself not ours
@@ -372,15 +372,15 @@ class Progress:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .isolate import run_isolated  # --isolate: private network and /dev/shm namespaces (issue 13)
+    from vslam_control.cli.isolate import run_isolated  # --isolate: private network and /dev/shm namespaces (issue 13)
 
     return run_tool('vslam_run', lambda: run_isolated(args, lambda tag, note: _run(args, tag, note),
                                                       program=argv is None))
 
 
 def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
-    from ..ros.topics import pipeline_nodes
-    from ..simulation import ClosedLoop
+    from vslam_control.contract.topics import pipeline_nodes
+    from vslam_control.world.offline_loop import ClosedLoop
 
     overrides = list(args.overrides)
     if args.duration is not None:
@@ -428,7 +428,7 @@ def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
         node_envs: dict[str, dict] = {}
         try:
             if args.netns:
-                from .netns import VethLink
+                from vslam_control.cli.netns import VethLink
 
                 link = VethLink(lock.domain)
                 profile.write_text(fastdds_profile(link.host_ip, (link.remote_ip,)))
@@ -458,9 +458,9 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    from ..ros.lifecycle_manager import LifecycleManager
-    from ..ros.recorder import BagRecorder
-    from ..ros.topics import topics_for
+    from vslam_control.contract.topics import topics_for
+    from vslam_control.ros.lifecycle_manager import LifecycleManager
+    from vslam_control.ros.recorder import BagRecorder
 
     t_supervise = time.monotonic()
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
@@ -470,7 +470,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
     monitor_box: list[IntrusionMonitor] = []
     derived = None
     if not args.no_viz:
-        from ..visualization import DerivedTopics, VizConfig
+        from vslam_control.recording.visualization import DerivedTopics, VizConfig
 
         # TF, markers and paths for RViz / Foxglove, computed in the recorder's callbacks (ros/recorder.py)
         derived = DerivedTopics.from_scenario(scn, VizConfig(tf_every=args.tf_every, path_rate_hz=args.path_rate))
@@ -550,7 +550,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
                 failure = f'intrusion at simulated t = {t_ns * 1e-9:.3f} s: {monitor.found[0]}'
                 break
             if link is not None and t_ns > 0 and 'network_namespaces' not in extra_report:
-                from .netns import net_namespace_of
+                from vslam_control.cli.netns import net_namespace_of
 
                 # Stepping has begun, so every node is up (lockstep): where each one runs.
                 extra_report['network_namespaces'] = {n: net_namespace_of(p.pid) for n, p in sup.procs.items()}
@@ -642,8 +642,8 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
         print(f'vslam_run: error: {failure}', file=sys.stderr)
         return 130 if stop_signal and stop_signal[0] == signal.SIGINT else 1
     if not args.no_metrics:
-        from ..bag import read_run_log
-        from ..metrics import compute_metrics, format_table
+        from vslam_control.recording.bag import read_run_log
+        from vslam_control.recording.metrics import compute_metrics, format_table
 
         log, info = read_run_log(bag)
         print(format_table(compute_metrics(log)))

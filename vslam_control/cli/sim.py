@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ..config import load_scenario
-from ..metrics import compute_metrics
-from .common import prepare_out_dir, run_tool, write_run_outputs
+from vslam_control.cli.common import prepare_out_dir, run_tool, write_run_outputs
+from vslam_control.recording.metrics import compute_metrics
+from vslam_control.scenario.schema import load_scenario
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        from ..simulation import ClosedLoop
+        from vslam_control.world.offline_loop import ClosedLoop
 
         scn = load_scenario(args.config, args.overrides)
         loop = ClosedLoop(scn)            # validates everything before any output is written

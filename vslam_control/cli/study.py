@@ -1,17 +1,17 @@
-"""``vslam_study``: Monte-Carlo study of global convergence (vslam_control.study), in parallel worker processes.
+"""``vslam_study``: Monte-Carlo study of global convergence (vslam_control.studies.study), in parallel worker processes.
 
     vslam_study --config paper.yaml --runs 200 --workers 2 --out out/study
     vslam_study --starts critical --runs 3 --noisy-runs 2 --workers 2 --out out/study_critical
     vslam_study --from out/study --page docs/results.md        # the results page from a finished study
-    vslam_study ... --scheduler tcp://HOST:PORT      # the runs on a Dask cluster (vslam_control.study_cluster)
+    vslam_study ... --scheduler tcp://HOST:PORT      # the runs on a Dask cluster (vslam_control.studies.cluster)
 
 Every finished run is appended to ``DIR/runs.jsonl`` as it arrives, once per run (cell and run index), so an
 interrupted study (Ctrl-C: exit 130) loses nothing and the same command resumes it; a run that raised is recorded as
 failed with its error (``--retry-failed`` runs it again). At the end ``DIR/study.json`` (one entry per estimator ×
 controller × noise level in ``cells``) and the figures are written. The execution (local processes or a Dask
-cluster), the record log and the progress line are vslam_control.study_runs; this module is the command line.
+cluster), the record log and the progress line are vslam_control.studies.runs; this module is the command line.
 
-``--starts critical`` is the near-critical family (vslam_control.study.run_critical): starts at the undesired
+``--starts critical`` is the near-critical family (vslam_control.studies.study.run_critical): starts at the undesired
 critical points of the observer's and the controller's potentials, perturbed by each ε of ``--epsilons``; its
 cells are fixed (observer family: hybrid and continuous observers with the warped controller; controller family:
 warped and smooth controllers with the hybrid observer started exact). The results page of a random study gets a
@@ -26,12 +26,12 @@ import os
 import sys
 from pathlib import Path
 
-from ..errors import ConfigError
-from .common import prepare_out_dir, run_tool, write_json_atomic
+from vslam_control.cli.common import prepare_out_dir, run_tool, write_json_atomic
+from vslam_control.errors import ConfigError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..study import CONTROLLERS, EPSILONS, ESTIMATORS, NOISE_LEVELS, STARTS, StudySpec
+    from vslam_control.studies.study import CONTROLLERS, EPSILONS, ESTIMATORS, NOISE_LEVELS, STARTS, StudySpec
 
     d = StudySpec()
     ap = argparse.ArgumentParser(prog='vslam_study', description=__doc__,
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _spec(args):
-    from ..study import CONTROLLERS, CRITICAL_FAMILIES, ESTIMATORS, StudySpec, validate_spec
+    from vslam_control.studies.study import CONTROLLERS, CRITICAL_FAMILIES, ESTIMATORS, StudySpec, validate_spec
 
     def names(text: str) -> tuple[str, ...]:
         return tuple(x.strip() for x in text.split(',') if x.strip())
@@ -109,8 +109,8 @@ def _spec(args):
 
 def _load_study(directory: str | Path, option: str) -> tuple[dict, list[dict]]:
     """A finished study: study.json and its records (the runs that finished; failed ones are in study.json)."""
-    from ..study import spec_from_dict
-    from ..study_runs import RunLog
+    from vslam_control.studies.runs import RunLog
+    from vslam_control.studies.study import spec_from_dict
 
     src = Path(directory) / 'study.json'
     if not src.is_file():
@@ -120,17 +120,17 @@ def _load_study(directory: str | Path, option: str) -> tuple[dict, list[dict]]:
 
 
 def _figures(spec, runs: list[dict], out: Path) -> list[Path]:
-    from ..plots import critical_figure, study_figures
+    from vslam_control.recording.plots import critical_figure, study_figures
 
     if spec.critical:
-        from ..study import critical_times
+        from vslam_control.studies.study import critical_times
 
         return [critical_figure(runs, out, critical_times(spec, runs)[0])]
     return study_figures(runs, out, threshold_m=spec.threshold_m)
 
 
 def _run(args) -> int:
-    from ..study import aggregate, spec_from_dict
+    from vslam_control.studies.study import aggregate, spec_from_dict
 
     if args.from_dir:
         study, runs = _load_study(args.from_dir, '--from')
@@ -148,7 +148,7 @@ def _run(args) -> int:
         study = _write_study(spec, runs, out, {**outcome.info, 'elapsed_s': round(outcome.elapsed_s, 1),
                                                'runs_executed': outcome.executed}, log.failed)
     if args.page:
-        from ..study_report import critical_page, results_page
+        from vslam_control.studies.report import critical_page, results_page
 
         page = Path(args.page)
         critical = None
@@ -173,12 +173,12 @@ def _run(args) -> int:
 
 
 def _backend(args):
-    from ..study_runs import LocalPool
+    from vslam_control.studies.runs import LocalPool
 
     if args.scheduler:
         if args.workers is not None:
             raise ConfigError('--workers', "not with --scheduler (the cluster's workers run the study)")
-        from ..study_cluster import DaskCluster
+        from vslam_control.studies.cluster import DaskCluster
 
         return DaskCluster(args.scheduler, args.scheduler_timeout)
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
@@ -188,9 +188,9 @@ def _backend(args):
 
 
 def _execute(spec, args):
-    """Read the record log, reach the backend, then run what is not recorded yet (vslam_control.study_runs). The
+    """Read the record log, reach the backend, then run what is not recorded yet (vslam_control.studies.runs). The
     log is only read until the backend answers: an unreachable scheduler leaves it as it was."""
-    from ..study_runs import RunLog, StudyAborted, execute
+    from vslam_control.studies.runs import RunLog, StudyAborted, execute
 
     log = RunLog.read(Path(args.out) / 'runs.jsonl', spec, retry_failed=args.retry_failed)
     backend = _backend(args)
@@ -211,7 +211,7 @@ def _execute(spec, args):
 
 def _write_study(spec, runs: list[dict], out: Path, execution: dict | None = None,
                  failed: list[dict] | None = None) -> dict:
-    from ..study import (
+    from vslam_control.studies.study import (
         CRITICAL_FAMILIES,
         ORIENTATION_GRID_DEG,
         POSITION_GRID_M,

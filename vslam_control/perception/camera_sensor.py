@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..lie import rotation_as_sent
-from .camera_model import CameraIntrinsics
-from .detector import Detections, ImageError, MarkerDetector
-from .render import SimulatedCamera
+from vslam_control.method.lie import rotation_as_sent
+from vslam_control.perception.camera_model import CameraIntrinsics
+from vslam_control.perception.detector import Detections, ImageError, MarkerDetector
+from vslam_control.perception.render import SimulatedCamera
 
 
 class CameraLandmarkSensor:

@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from .camera_model import CameraIntrinsics
-from .markers import LANDMARKS_PER_MARKER, UNIT_CORNERS, corner_ids, dictionary
+from vslam_control.perception.camera_model import CameraIntrinsics
+from vslam_control.perception.markers import LANDMARKS_PER_MARKER, UNIT_CORNERS, corner_ids, dictionary
 
 DROP_REASONS = ('unknown_id', 'duplicate_id', 'cut_by_border', 'grazing_angle', 'reprojection', 'pose_failed',
                 'non_finite')

@@ -18,8 +18,8 @@ from collections import deque
 import cv2
 import numpy as np
 
-from .camera_model import CameraIntrinsics
-from .markers import BLACK, UNIT_CORNERS, WHITE, MarkerLayout, cells, marker_pattern
+from vslam_control.perception.camera_model import CameraIntrinsics
+from vslam_control.perception.markers import BLACK, UNIT_CORNERS, WHITE, MarkerLayout, cells, marker_pattern
 
 #: pixels per cell of the mip levels of a marker pattern
 MIP_LEVELS = (1, 2, 4, 8, 16, 32)

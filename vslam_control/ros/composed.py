@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import sys
 
-from .camera_node import CameraNode
-from .controller_node import ControllerNode
-from .landmark_node import LandmarkNode
-from .marker_detector_node import MarkerDetectorNode
-from .node_common import run_nodes
-from .observer_node import ObserverNode
-from .simulator_node import SimulatorNode
-from .topics import FORWARD_COMMAND_TOPICS, topics_for
+from vslam_control.contract.topics import FORWARD_COMMAND_TOPICS, topics_for
+from vslam_control.ros.camera_node import CameraNode
+from vslam_control.ros.controller_node import ControllerNode
+from vslam_control.ros.landmark_node import LandmarkNode
+from vslam_control.ros.marker_detector_node import MarkerDetectorNode
+from vslam_control.ros.node_common import run_nodes
+from vslam_control.ros.observer_node import ObserverNode
+from vslam_control.ros.simulator_node import SimulatorNode
 
 SENSOR_NODES = {'ideal': [LandmarkNode], 'camera': [CameraNode, MarkerDetectorNode]}
 

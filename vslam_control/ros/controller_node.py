@@ -18,8 +18,12 @@ import time
 
 import numpy as np
 
-from ..command_delay import DelayCompensator, StampClock
-from ..simulation import (
+from vslam_control.contract import messages as m
+from vslam_control.contract.topics import COMMAND_TOPIC, CONTROLLER_STATUS, OBSERVER_STATUS
+from vslam_control.method.command_delay import DelayCompensator, StampClock
+from vslam_control.ros.intrusion import CONFLICT, Intrusion
+from vslam_control.ros.node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
+from vslam_control.scenario.components import (
     build_controller,
     build_measurement_delay,
     build_nominal_friction,
@@ -27,10 +31,6 @@ from ..simulation import (
     command_joints,
     command_order,
 )
-from . import messages as m
-from .intrusion import CONFLICT, Intrusion
-from .node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
-from .topics import COMMAND_TOPIC, CONTROLLER_STATUS, OBSERVER_STATUS
 
 
 class ControllerNode(PipelineNode):
@@ -101,8 +101,8 @@ class ControllerNode(PipelineNode):
     @staticmethod
     def _check_law(scn):
         """The law of ``scn`` (validated: SPD G, positive gains, synergy gap; ConfigError otherwise)."""
-        from ..control_laws import TaskSpaceLaw
-        from ..simulation import law_config
+        from vslam_control.method.control_laws import TaskSpaceLaw
+        from vslam_control.scenario.components import law_config
 
         return TaskSpaceLaw(law_config(scn))
 

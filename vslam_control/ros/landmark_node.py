@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import sys
 
-from ..simulation import build_landmark_sensor
-from . import messages as m
-from .node_common import FrameSensorNode, run_node
+from vslam_control.contract import messages as m
+from vslam_control.ros.node_common import FrameSensorNode, run_node
+from vslam_control.scenario.components import build_landmark_sensor
 
 
 class LandmarkNode(FrameSensorNode):

@@ -25,11 +25,11 @@ from collections import deque
 import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..perception.detector import ImageError, MarkerDetector
-from ..simulation import build_marker_detector
-from . import messages as m
-from .node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, run_node
-from .topics import DETECTOR_STATUS
+from vslam_control.contract import messages as m
+from vslam_control.contract.topics import DETECTOR_STATUS
+from vslam_control.perception.detector import ImageError, MarkerDetector
+from vslam_control.ros.node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, run_node
+from vslam_control.scenario.components import build_marker_detector
 
 HELD_IMAGES = 10          # images kept while no camera_info has arrived yet
 

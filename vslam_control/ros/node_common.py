@@ -13,11 +13,11 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from ..config import BORROWED, SCHEMA, SHARED, Param, Scenario, build_scenario, trusted_publishers
-from ..errors import ConfigError
-from . import messages as m
-from .intrusion import CONFLICT, WATCH_PERIOD_S, Intrusion, SourceGuard, fqn
-from .topics import BY_NAME, DATA, TOPICS, Qos, Topic, allowed_publishers, topics_for
+from vslam_control.contract import messages as m
+from vslam_control.contract.topics import BY_NAME, DATA, TOPICS, Qos, Topic, allowed_publishers, topics_for
+from vslam_control.errors import ConfigError
+from vslam_control.ros.intrusion import CONFLICT, WATCH_PERIOD_S, Intrusion, SourceGuard, fqn
+from vslam_control.scenario.schema import BORROWED, SCHEMA, SHARED, Param, Scenario, build_scenario, trusted_publishers
 
 _TYPES = {'float': ParameterType.PARAMETER_DOUBLE, 'int': ParameterType.PARAMETER_INTEGER,
           'bool': ParameterType.PARAMETER_BOOL, 'str': ParameterType.PARAMETER_STRING,
@@ -501,7 +501,7 @@ def warm_kernels(logger=None) -> float:
     seconds it took the first time (0 afterwards)."""
     if _KERNELS_WARM:
         return 0.0
-    from ..simulation import compile_kernels
+    from vslam_control.world.offline_loop import compile_kernels
 
     seconds = compile_kernels()
     _KERNELS_WARM.append(seconds)
@@ -892,14 +892,14 @@ class PipelineNode(LifecycleNode):
                            'cpu_s': t.user + t.system, 'wall_s': time.monotonic() - self._t_created}, fh)
 
     def report_health(self, ns: int, values: dict) -> None:
-        """The node's heartbeat on /diagnostics (vslam_control/health.py): called with each status the node publishes
+        """The node's heartbeat on /diagnostics (recording/health.py): called with each status the node publishes
         (stamp ``ns``, its values); reports once per simulated second and at once when a condition changes level,
         and, while the simulated clock runs on without a status from the node, idle reports (Heartbeat.idle)."""
         beat = getattr(self, '_heartbeat', None)
         if beat is None:
             from pathlib import Path
 
-            from ..health import IDLE_AFTER_S, RULES, Heartbeat
+            from vslam_control.recording.health import IDLE_AFTER_S, RULES, Heartbeat
             beat = self._heartbeat = Heartbeat(RULES[self.NODE_NAME])
             name = f'{self.get_name()}: {beat.rule.what}'
             hardware_id = Path(str(self.scn.sections[SHARED]['robot_file'])).stem     # the arm
@@ -954,7 +954,7 @@ class FrameSensorNode(PipelineNode):
 
     def start_frames(self) -> None:
         """Call at the end of the subclass's setup (needs ``self.scn``)."""
-        from ..simulation import build_measurement_delay
+        from vslam_control.scenario.components import build_measurement_delay
 
         self.steps = StepClock(self.scn)
         shared = self.scn.sections[SHARED]

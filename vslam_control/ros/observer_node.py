@@ -17,11 +17,11 @@ import sys
 
 import numpy as np
 
-from ..errors import ConfigError
-from ..simulation import build_delayed_correction, build_measurement_delay, build_observer
-from . import messages as m
-from .node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
-from .topics import OBSERVER_STATUS
+from vslam_control.contract import messages as m
+from vslam_control.contract.topics import OBSERVER_STATUS
+from vslam_control.errors import ConfigError
+from vslam_control.ros.node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
+from vslam_control.scenario.components import build_delayed_correction, build_measurement_delay, build_observer
 
 # Physically implausible inputs are dropped before they reach the filter state (a 1e300 twist is finite but
 # would overflow the state to Inf).
@@ -67,7 +67,7 @@ class ObserverNode(PipelineNode):
 
     def apply_scenario(self, scn, changed) -> None:
         """New gains (or InEKF noise levels), checked like at start-up (positive, stability bound, synergy gap)."""
-        from ..simulation import estimator_config
+        from vslam_control.scenario.components import estimator_config
         self.observer.reconfigure(estimator_config(scn))
 
     # ------------------------------------------------------------------ inputs

@@ -1,14 +1,14 @@
-"""An rclpy node that records topics into a rosbag2 (MCAP) through :class:`vslam_control.bag.BagWriter`.
+"""An rclpy node that records topics into a rosbag2 (MCAP) through :class:`vslam_control.recording.bag.BagWriter`.
 
 Subscriptions are raw (the CDR bytes are written as received, nothing is deserialised) and use each topic's
 own QoS, so every message a RELIABLE publisher sends after the match is recorded.
 
-With ``derived`` (a :class:`vslam_control.visualization.DerivedTopics`) the recorder also writes the topics for the
-ROS tools (robot description, TF, markers, paths, errors) into the bag: each derived message at the log time of the
-recorded message it comes from, in this callback, after that message is written (the recorder is not on the
-lockstep path; the cost is a stamp read per source message and a few derivations per TF step). Each derived topic
-whose message package is importable is also published live (the CDR bytes as they are; rclpy publishes them raw);
-tf2_msgs is not in the PyPI wheels, so there /tf and /tf_static are in the bag only.
+With ``derived`` (a :class:`vslam_control.recording.visualization.DerivedTopics`) the recorder also writes the
+topics for the ROS tools (robot description, TF, markers, paths, errors) into the bag: each derived message at
+the log time of the recorded message it comes from, in this callback, after that message is written (the recorder
+is not on the lockstep path; the cost is a stamp read per source message and a few derivations per TF step).
+Each derived topic whose message package is importable is also published live (the CDR bytes as they are; rclpy
+publishes them raw); tf2_msgs is not in the PyPI wheels, so there /tf and /tf_static are in the bag only.
 """
 
 from __future__ import annotations
@@ -21,10 +21,10 @@ from pathlib import Path
 
 from rclpy.node import Node
 
-from ..bag import BagWriter
-from . import messages as m
-from .node_common import qos_profile
-from .topics import Topic
+from vslam_control.contract import messages as m
+from vslam_control.contract.topics import Topic
+from vslam_control.recording.bag import BagWriter
+from vslam_control.ros.node_common import qos_profile
 
 
 class BagRecorder(Node):

@@ -1,7 +1,7 @@
 """vslam_viz: the derived topics for the ROS tools (robot description, TF, markers, paths, errors), live, for a
 pipeline that runs without vslam_run's recorder (``ros2 launch vslam_control vslam.launch.py``).
 
-The same :class:`vslam_control.visualization.DerivedTopics` as the recorder, fed by raw subscriptions to its
+The same :class:`vslam_control.recording.visualization.DerivedTopics` as the recorder, fed by raw subscriptions to its
 source topics; every derived topic whose message package is installed is published (with a full ROS 2 install
 all of them; in the PyPI venv all but /tf and /tf_static, which need tf2_msgs). It reads the scenario file itself
 (``-p scenario:=FILE``, the file the nodes got as their params file), so it needs no section of its own.
@@ -16,13 +16,13 @@ import sys
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 
-from ..config import load_scenario
-from ..errors import ConfigError
-from ..visualization import DerivedTopics
-from . import messages as m
-from .node_common import qos_profile, run_node
-from .recorder import _message_class
-from .topics import BY_NAME
+from vslam_control.contract import messages as m
+from vslam_control.contract.topics import BY_NAME
+from vslam_control.errors import ConfigError
+from vslam_control.recording.visualization import DerivedTopics
+from vslam_control.ros.node_common import qos_profile, run_node
+from vslam_control.ros.recorder import _message_class
+from vslam_control.scenario.schema import load_scenario
 
 
 class VizNode(Node):

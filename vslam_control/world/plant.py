@@ -1,0 +1,70 @@
+"""The simulated arm: rigid-body dynamics with the true friction (spec §8), integrated by RK4
+under a zero-order-hold torque."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vslam_control.method import kernels
+from vslam_control.method.robot import Friction, RobotModel
+
+
+# --------------------------------------------------------------------------- the plant
+class ArmSimulator:
+    """Rigid-body dynamics of the arm with true friction, integrated with RK4 under a zero-order-hold torque."""
+
+    def __init__(self, robot: RobotModel, friction: Friction, q0: np.ndarray, dq0: np.ndarray, dt: float,
+                 torque_limit_scale: float = 1.0, torque_fault_window: tuple[float, float] | None = None):
+        self.robot = robot
+        self.torque_limit_scale = torque_limit_scale
+        self.torque_fault_window = torque_fault_window
+        self.friction = friction
+        self.q = np.array(q0, dtype=float)
+        self.dq = np.array(dq0, dtype=float)
+        self.dt = float(dt)
+        self.step_index = 0
+        self.torque_clamps = 0
+        self.velocity_clamps = 0
+        self.limit_hits = 0
+        self.tau_applied = np.zeros(robot.nv)        # what the actuators delivered over the last step
+        # The work array of the RK4 kernels (kernels.P_*): state, stages and the constant rows (friction, limits).
+        w = self._work = np.zeros((kernels.PLANT_ROWS, robot.nv))
+        w[kernels.P_VISC], w[kernels.P_COUL] = friction.viscous, friction.coulomb
+        w[kernels.P_TAU_MAX], w[kernels.P_V_MAX] = robot.tau_max, robot.v_max
+        w[kernels.P_Q_LO], w[kernels.P_Q_HI] = robot.q_lower, robot.q_upper
+        self._rows = tuple(w[r] for r in (kernels.P_Q, kernels.P_DQ, kernels.P_TAU, kernels.P_QS, kernels.P_TAUS,
+                                          kernels.P_DQ2, kernels.P_DQ3, kernels.P_DQ4))
+
+    @property
+    def t(self) -> float:
+        return self.step_index * self.dt
+
+    def step(self, tau: np.ndarray) -> None:
+        """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side.
+
+        The four forward-dynamics evaluations are Pinocchio's ABA; everything between them (the stage points, the
+        friction torque, the RK4 combination, the torque and joint limits) is in kernels.plant_*.
+        """
+        tau = np.asarray(tau, dtype=float)
+        if tau.shape != self.dq.shape:
+            raise ValueError(f'a torque command needs {len(self.dq)} values, got shape {tau.shape}')
+        scale = 1.0
+        w = self.torque_fault_window
+        if self.torque_limit_scale < 1.0 and (w is None or w[0] <= self.t < w[1]):
+            scale = self.torque_limit_scale                    # injected actuator fault
+        work, h, vs = self._work, self.dt, self.friction.velocity_scale
+        q, dq, tau_row, q_s, tau_s, dq2, dq3, dq4 = self._rows
+        aba = self.robot.aba
+        # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13): q̈ = ABA(q, q̇, τ − F(q̇)) at each stage
+        self.torque_clamps += kernels.plant_begin(work, self.q, self.dq, tau, scale, vs)
+        kernels.plant_stage(work, aba(q, dq, tau_s), 1, h, vs)
+        kernels.plant_stage(work, aba(q_s, dq2, tau_s), 2, h, vs)
+        kernels.plant_stage(work, aba(q_s, dq3, tau_s), 3, h, vs)
+        q_new, dq_new = np.empty(len(q)), np.empty(len(q))
+        flags = kernels.plant_finish(work, aba(q_s, dq4, tau_s), h, q_new, dq_new)
+        if flags:
+            self.velocity_clamps += flags & 1
+            self.limit_hits += flags >> 1
+        self.tau_applied = tau_row.copy()
+        self.q, self.dq = q_new, dq_new
+        self.step_index += 1
