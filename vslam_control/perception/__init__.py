@@ -9,3 +9,5 @@ Plain Python (numpy + OpenCV), no rclpy, like the rest of the core. Two sides, k
 :mod:`.markers` (families, ids, sizes, poses on the wall, printable images) and :mod:`.camera_model` (K, D) are
 shared by both; :mod:`.camera_sensor` joins them into the landmark sensor of the offline loop.
 """
+
+__all__ = ['camera_model', 'camera_sensor', 'detector', 'markers', 'render']

@@ -1,1 +1,15 @@
-"""TODO"""
+"""The simulated world: what stands in for the arm and the camera when there is no real one.
+
+- :mod:`.plant`: :class:`~.plant.ArmSimulator`, the arm's rigid-body dynamics with the true friction (RK4 on
+  Pinocchio's ABA under a zero-order-hold torque), torque and joint limits, injected actuator faults.
+- :mod:`.sensors`: the landmark camera (range × bearing, field of view, occluder, dropouts), the direction sensor,
+  the body-velocity sensor, the measurement delay.
+- :mod:`.latency`: late camera frames applied exactly at their stamp (spec §12).
+- :mod:`.offline_loop`: the closed loop in one process (``run_closed_loop``, ``ClosedLoop``), and the kernels'
+  warm-up (``compile_kernels``).
+
+The models (plant, sensors, latency) import only the method, so that ``scenario/`` can build them; the offline
+loop sits above the scenario and runs what it builds (README, Layout).
+"""
+
+__all__ = ['latency', 'offline_loop', 'plant', 'sensors']
