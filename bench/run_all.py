@@ -40,7 +40,7 @@ def _realtime(duration: float, composed: bool = True, rate_hz: float = 1000.0, t
 
     from vslam_control.contract.messages import status_values
     from vslam_control.errors import ConfigError
-    from vslam_control.recording.bag import read_run_log
+    from vslam_control.recording.bag_replay import read_run_log
     from vslam_control.recording.metrics import compute_metrics
 
     bag = Path(tempfile.mkdtemp(prefix='realtime_')) / ('composed' if composed else 'separate')

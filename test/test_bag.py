@@ -14,7 +14,8 @@ from rosbags.typesys import Stores, get_typestore
 from vslam_control.contract import topics as tp
 from vslam_control.contract.messages import POINT_DTYPE, POINT_FIELDS, quaternion_to_rotation
 from vslam_control.errors import ConfigError
-from vslam_control.recording.bag import BagWriter, read_run_log
+from vslam_control.recording.bag_replay import read_run_log
+from vslam_control.recording.bag_writer import BagWriter
 from vslam_control.recording.metrics import compute_metrics, error_series
 
 TS = get_typestore(Stores.ROS2_JAZZY)
@@ -343,7 +344,7 @@ def _damaged_copy(bag, tmp_path, how):
 
 
 def test_bag_without_metadata_is_still_read_and_repair_writes_it(bag, tmp_path):
-    from vslam_control.recording.bag import repair_bag
+    from vslam_control.recording.bag_repair import repair_bag
     full, _ = read_run_log(bag)
     damaged = _damaged_copy(bag, tmp_path, 'no_metadata')
     log, info = read_run_log(damaged)

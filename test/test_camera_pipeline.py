@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-from vslam_control.recording.bag import read_run_log
+from vslam_control.recording.bag_replay import read_run_log
 from vslam_control.scenario.components import build_camera_sensor
 from vslam_control.scenario.schema import load_scenario
 from vslam_control.world.offline_loop import run_closed_loop

@@ -26,7 +26,7 @@ import pytest
 from conftest import ros_env
 
 from vslam_control.errors import ConfigError
-from vslam_control.recording.bag import read_run_log
+from vslam_control.recording.bag_replay import read_run_log
 from vslam_control.scenario.components import build_controller, build_robot
 from vslam_control.scenario.schema import load_scenario
 from vslam_control.world.offline_loop import run_closed_loop
@@ -422,10 +422,10 @@ def test_the_replay_gives_each_array_the_step_of_the_desired_pose_published_with
     """The i-th array recorded takes the stamp of the i-th desired pose recorded; a controller that answers step 1
     again (a restart replaying its history) leaves a duplicate, a different array for it is a conflicting stamp, and
     arrays without a desired pose are skipped as unpaired with a warning."""
-    from vslam_control.recording.bag import ARRAY_COMMANDS, _Streams
+    from vslam_control.recording.bag_validation import ARRAY_COMMANDS, Streams
 
     assert ARRAY_COMMANDS == ARRAY
-    streams = _Streams({'control_rate_hz': 1000.0}, 'forward_command')
+    streams = Streams({'control_rate_hz': 1000.0}, 'forward_command')
     status = {'joint_names': ','.join(NAMES), 'command_joints': ','.join(SHUFFLED), 'effort_limits': '1,1,1,1,1,1'}
     streams.add('/controller/status', b's', lambda: _status_msg(0, status))
     tau = {k: np.arange(6) + 10.0 * k for k in range(4)}

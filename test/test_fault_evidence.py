@@ -10,7 +10,7 @@ import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 from vslam_control.contract import topics as tp
-from vslam_control.recording.bag import BagWriter
+from vslam_control.recording.bag_writer import BagWriter
 from vslam_control.rehearsal.faults import (
     FAULTS,
     dead_reckoning_runs,

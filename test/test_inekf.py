@@ -10,7 +10,7 @@ import pytest
 from vslam_control.errors import ConfigError
 from vslam_control.method.inekf import InekfConfig, InvariantEKF
 from vslam_control.method.lie import exp_so3, hat, left_jacobian_so3, random_rotation, se3_exp
-from vslam_control.recording.bag import read_run_log
+from vslam_control.recording.bag_replay import read_run_log
 from vslam_control.scenario.components import build_observer, inekf_config
 from vslam_control.scenario.schema import load_scenario
 from vslam_control.world.offline_loop import ClosedLoop, run_closed_loop

@@ -221,7 +221,7 @@ def test_every_process_of_an_isolated_run_is_in_its_namespaces_with_shared_memor
 
 
 def test_an_isolated_run_equals_the_offline_loop_and_its_metrics_the_plain_runs(runs):
-    from vslam_control.recording.bag import read_run_log
+    from vslam_control.recording.bag_replay import read_run_log
     from vslam_control.recording.metrics import compute_metrics
 
     bags = runs['bags']

@@ -9,7 +9,7 @@ import pytest
 
 from vslam_control.errors import ConfigError
 from vslam_control.method.lie import se3_exp
-from vslam_control.recording.bag import read_run_log
+from vslam_control.recording.bag_replay import read_run_log
 from vslam_control.scenario.components import build_measurement_delay, build_observer
 from vslam_control.scenario.schema import load_scenario
 from vslam_control.world.latency import DelayedCorrection

@@ -15,7 +15,7 @@ import yaml
 from conftest import Proc, node_ready_line, ros_env
 
 from vslam_control.contract.topics import OBSERVER_STATUS
-from vslam_control.recording.bag import read_run_log
+from vslam_control.recording.bag_replay import read_run_log
 from vslam_control.scenario.schema import load_scenario
 from vslam_control.world.offline_loop import run_closed_loop
 
@@ -398,7 +398,7 @@ def _wait_for_exit(pids: list[int], timeout: float) -> list[int]:
 
 
 def test_sigkill_of_vslam_run_leaves_a_bag_replay_can_read_and_repair(tmp_path):
-    from vslam_control.recording.bag import repair_bag
+    from vslam_control.recording.bag_repair import repair_bag
     bag = tmp_path / 'killed'
     proc = start_run(bag, '--composed', '--duration', '600')
     try:

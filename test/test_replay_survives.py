@@ -24,7 +24,8 @@ from rosbags.typesys import Stores, get_typestore
 from vslam_control.contract import topics as tp
 from vslam_control.contract.messages import POINT_DTYPE
 from vslam_control.errors import ConfigError
-from vslam_control.recording.bag import BagWriter, read_run_log
+from vslam_control.recording.bag_replay import read_run_log
+from vslam_control.recording.bag_writer import BagWriter
 from vslam_control.recording.metrics import compute_metrics
 
 # Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that

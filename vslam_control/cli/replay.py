@@ -60,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
 
     def body() -> int:
-        from vslam_control.recording.bag import read_run_log, repair_bag
+        from vslam_control.recording.bag_repair import repair_bag
+        from vslam_control.recording.bag_replay import read_run_log
 
         if args.repair:
             result = repair_bag(args.bag)

@@ -642,7 +642,7 @@ def _supervise(args, scn, bag: Path, params: Path, env: dict, tmpdir: Path, dura
         print(f'vslam_run: error: {failure}', file=sys.stderr)
         return 130 if stop_signal and stop_signal[0] == signal.SIGINT else 1
     if not args.no_metrics:
-        from vslam_control.recording.bag import read_run_log
+        from vslam_control.recording.bag_replay import read_run_log
         from vslam_control.recording.metrics import compute_metrics, format_table
 
         log, info = read_run_log(bag)

@@ -29,7 +29,7 @@ import numpy as np
 from vslam_control.contract import topics as tp
 from vslam_control.contract.messages import joint_vector, point_cloud_to_arrays, quaternion_to_rotation
 from vslam_control.method import lie
-from vslam_control.recording.bag import _typestore
+from vslam_control.recording.bag_writer import typestore
 from vslam_control.recording.tf_tree import WORLD_FRAME, RobotTf, Transform
 
 ESTIMATE_FRAME = 'vslam/camera'
@@ -46,11 +46,6 @@ SOURCES = ('/joint_states', *PATH_TOPICS, '/vslam/map', '/ground_truth/landmarks
 EVALUATION_STATUS = 'vslam_evaluation'
 
 Output = tuple[str, bytes]          # (derived topic, CDR bytes)
-
-
-def typestore():
-    """The Jazzy typestore, shared with bag.py (building one takes ~0.1 s)."""
-    return _typestore()
 
 
 _STAMP = struct.Struct('<iI')

@@ -67,7 +67,7 @@ ATTACKS: tuple[Attack, ...] = (
 def run_attack(attack: Attack, workdir: Path | None = None) -> dict:
     """Run one attack (see the module docstring); the result holds the numbers of the README row, the run's
     stderr, its report and the replayed log."""
-    from vslam_control.recording.bag import read_run_log
+    from vslam_control.recording.bag_replay import read_run_log
     from vslam_control.rehearsal.faults import read_diagnostics
     from vslam_control.scenario.components import build_robot
     from vslam_control.scenario.schema import load_scenario
@@ -137,9 +137,9 @@ def run_attack(attack: Attack, workdir: Path | None = None) -> dict:
 def _final_status(bag: Path) -> dict:
     from vslam_control.contract.messages import status_values
     from vslam_control.contract.topics import SIMULATOR_STATUS
-    from vslam_control.recording.bag import _open_reader
+    from vslam_control.recording.bag_reader import open_reader
 
-    reader = _open_reader(bag)
+    reader = open_reader(bag)
     last: dict = {}
     try:
         conns = [c for c in reader.connections if c.topic == '/simulator/status']
@@ -155,9 +155,9 @@ def _final_status(bag: Path) -> dict:
 def _outsider_torques(bag: Path, tau_max: np.ndarray) -> int:
     """Steps whose applied torque (the effort of /joint_states: what the plant applied over the previous step) is
     the outsider's: +limit on every joint at once, which the controller never commands."""
-    from vslam_control.recording.bag import _open_reader
+    from vslam_control.recording.bag_reader import open_reader
 
-    reader = _open_reader(bag)
+    reader = open_reader(bag)
     n = 0
     target = np.minimum(OUTSIDER_EFFORT, tau_max)
     try:

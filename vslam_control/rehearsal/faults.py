@@ -176,7 +176,7 @@ def run_fault(fault: Fault, workdir: Path | None = None) -> dict:
     if fault.kind == 'offline':
         log, evidence, lost = _run_offline(fault)
     else:
-        from vslam_control.recording.bag import read_run_log
+        from vslam_control.recording.bag_replay import read_run_log
 
         tmp = tempfile.TemporaryDirectory() if workdir is None else None
         base = Path(tmp.name) if tmp else workdir
@@ -279,7 +279,7 @@ def read_fault_evidence(bag: str | Path, report: dict | None = None) -> dict:
     """The evidence of a vslam_run bag: its run report's events and the status topics (see :func:`run_fault`)."""
     from vslam_control.contract import topics as tp
     from vslam_control.contract.messages import ns_from_stamp, parse_float, status_values
-    from vslam_control.recording.bag import _open_reader
+    from vslam_control.recording.bag_reader import open_reader
 
     bag = Path(bag)
     if report is None:
@@ -306,7 +306,7 @@ def read_fault_evidence(bag: str | Path, report: dict | None = None) -> dict:
     holding: list[tuple[float, bool]] = []
     nonfinite = 0
     wanted = {'/vslam/status', '/simulator/status', '/controller/status', '/effort_command'}
-    reader = _open_reader(bag)
+    reader = open_reader(bag)
     try:
         conns = [c for c in reader.connections if c.topic in wanted]
         for conn, _, data in reader.messages(connections=conns):
@@ -361,11 +361,11 @@ def read_diagnostics(bag: str | Path) -> dict:
     ``controller_status_s``, the stamps of /controller/status (those the controller's heartbeats can have)."""
     from vslam_control.contract import topics as tp
     from vslam_control.contract.messages import ns_from_stamp, status_values
-    from vslam_control.recording.bag import _open_reader
+    from vslam_control.recording.bag_reader import open_reader
     from vslam_control.recording.health import INTRUSION_KEY, heartbeats_of
 
     beats, intrusions, safe = [], [], []
-    reader = _open_reader(Path(bag))
+    reader = open_reader(Path(bag))
     try:
         conns = [c for c in reader.connections if c.topic in ('/diagnostics', '/controller/status')]
         for conn, _, data in reader.messages(connections=conns):

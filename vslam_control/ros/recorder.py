@@ -1,4 +1,4 @@
-"""An rclpy node that records topics into a rosbag2 (MCAP) through :class:`vslam_control.recording.bag.BagWriter`.
+"""An rclpy node that records topics into a rosbag2 (MCAP) with :class:`vslam_control.recording.bag_writer.BagWriter`.
 
 Subscriptions are raw (the CDR bytes are written as received, nothing is deserialised) and use each topic's
 own QoS, so every message a RELIABLE publisher sends after the match is recorded.
@@ -23,7 +23,7 @@ from rclpy.node import Node
 
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import Topic
-from vslam_control.recording.bag import BagWriter
+from vslam_control.recording.bag_writer import BagWriter
 from vslam_control.ros.node_common import qos_profile
 
 
