@@ -8,3 +8,9 @@ class ConfigError(ValueError):
         super().__init__(f'{param}: {message}')
         self.param = param
         self.message = message
+
+
+def first_line(exc: BaseException) -> str:
+    """An exception as one line for an error message: its text's first line, or its type when it has no text."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__

@@ -14,7 +14,7 @@ from pathlib import Path
 import yaml
 
 from vslam_control.contract import topics as tp
-from vslam_control.errors import ConfigError
+from vslam_control.errors import ConfigError, first_line
 from vslam_control.recording.bag_validation import ARRAY_COMMANDS, REPLAY_TYPES, Streams
 from vslam_control.recording.bag_writer import typestore
 
@@ -66,7 +66,7 @@ def open_reader(bag: Path, shown: str | None = None):
         reader = AnyReader([bag], default_typestore=typestore())
         reader.open()
     except (AnyReaderError, ReaderError, OSError, KeyError, ValueError) as exc:
-        detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        detail = first_line(exc)
         raise ConfigError('bag', f'cannot open {shown}: {scrub(detail, bag, shown)}') from None
     return reader
 
@@ -126,7 +126,7 @@ def read_streams(bag: Path, require: bool = True, shown: str | None = None,
                     continue
                 streams.add(conn.topic, raw, functools.partial(deserialize, raw, conn.msgtype))
         except (AnyReaderError, ReaderError, OSError) as exc:
-            detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            detail = first_line(exc)
             raise ConfigError('bag', f'{shown}: cannot read {where}: {scrub(detail, bag, shown)}') from None
         streams.finish()
         return streams, counts, types

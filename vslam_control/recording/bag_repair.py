@@ -10,7 +10,7 @@ from pathlib import Path
 import yaml
 
 from vslam_control.contract import topics as tp
-from vslam_control.errors import ConfigError
+from vslam_control.errors import ConfigError, first_line
 from vslam_control.recording.bag_reader import bag_metadata, read_streams, scrub
 from vslam_control.recording.bag_writer import BagWriter
 
@@ -86,8 +86,7 @@ def repair_bag(bag_dir: str | Path) -> dict:
         try:
             info = rebuild_bag(mcap_path, new, custom)
         except (ConfigError, KeyError, ValueError, OSError) as exc:      # never name the temporary copy
-            detail = scrub(str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__,
-                           new, shown)
+            detail = scrub(first_line(exc), new, shown)
             raise ConfigError('bag', f'{shown}: cannot rebuild {mcap_path.name}: {detail}') from None
         orig = mcap_path.with_name(mcap_path.name + '.orig')
         mcap_path.rename(orig)

@@ -17,7 +17,7 @@ import numpy as np
 import yaml
 
 from vslam_control.contract.messages import parse_float, parse_floats
-from vslam_control.errors import ConfigError
+from vslam_control.errors import ConfigError, first_line
 from vslam_control.recording.bag_reader import bag_metadata, read_streams, scrub
 from vslam_control.recording.bag_repair import rebuild_bag, single_mcap
 from vslam_control.recording.bag_validation import int_or_none, reasons_text
@@ -144,8 +144,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
             try:
                 recovered = rebuild_bag(mcap_path, copy)
             except (ConfigError, KeyError, ValueError, OSError) as exc:
-                detail = scrub(str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__,
-                                copy, shown)
+                detail = scrub(first_line(exc), copy, shown)
                 raise ConfigError('bag', f'{shown}: cannot recover {mcap_path.name}: {detail}') from None
             if recovered['messages'] == 0:
                 raise ConfigError('bag', f'{shown}: nothing readable in {mcap_path.name}')
