@@ -14,18 +14,16 @@ import pytest
 
 from vslam_control.errors import ConfigError
 from vslam_control.method import lie
-from vslam_control.method.control_laws import (
-    LawConfig,
-    TaskSpaceLaw,
+from vslam_control.method.control_laws import TaskSpaceLaw
+from vslam_control.method.law_config import LawConfig, law_config_for
+from vslam_control.method.law_design import design_report, validate_law_config
+from vslam_control.method.law_potentials import (
     auxiliary_gradient,
     auxiliary_potential,
-    design_report,
     gradient_se3,
-    law_config_for,
     paper_gradient,
     paper_potential,
     potential_se3,
-    validate_law_config,
     warped_gradient,
     warped_potential,
 )
@@ -361,10 +359,11 @@ def test_reset_restores_the_initial_hybrid_state():
 
 
 def test_scalar_warped_gradient_equals_the_array_formula(rng):
-    # The compiled warped gradient (kernels.law_warped_gradient) against ψ(T) + k_h(ψ(T)·Ad_{X_e⁻¹}[u;0])[ψ_R(R_e); 0]
+    # The compiled warped gradient (kernels_control.law_warped_gradient) against ψ(T) + k_h(ψ(T)·Ad_{X_e⁻¹}[u;0])[ψ_R(R_e); 0]
     # composed from ψ and Ad_{X_e⁻¹}[u;0] for block-diagonal G.
-    from vslam_control.method import kernels
-    from vslam_control.method.control_laws import _g_matrix, _RotatedPhi, _warped_gradient
+    from vslam_control.method import kernels_control
+    from vslam_control.method.law_config import _g_matrix
+    from vslam_control.method.law_potentials import _RotatedPhi, _warped_gradient
     from vslam_control.method.lie import random_rotation
 
     ev = _RotatedPhi(_g_matrix((40.0, 50.0, 60.0, 100.0)), np.array([1.0, 1.0, 1.0]) / np.sqrt(3.0))
@@ -373,5 +372,5 @@ def test_scalar_warped_gradient_equals_the_array_formula(rng):
         st = ev.load(random_rotation(rng), rng.normal(size=3))
         k_h, th = rng.normal() * 0.01, rng.uniform(-np.pi, np.pi)
         psi_t = ev.psi(st, np.sin(th), np.cos(th))
-        expected = psi_t + k_h * float(psi_t @ ev.u_body(st)) * np.r_[st[kernels.S_B:kernels.S_B + 3], np.zeros(3)]
+        expected = psi_t + k_h * float(psi_t @ ev.u_body(st)) * np.r_[st[kernels_control.S_B:kernels_control.S_B + 3], np.zeros(3)]
         np.testing.assert_allclose(_warped_gradient(ev, st, k_h, th), expected, rtol=1e-13, atol=1e-12)

@@ -21,8 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam_control.method import kernels
-from vslam_control.method.control_laws import LawConfig, TaskSpaceLaw
+from vslam_control.method import kernels_control
+from vslam_control.method.control_laws import TaskSpaceLaw
+from vslam_control.method.law_config import LawConfig
 from vslam_control.method.robot import Friction, Kinematics, RobotModel
 from vslam_control.method.trajectory import SquareTrajectory
 
@@ -85,7 +86,7 @@ def damped_pinv_solve(J: np.ndarray, b: np.ndarray, threshold: float, lambda_max
     square = J.shape[0] == J.shape[1]
     if square:
         x = np.empty(J.shape[0])
-        bound_sq = kernels.inverse_solve(J, b, x)      # ‖J⁻¹‖_F² (inf: singular), so σ_min ≥ 1/sqrt(bound_sq)
+        bound_sq = kernels_control.inverse_solve(J, b, x)      # ‖J⁻¹‖_F² (inf: singular), so σ_min ≥ 1/sqrt(bound_sq)
         if bound_sq * threshold * threshold <= 1.0:
             return x, 1.0 / math.sqrt(bound_sq)
     jjt = J @ J.T
@@ -108,7 +109,7 @@ class TaskSpaceController:
         self.cfg = cfg
         self.friction = friction
         self.tau_max = robot.tau_max
-        self._fc = np.vstack((friction.viscous, friction.coulomb, robot.tau_max))    # kernels.computed_torque
+        self._fc = np.vstack((friction.viscous, friction.coulomb, robot.tau_max))    # kernels_control.computed_torque
         self.q_hold: np.ndarray | None = None
         self.holding = cfg.startup_hold
         self.hold_started: float | None = None     # set at the first step: the start-up hold begins there
@@ -209,14 +210,15 @@ class TaskSpaceController:
         law_state = None                   # (mode, θ) before the law's step, to undo it if its torque is unusable
         tau = np.empty(len(q))
         if safe:
-            within = kernels.computed_torque(self._fallback(q, dq), dq, self._fc, self.friction.velocity_scale, tau)
+            within = kernels_control.computed_torque(self._fallback(q, dq), dq, self._fc, self.friction.velocity_scale,
+                                                     tau)
             potential, mode, jumped, applied = math.nan, self.law.mode, False, 'safe'
         elif self.holding:
             # Joint-space hold with gravity compensation: q̈* = ω²(q_hold − q) − 2ωq̇ (critically damped).
             w = cfg.hold_bandwidth
             ddq = w * w * (self.q_hold - q) - 2.0 * w * dq
-            within = kernels.computed_torque(self.robot.rnea(q, dq, ddq), dq, self._fc, self.friction.velocity_scale,
-                                             tau)
+            within = kernels_control.computed_torque(self.robot.rnea(q, dq, ddq), dq, self._fc,
+                                                     self.friction.velocity_scale, tau)
             potential, mode, jumped, applied = math.nan, self.law.mode, False, 'hold'
         else:
             if kin is None:
@@ -232,8 +234,8 @@ class TaskSpaceController:
             except np.linalg.LinAlgError:  # a non-finite J (q not finite): the eigenvalues do not converge
                 ddq = np.full(len(q), math.nan)
             # A non-finite a_cmd or q̈* reaches τ (0·NaN = NaN in every product): τ is the one value to check.
-            within = kernels.computed_torque(self.robot.rnea(q, dq, ddq), dq, self._fc,   # spec §8
-                                             self.friction.velocity_scale, tau)
+            within = kernels_control.computed_torque(self.robot.rnea(q, dq, ddq), dq, self._fc,   # spec §8
+                                                     self.friction.velocity_scale, tau)
             potential, mode, jumped, applied = out.potential, out.mode, out.jumped, 'law'
         nonfinite = saturated = False
         if not within:                                    # |τ| ≤ τ_max fails for NaN too: one test for the common case

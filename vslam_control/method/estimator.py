@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam_control.method import kernels
+from vslam_control.method import kernels_observer
 from vslam_control.method.lie import SlamState
 
 
@@ -60,7 +60,7 @@ class SlamEstimator:
 
     def is_finite(self) -> bool:
         s = self.state
-        return kernels.all_finite(s.R, s.p, s.eta)
+        return kernels_observer.all_finite(s.R, s.p, s.eta)
 
     def _split(self, ids: np.ndarray, points: np.ndarray, directions: np.ndarray | None) -> Frame:
         ids = np.ascontiguousarray(ids, dtype=np.int64).reshape(-1)
@@ -72,17 +72,18 @@ class SlamEstimator:
         if not len(known):
             return Frame(map_ids=ids, y=points, anchor_ids=ids[:0], a=np.zeros((0, 3)), b_anchor=points[:0],
                          d=d, b_dir=b_dir)
-        n = len(ids)       # the split keeps the frame's order (kernels.split_frame: one binary search per point)
+        # the split keeps the frame's order (kernels_observer.split_frame: one binary search per point)
+        n = len(ids)
         map_ids, y, anchor_ids, a, b_anchor = (np.empty(n, dtype=np.int64), np.empty((n, 3)),
                                                np.empty(n, dtype=np.int64), np.empty((n, 3)), np.empty((n, 3)))
-        n_map, n_anc = kernels.split_frame(ids, points, known, self._anchor_sorted_pos, map_ids, y, anchor_ids, a,
-                                           b_anchor)
+        n_map, n_anc = kernels_observer.split_frame(ids, points, known, self._anchor_sorted_pos, map_ids, y, anchor_ids,
+                                                    a, b_anchor)
         return Frame(map_ids=map_ids[:n_map], y=y[:n_map], anchor_ids=anchor_ids[:n_anc], a=a[:n_anc],
                      b_anchor=b_anchor[:n_anc], d=d, b_dir=b_dir)
 
     def _lookup(self, ids: np.ndarray) -> np.ndarray:
         """State columns of ``ids`` (-1 for ids not in the map): one binary search per id in the sorted known ids
-        (kernels.lookup_columns), so a frame of a thousand landmarks costs no thousand dict lookups."""
+        (kernels_observer.lookup_columns), so a frame of a thousand landmarks costs no thousand dict lookups."""
         ids = np.asarray(ids, dtype=np.int64)
         if not self._landmark_ids:
             return np.full(len(ids), -1, dtype=np.int64)
@@ -92,7 +93,7 @@ class SlamEstimator:
             order = np.argsort(known, kind='stable')
             cache = self._lookup_cache = (self._landmark_ids, known[order], order)
         out = np.empty(len(ids), dtype=np.int64)
-        kernels.lookup_columns(cache[1], cache[2], ids, out)
+        kernels_observer.lookup_columns(cache[1], cache[2], ids, out)
         return out
 
     def _append_landmarks(self, ids: np.ndarray) -> np.ndarray:

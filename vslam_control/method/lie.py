@@ -4,7 +4,7 @@ Twist ordering in this package is always z = [ω; v] (spec §1). Pinocchio order
 motions as [v; ω]; :func:`swap_twist` is the one and only place where the two
 orderings are converted.
 
-Exp, J_l and the SE(3) exponential of the per-step path are the compiled kernels (kernels.so3_exp, ...); the
+Exp, J_l and the SE(3) exponential of the per-step path are the compiled kernels (kernels_lie.so3_exp, ...); the
 other SO(3)/SE(3) maps (log, Rot(θ, u) for design-time geometry, rpy) come from Pinocchio. SLAM_n(3) has no library
 implementation, so it is written here, stored as (R, p, η) with η of shape
 3×n and never as a dense (n+4)×(n+4) matrix on the per-step path. The dense
@@ -20,29 +20,29 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from vslam_control.method import kernels
+from vslam_control.method import kernels_lie
 
 FloatArray = np.ndarray
 
 
 # --------------------------------------------------------------------------- twist ordering
 def swap_twist(x: FloatArray) -> FloatArray:
-    """Convert between Pinocchio's [v; ω] and this package's [ω; v] (spec §1, S = Sᵀ = S⁻¹; kernels.swap_twist).
+    """Convert between Pinocchio's [v; ω] and this package's [ω; v] (spec §1, S = Sᵀ = S⁻¹; kernels_lie.swap_twist).
 
     Works on the leading axis, so it converts a 6-vector or the rows of a 6×n Jacobian.
     The map is an involution: the same call converts in both directions.
     """
     x = np.asarray(x)
     out = np.empty_like(x)
-    kernels.swap_twist(x, out)
+    kernels_lie.swap_twist(x, out)
     return out
 
 
 # --------------------------------------------------------------------------- SO(3)
 def cross3(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a × b for two 3-vectors (kernels.cross3_into; np.cross is generic over broadcasting and slow on one pair)."""
+    """a × b for two 3-vectors (kernels_lie.cross3_into; np.cross is generic over broadcasting and slow on one pair)."""
     out = np.empty(3)
-    kernels.cross3_into(np.asarray(a, dtype=float), np.asarray(b, dtype=float), out)
+    kernels_lie.cross3_into(np.asarray(a, dtype=float), np.asarray(b, dtype=float), out)
     return out
 
 
@@ -62,9 +62,9 @@ def skew_part(a: FloatArray) -> FloatArray:
 
 
 def exp_so3(w: FloatArray) -> FloatArray:
-    """Exp: so(3) → SO(3), Exp ω = I + (sinθ/θ) ω̂ + ((1−cosθ)/θ²) ω̂² (spec §1; kernels.so3_exp)."""
+    """Exp: so(3) → SO(3), Exp ω = I + (sinθ/θ) ω̂ + ((1−cosθ)/θ²) ω̂² (spec §1; kernels_lie.so3_exp)."""
     out = np.empty((3, 3))
-    kernels.so3_exp(np.asarray(w, dtype=float), out)
+    kernels_lie.so3_exp(np.asarray(w, dtype=float), out)
     return out
 
 
@@ -80,9 +80,9 @@ def rot(theta: float, axis: FloatArray) -> FloatArray:
 
 
 def left_jacobian_so3(w: FloatArray) -> FloatArray:
-    """J_l(ω) = I + (1−cosθ)/θ² ω̂ + (θ−sinθ)/θ³ ω̂² (spec §2; kernels.so3_left_jacobian). J_r(ω) = J_l(ω)ᵀ."""
+    """J_l(ω) = I + (1−cosθ)/θ² ω̂ + (θ−sinθ)/θ³ ω̂² (spec §2; kernels_lie.so3_left_jacobian). J_r(ω) = J_l(ω)ᵀ."""
     out = np.empty((3, 3))
-    kernels.so3_left_jacobian(np.asarray(w, dtype=float), out)
+    kernels_lie.so3_left_jacobian(np.asarray(w, dtype=float), out)
     return out
 
 
@@ -140,9 +140,9 @@ def rotation_as_sent(r: FloatArray) -> FloatArray:
 
 # --------------------------------------------------------------------------- SE(3), [ω; v] ordering
 def se3_exp(z: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """exp of a body twist z = [ω; v]: returns (Exp ω, J_l(ω) v) (spec §2; kernels.se3_exp)."""
+    """exp of a body twist z = [ω; v]: returns (Exp ω, J_l(ω) v) (spec §2; kernels_lie.se3_exp)."""
     r, p = np.empty((3, 3)), np.empty(3)
-    kernels.se3_exp(np.asarray(z, dtype=float), r, p)
+    kernels_lie.se3_exp(np.asarray(z, dtype=float), r, p)
     return r, p
 
 
@@ -169,10 +169,10 @@ def adjoint(r: FloatArray, p: FloatArray) -> FloatArray:
 
 
 def adjoint_inverse_apply(r: FloatArray, p: FloatArray, z: FloatArray) -> FloatArray:
-    """Ad_{X⁻¹} z = [Rᵀω; Rᵀ(v − p×ω)] without forming the 6×6 matrix (spec §1; kernels.adjoint_inverse_apply)."""
+    """Ad_{X⁻¹} z = [Rᵀω; Rᵀ(v − p×ω)] without forming the 6×6 matrix (spec §1; kernels_lie.adjoint_inverse_apply)."""
     out = np.empty(6)
-    kernels.adjoint_inverse_apply(np.asarray(r, dtype=float), np.asarray(p, dtype=float), np.asarray(z, dtype=float),
-                                  out)
+    kernels_lie.adjoint_inverse_apply(np.asarray(r, dtype=float), np.asarray(p, dtype=float),
+                                      np.asarray(z, dtype=float), out)
     return out
 
 
@@ -187,9 +187,9 @@ def ad(z: FloatArray) -> FloatArray:
 
 
 def ad_apply(z: FloatArray, y: FloatArray) -> FloatArray:
-    """ad_z y = [ω×ω_y; v×ω_y + ω×v_y] without forming the matrix (kernels.ad_apply)."""
+    """ad_z y = [ω×ω_y; v×ω_y + ω×v_y] without forming the matrix (kernels_lie.ad_apply)."""
     out = np.empty(6)
-    kernels.ad_apply(np.asarray(z, dtype=float), np.asarray(y, dtype=float), out)
+    kernels_lie.ad_apply(np.asarray(z, dtype=float), np.asarray(y, dtype=float), out)
     return out
 
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vslam_control.errors import ConfigError
-from vslam_control.method import kernels
+from vslam_control.method import kernels_observer
 from vslam_control.method.estimator import SlamEstimator
 from vslam_control.method.lie import SlamState, hat, rot
 
@@ -196,10 +196,11 @@ def measurement_potential(s: SlamState, cols, y, k_i, a, b_anchor, k_a, d, b_dir
 
     ``cols``: state columns (integers) of the visible map landmarks, ``y`` (3,k) their body-frame measurements,
     weight k_i each; anchors ``a`` (m,3) seen as ``b_anchor`` (m,3), weights ``k_a``; directions ``d`` seen as
-    ``b_dir`` (kernels.measurement_potential).
+    ``b_dir`` (kernels_observer.measurement_potential).
     """
-    return kernels.measurement_potential(s.R, s.p, s.eta, np.asarray(cols, dtype=np.int64), _f64(y), float(k_i),
-                                         _f64(a), _f64(b_anchor), _f64(k_a), _f64(d), _f64(b_dir), _f64(k_d))
+    return kernels_observer.measurement_potential(s.R, s.p, s.eta, np.asarray(cols, dtype=np.int64), _f64(y),
+                                                  float(k_i), _f64(a), _f64(b_anchor), _f64(k_a), _f64(d), _f64(b_dir),
+                                                  _f64(k_d))
 
 
 def _f64(x) -> np.ndarray:
@@ -288,10 +289,11 @@ class VslamObserver(SlamEstimator):
 
     # ------------------------------------------------------------------ flow
     def propagate(self, z: np.ndarray, dt: float) -> None:
-        """X̂ ← X̂ exp(dt V(ω, v, 0)): exact for a body twist held over dt (spec §4; kernels.observer_propagate)."""
+        """X̂ ← X̂ exp(dt V(ω, v, 0)): exact for a body twist held over dt (spec §4;
+        kernels_observer.observer_propagate)."""
         s = self.state
         r, p = np.empty((3, 3)), np.empty(3)
-        kernels.observer_propagate(s.R, s.p, z, float(dt), r, p)
+        kernels_observer.observer_propagate(s.R, s.p, z, float(dt), r, p)
         s.R, s.p = r, p
 
     def correct(self, t: float, ids: np.ndarray, points: np.ndarray,
@@ -360,8 +362,8 @@ class VslamObserver(SlamEstimator):
                     self.gain_clamps += 1
         if dt > 0:
             s.R = s.R.copy()                       # the flow updates R̂, p̂ and η̂ in place (p̂, η̂ are this frame's)
-            kernels.observer_flow(s.R, s.p, s.eta, cols, y, float(k_i), a, b_anchor, k_a, d, b_dir, k_d, dt / n_sub,
-                                  float(k_o), n_sub)
+            kernels_observer.observer_flow(s.R, s.p, s.eta, cols, y, float(k_i), a, b_anchor, k_a, d, b_dir, k_d,
+                                           dt / n_sub, float(k_o), n_sub)
 
         s.p = s.p + origin
         s.eta = s.eta + origin[:, None]
@@ -385,23 +387,23 @@ class VslamObserver(SlamEstimator):
 
     @staticmethod
     def _potential(s: SlamState, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> float:
-        return kernels.measurement_potential(s.R, s.p, s.eta, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
+        return kernels_observer.measurement_potential(s.R, s.p, s.eta, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d)
 
     def _hybrid_jump(self, u0, geom: _AnchorGeometry, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d) -> bool:
         """Jump to the best rigid rotation of the whole estimated scene about c if it lowers U by δ_o (§6)."""
         s = self.state
-        # The candidates R̂_j = R_jᵀR̂, p̂_j = R_jᵀ(p̂ − t_j), evaluated together (kernels.jump_potentials).
+        # The candidates R̂_j = R_jᵀR̂, p̂_j = R_jᵀ(p̂ − t_j), evaluated together (kernels_observer.jump_potentials).
         u_j = np.empty(len(geom.candidates_R))
-        u_map = kernels.jump_potentials(s.R, s.p, s.eta, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d,
-                                        geom.candidates_R, geom.candidates_t, u_j)
+        u_map = kernels_observer.jump_potentials(s.R, s.p, s.eta, cols, y, k_i, a, b_anchor, k_a, d, b_dir, k_d,
+                                                 geom.candidates_R, geom.candidates_t, u_j)
         best_j = int(np.argmin(u_j))
         if u0 - (u_map + float(u_j[best_j])) < geom.delta_o:
             return False
         rj, tj = geom.candidates_R[best_j], geom.candidates_t[best_j]
         # X̂⁺ = X_j⁻¹ X̂ = Ψ(R_jᵀR̂, R_jᵀ(p̂ − t_j), R_jᵀ(η̂_i − t_j))  (spec §6)
         r, p, eta = np.empty((3, 3)), np.empty(3), np.empty_like(s.eta)
-        kernels.rigid_inverse_apply(rj, tj, s.R, s.p, r, p)
-        kernels.rigid_inverse_apply_map(rj, tj, s.eta, eta)
+        kernels_observer.rigid_inverse_apply(rj, tj, s.R, s.p, r, p)
+        kernels_observer.rigid_inverse_apply_map(rj, tj, s.eta, eta)
         s.R, s.p, s.eta = r, p, eta
         self.jumps += 1
         return True
@@ -413,7 +415,7 @@ class VslamObserver(SlamEstimator):
         """
         s = self.state
         u_q = np.empty(len(self._paper_candidates))
-        kernels.paper_jump_potentials(s.R, s.p, s.eta, cols, y, k_i, self._paper_candidates, u_q)
+        kernels_observer.paper_jump_potentials(s.R, s.p, s.eta, cols, y, k_i, self._paper_candidates, u_q)
         best_u, best_r = math.inf, None
         for rq, uq in zip(self._paper_candidates, u_q.tolist()):
             if uq < best_u:

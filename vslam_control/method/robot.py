@@ -1,7 +1,7 @@
 """Typed, ROS-free wrapper over Pinocchio for the manipulator carrying the camera (math spec §8).
 
 Everything this module returns uses the package's twist ordering z = [ω; v] (spec §1) and the LOCAL (body)
-frame of the camera. Pinocchio orders motions [v; ω]; the conversion is done only with :func:`kernels.swap_twist`.
+frame of the camera. Pinocchio orders motions [v; ω]; the conversion is done only with :func:`kernels_lie.swap_twist`.
 
 The wrapper owns one ``pin.Model`` and one ``pin.Data``. The methods are called at 1 kHz by the simulator and the
 controller, so each does the minimum number of Pinocchio passes (one forward-kinematics pass in
@@ -30,7 +30,7 @@ import numpy as np
 import pinocchio as pin
 
 from vslam_control.errors import ConfigError
-from vslam_control.method import kernels, lie
+from vslam_control.method import kernels_arm, lie
 
 FloatArray = np.ndarray
 _INERTIA_KEYS = ('ixx', 'ixy', 'ixz', 'iyy', 'iyz', 'izz')
@@ -50,9 +50,9 @@ class Friction:
     velocity_scale: float  # rad/s
 
     def torque(self, dq: FloatArray) -> FloatArray:
-        """τ_f = viscous·q̇ + coulomb·tanh(q̇ / velocity_scale), elementwise (kernels.friction_torque)."""
+        """τ_f = viscous·q̇ + coulomb·tanh(q̇ / velocity_scale), elementwise (kernels_arm.friction_torque)."""
         out = np.empty(len(dq))
-        kernels.friction_torque(self.viscous, self.coulomb, self.velocity_scale, dq, out)
+        kernels_arm.friction_torque(self.viscous, self.coulomb, self.velocity_scale, dq, out)
         return out
 
 
@@ -182,7 +182,7 @@ class RobotModel:
         pin.computeJointJacobians(model, data)
         j = pin.getFrameJacobian(model, data, fid, pin.LOCAL)      # a new array: its rows are swapped in place
         jdot_dq, z = np.empty(6), np.empty(6)
-        kernels.camera_kinematics(j, a.vector, dq, jdot_dq, z)
+        kernels_arm.camera_kinematics(j, a.vector, dq, jdot_dq, z)
         return Kinematics(np.array(x.rotation), np.array(x.translation), j, jdot_dq, z)
 
     def camera_state(self, q: FloatArray, dq: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:

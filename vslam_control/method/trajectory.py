@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam_control.method import kernels
+from vslam_control.method import kernels_control
 
 _AXES = {'x': 0, 'y': 1, 'z': 2}
 
@@ -39,7 +39,8 @@ class SquareTrajectory:
         self.t_start = float(t_start)
         self.side_duration = float(side_duration)
         self._body_directions = self.directions @ self.R      # rows R_dᵀ d
-        self._geom = np.vstack((self.corners, self.directions, self._body_directions))   # kernels.square_reference
+        # the rows kernels_control.square_reference reads
+        self._geom = np.vstack((self.corners, self.directions, self._body_directions))
         self._zero = np.zeros(6)
 
     @property
@@ -49,12 +50,12 @@ class SquareTrajectory:
 
     def sample(self, t: float) -> Reference:
         """X_d(t), z_d, ż_d: on each side the minimum-jerk time law σ = 10x³ − 15x⁴ + 6x⁵ (zero velocity and
-        acceleration at both ends, so each corner is a rest point), in kernels.square_reference."""
+        acceleration at both ends, so each corner is a rest point), in kernels_control.square_reference."""
         tau = (t - self.t_start) / self.side_duration
         if tau <= 0.0:
             return Reference(self.R, self.p0, self._zero, self._zero)
         if tau >= 4.0:
             return Reference(self.R, self.corners[4], self._zero, self._zero)
         p, z, z_dot = np.empty(3), np.empty(6), np.empty(6)
-        kernels.square_reference(self._geom, tau, self.side, self.side_duration, p, z, z_dot)
+        kernels_control.square_reference(self._geom, tau, self.side, self.side_duration, p, z, z_dot)
         return Reference(self.R, p, z, z_dot)

@@ -10,9 +10,10 @@ import math
 import numpy as np
 
 from vslam_control.errors import ConfigError
-from vslam_control.method.control_laws import TaskSpaceLaw, law_config_for
+from vslam_control.method.control_laws import TaskSpaceLaw
 from vslam_control.method.controller import ControllerConfig, TaskSpaceController
 from vslam_control.method.inekf import InekfConfig, InvariantEKF
+from vslam_control.method.law_config import law_config_for
 from vslam_control.method.lie import rpy_matrix
 from vslam_control.method.observer import ObserverConfig, VslamObserver
 from vslam_control.method.robot import Friction, RobotModel

@@ -460,9 +460,11 @@ def observer_critical_geometry(scn, loop=None) -> dict:
 
 def controller_critical_points(law_cfg) -> list[dict]:
     """Undesired critical points of the potential the controller starts in (mode 0): for ``warped``
-    R_e = Rot(−k_h s, u)Rot(π, v_m) with s the fixed point of spec §7.3 (ii) (``control_laws.design_report``), for
+    R_e = Rot(−k_h s, u)Rot(π, v_m) with s the fixed point of spec §7.3 (ii) (``law_design.design_report``), for
     ``smooth`` Rot(π, v_m) (v_m eigenvectors of G₁); ``axis`` = m (ascending eigenvalues)."""
-    from vslam_control.method.control_laws import _critical_axes, _g_matrix, _schur_g1, design_report, potential_se3
+    from vslam_control.method.law_config import _g_matrix
+    from vslam_control.method.law_design import _critical_axes, _schur_g1, design_report
+    from vslam_control.method.law_potentials import potential_se3
 
     if law_cfg.variant == 'warped':
         return [{'axis': cp['eig_index'], 'v': cp['v'], 'R': cp['R'], 'p': cp['p'], 'U': cp['U']}
@@ -660,7 +662,7 @@ class CriticalResult:
 def _initial_potential(loop, family: str) -> float:
     """U at t = 0 as the run sees it: the observer's from the first frame before any jump (on copies, so the run
     itself is untouched), the controller's U_h of the mode it starts in from the estimate and the reference."""
-    from vslam_control.method.control_laws import potential_se3, warped_potential
+    from vslam_control.method.law_potentials import potential_se3, warped_potential
 
     r0, p0 = loop.robot.camera_pose(loop.sim.q)
     if family == 'observer':

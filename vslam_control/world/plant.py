@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vslam_control.method import kernels
+from vslam_control.method import kernels_arm
 from vslam_control.method.robot import Friction, RobotModel
 
 
@@ -27,13 +27,13 @@ class ArmSimulator:
         self.velocity_clamps = 0
         self.limit_hits = 0
         self.tau_applied = np.zeros(robot.nv)        # what the actuators delivered over the last step
-        # The work array of the RK4 kernels (kernels.P_*): state, stages and the constant rows (friction, limits).
-        w = self._work = np.zeros((kernels.PLANT_ROWS, robot.nv))
-        w[kernels.P_VISC], w[kernels.P_COUL] = friction.viscous, friction.coulomb
-        w[kernels.P_TAU_MAX], w[kernels.P_V_MAX] = robot.tau_max, robot.v_max
-        w[kernels.P_Q_LO], w[kernels.P_Q_HI] = robot.q_lower, robot.q_upper
-        self._rows = tuple(w[r] for r in (kernels.P_Q, kernels.P_DQ, kernels.P_TAU, kernels.P_QS, kernels.P_TAUS,
-                                          kernels.P_DQ2, kernels.P_DQ3, kernels.P_DQ4))
+        # The work array of the RK4 kernels (kernels_arm.P_*): state, stages and the constant rows (friction, limits).
+        w = self._work = np.zeros((kernels_arm.PLANT_ROWS, robot.nv))
+        w[kernels_arm.P_VISC], w[kernels_arm.P_COUL] = friction.viscous, friction.coulomb
+        w[kernels_arm.P_TAU_MAX], w[kernels_arm.P_V_MAX] = robot.tau_max, robot.v_max
+        w[kernels_arm.P_Q_LO], w[kernels_arm.P_Q_HI] = robot.q_lower, robot.q_upper
+        self._rows = tuple(w[r] for r in (kernels_arm.P_Q, kernels_arm.P_DQ, kernels_arm.P_TAU, kernels_arm.P_QS,
+                                          kernels_arm.P_TAUS, kernels_arm.P_DQ2, kernels_arm.P_DQ3, kernels_arm.P_DQ4))
 
     @property
     def t(self) -> float:
@@ -43,7 +43,7 @@ class ArmSimulator:
         """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side.
 
         The four forward-dynamics evaluations are Pinocchio's ABA; everything between them (the stage points, the
-        friction torque, the RK4 combination, the torque and joint limits) is in kernels.plant_*.
+        friction torque, the RK4 combination, the torque and joint limits) is in kernels_arm.plant_*.
         """
         tau = np.asarray(tau, dtype=float)
         if tau.shape != self.dq.shape:
@@ -56,12 +56,12 @@ class ArmSimulator:
         q, dq, tau_row, q_s, tau_s, dq2, dq3, dq4 = self._rows
         aba = self.robot.aba
         # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13): q̈ = ABA(q, q̇, τ − F(q̇)) at each stage
-        self.torque_clamps += kernels.plant_begin(work, self.q, self.dq, tau, scale, vs)
-        kernels.plant_stage(work, aba(q, dq, tau_s), 1, h, vs)
-        kernels.plant_stage(work, aba(q_s, dq2, tau_s), 2, h, vs)
-        kernels.plant_stage(work, aba(q_s, dq3, tau_s), 3, h, vs)
+        self.torque_clamps += kernels_arm.plant_begin(work, self.q, self.dq, tau, scale, vs)
+        kernels_arm.plant_stage(work, aba(q, dq, tau_s), 1, h, vs)
+        kernels_arm.plant_stage(work, aba(q_s, dq2, tau_s), 2, h, vs)
+        kernels_arm.plant_stage(work, aba(q_s, dq3, tau_s), 3, h, vs)
         q_new, dq_new = np.empty(len(q)), np.empty(len(q))
-        flags = kernels.plant_finish(work, aba(q_s, dq4, tau_s), h, q_new, dq_new)
+        flags = kernels_arm.plant_finish(work, aba(q_s, dq4, tau_s), h, q_new, dq_new)
         if flags:
             self.velocity_clamps += flags & 1
             self.limit_hits += flags >> 1

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam_control.method import kernels
+from vslam_control.method import kernels_sensors
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class LandmarkSensor:
         cfg = self.cfg
         n = len(self.ids)
         y, rng_, visible = np.empty((n, 3)), np.empty(n), np.empty(n, dtype=np.bool_)   # rows Rᵀ(η − p)
-        kernels.landmark_view(self.positions, R, p, self._cos_fov, cfg.min_range_m, cfg.max_range_m,
+        kernels_sensors.landmark_view(self.positions, R, p, self._cos_fov, cfg.min_range_m, cfg.max_range_m,
                               cfg.occluder_half_angle_deg > 0, self._occ_axis, self._cos_occ, y, rng_, visible)
         # Noise and dropouts are drawn for every landmark on every frame, visible or not, so the random
         # stream does not depend on the geometry (runs with the same seed stay comparable).
@@ -72,7 +72,7 @@ class LandmarkSensor:
         y = y[visible]
         if cfg.range_noise_m > 0 or cfg.range_noise_rel > 0 or cfg.bearing_noise_rad > 0:
             noisy = np.empty_like(y)
-            kernels.landmark_noise(y, rng_[visible], dr[visible], db[visible], float(cfg.bearing_noise_rad),
+            kernels_sensors.landmark_noise(y, rng_[visible], dr[visible], db[visible], float(cfg.bearing_noise_rad),
                                    float(cfg.range_noise_m), float(cfg.range_noise_rel), noisy)
             y = noisy
         return self.ids[visible], y
@@ -117,7 +117,7 @@ class DirectionSensor:
         b = self.directions @ R                              # rows Rᵀd_l
         if self.noise_rad > 0 and len(b):
             turned = np.empty_like(b)
-            kernels.rotate_by_noise(b, self.rng.normal(size=b.shape), self.noise_rad, turned)
+            kernels_sensors.rotate_by_noise(b, self.rng.normal(size=b.shape), self.noise_rad, turned)
             b = turned
         return b
 
