@@ -4,7 +4,7 @@
                                                       # runs the sweep (record + page): the committed record
     .venv/bin/python bench/inekf_sweep.py --from docs/study/inekf_sweep.json  # reprints / rewrites the page
 
-Every run is ``vslam_control.studies.study.run_one(StudySpec(runs, duration_s=10, square_start_s=6, overrides=...),
+Every run is ``vslam_control.studies.task.run_one(StudySpec(runs, duration_s=10, square_start_s=6, overrides=...),
 'inekf', 'warped', noise, i)`` for i = 0 … runs−1: the same seeded draws (initial estimate error, landmark layout,
 anchors, initial tracking error) as the committed study (docs/study/runs.jsonl), only the inekf_* parameters of
 ``observer_node`` differ. Noise level 'none' gets ``--runs`` runs, 'realistic' ``--noisy-runs``.
@@ -89,7 +89,8 @@ def _spec(runs: int):
 
 
 def _task(args):
-    from vslam_control.studies.study import StudySpec, run_one
+    from vslam_control.studies.study import StudySpec
+    from vslam_control.studies.task import run_one
 
     setting, noise, run, runs = args
 
@@ -221,7 +222,7 @@ def _spec_dict(spec) -> dict:
 
 
 def sweep(args) -> dict:
-    import vslam_control.studies.study  # noqa: F401
+    import vslam_control.studies.task  # noqa: F401
     import vslam_control.world.offline_loop  # noqa: F401  (imported before the workers fork: every stage runs the same code)
 
     runner = Runner(args.runs, args.noisy_runs, args.workers, Path(args.cache))

@@ -290,7 +290,8 @@ def test_the_study_run_that_lost_its_estimate_keeps_it():
     """Run 28 of the committed study (hybrid observer, printed controller): the arm turns until one anchor is left in
     view; the observer jumped on every frame there (19 jumps with this code before the fix, 68 in the record) and
     lost the estimate. Now: one jump (at the start) and the estimate converged."""
-    from vslam_control.studies.study import StudySpec, run_one
+    from vslam_control.studies.study import StudySpec
+    from vslam_control.studies.task import run_one
 
     r = run_one(StudySpec(), 'hybrid', 'paper', 'none', 28)
     assert r.observer_jumps <= 3 and r.estimate_converged and r.steady_rms_estimation_m < 1e-3

@@ -11,19 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam_control.studies.study import (
-    ORIENTATION_GRID_DEG,
-    POSITION_GRID_M,
-    StudySpec,
-    aggregate,
-    draw,
-    relative_criterion,
-    run_one,
-    settle_time,
-    settle_times,
-    spec_dict,
-    spec_from_dict,
-)
+from vslam_control.studies.cells import aggregate, relative_criterion
+from vslam_control.studies.starts import draw
+from vslam_control.studies.study import ORIENTATION_GRID_DEG, POSITION_GRID_M, StudySpec, spec_dict, spec_from_dict
+from vslam_control.studies.task import run_one, settle_time, settle_times
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = [sys.executable, '-m', 'vslam_control.cli.study']
@@ -247,7 +238,7 @@ def test_a_random_study_keeps_its_old_spec_and_record_layout():
     assert spec_dict(spec_from_dict(head)) == head
     assert 'starts' not in spec_dict(StudySpec()) and spec_dict(StudySpec(starts='critical'))['starts'] == 'critical'
     old = json.loads((ROOT / 'docs' / 'study' / 'runs.jsonl').read_text().splitlines()[1])
-    from vslam_control.studies.study import RunResult
+    from vslam_control.studies.task import RunResult
     fields = list(RunResult.__dataclass_fields__)
     assert fields[:len(old)] == list(old)
 

@@ -7,7 +7,7 @@ other). With a nanny, killing the worker process only restarts it, and killing t
 notice on its own; neither is the lost machine the test is about.
 
 Checked: the study completes (exit 0); every run is recorded exactly once; the records, and the study.json cells, are
-those of the same study made by local worker processes (apart from the wall-clock fields, study.TIMING_FIELDS:
+those of the same study made by local worker processes (apart from the wall-clock fields, task.TIMING_FIELDS:
 compared as the JSON text of everything else); and the fault happened: records before the kill < all, the client saw
 the worker leave, and the scheduler counted tasks that were running on the lost worker (``suspicious``).
 """
@@ -23,7 +23,8 @@ from pathlib import Path
 import pytest
 from conftest import Proc
 
-from vslam_control.studies.study import StudySpec, without_timing
+from vslam_control.studies.study import StudySpec
+from vslam_control.studies.task import without_timing
 
 pytestmark = pytest.mark.alone       # a scheduler, two workers and a study at once
 

@@ -15,20 +15,11 @@ from vslam_control.method.lie import rot
 from vslam_control.recording.metrics import error_series
 from vslam_control.scenario.components import law_config
 from vslam_control.scenario.schema import load_scenario
+from vslam_control.studies.cells import aggregate
 from vslam_control.studies.report import critical_page
-from vslam_control.studies.study import (
-    StudySpec,
-    _initial_potential,
-    aggregate,
-    controller_critical_points,
-    critical_axes,
-    critical_axis_draw,
-    critical_index,
-    critical_start,
-    observer_critical_geometry,
-    run_critical,
-    spec_dict,
-)
+from vslam_control.studies.starts import critical_axis_draw, critical_index, critical_start, observer_critical_geometry
+from vslam_control.studies.study import StudySpec, controller_critical_points, critical_axes, spec_dict
+from vslam_control.studies.task import _initial_potential, run_critical
 from vslam_control.world.offline_loop import ClosedLoop
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,8 +15,9 @@ from pathlib import Path
 
 from conftest import Proc
 
-import vslam_control.studies.study as study_mod
+import vslam_control.studies.task as task_mod
 from vslam_control.cli import study as cli
+from vslam_control.scenario.schema import load_scenario
 from vslam_control.studies.cluster import check_fingerprints
 from vslam_control.studies.runs import (
     LocalPool,
@@ -29,7 +30,8 @@ from vslam_control.studies.runs import (
     run_record,
     scenario_files,
 )
-from vslam_control.studies.study import StudySpec, spec_dict, without_timing
+from vslam_control.studies.study import StudySpec, spec_dict
+from vslam_control.studies.task import without_timing
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = [sys.executable, '-m', 'vslam_control.cli.study']
@@ -125,7 +127,7 @@ def test_the_scenario_travels_with_the_task(tmp_path, monkeypatch):
     shutil.rmtree(src)                                                     # gone on "the worker"
     monkeypatch.chdir(tmp_path)
     there = portable_spec(spec, files)
-    scn = study_mod.load_scenario(there.config, list(there.overrides))
+    scn = load_scenario(there.config, list(there.overrides))
     assert scn.name == 'custom' and scn.resolve(scn.value('/**', 'robot_file')).name == 'my_arm.urdf'
 
 
@@ -169,7 +171,7 @@ def test_execute_records_each_run_once_when_it_arrives_twice(tmp_path, monkeypat
         if i == 1:
             raise RuntimeError('boom')
         return _Fake(e, c, n, i, 0.5 * i)
-    monkeypatch.setattr(study_mod, 'run_task', fake)
+    monkeypatch.setattr(task_mod, 'run_task', fake)
     log = RunLog.read(tmp_path / 'runs.jsonl', TINY_SPEC)
     log.begin()
     backend = _TwiceBackend()
@@ -188,13 +190,13 @@ def test_execute_records_each_run_once_when_it_arrives_twice(tmp_path, monkeypat
 def test_failed_runs_are_counted_on_the_page_and_retried(tmp_path, monkeypatch):
     """Through the command (in this process, threads for workers): a run that raises is recorded as failed, the study
     still ends, the page counts it, exit 1; resumed with --retry-failed it is made and the study is whole."""
-    real = study_mod.run_task
+    real = task_mod.run_task
 
     def flaky(spec, *task):
         if task[-1] == 1:
             raise RuntimeError('the run broke')
         return real(spec, *task)
-    monkeypatch.setattr(study_mod, 'run_task', flaky)
+    monkeypatch.setattr(task_mod, 'run_task', flaky)
     monkeypatch.setattr(cli, '_backend', lambda args: LocalPool(args.workers, executor=ThreadPoolExecutor))
     out = tmp_path / 'study'
     args = ['--runs', '2', '--estimators', 'hybrid', '--controllers', 'warped', '--noise', 'none', '--duration', '3',
@@ -206,7 +208,7 @@ def test_failed_runs_are_counted_on_the_page_and_retried(tmp_path, monkeypatch):
     page = (out / 'page.md').read_text()
     assert '## Failed runs' in page and '1 run raised' in page and '| hybrid/warped/none/1 | RuntimeError' in page
     assert cli.main(args) == 1                                               # resumed: the failure is kept
-    monkeypatch.setattr(study_mod, 'run_task', real)
+    monkeypatch.setattr(task_mod, 'run_task', real)
     assert cli.main([*args, '--retry-failed']) == 0
     records = _lines(out / 'runs.jsonl')
     assert sorted(r['run'] for r in records) == [0, 1] and not any('status' in r for r in records)

@@ -11,7 +11,7 @@ failed with its error (``--retry-failed`` runs it again). At the end ``DIR/study
 controller × noise level in ``cells``) and the figures are written. The execution (local processes or a Dask
 cluster), the record log and the progress line are vslam_control.studies.runs; this module is the command line.
 
-``--starts critical`` is the near-critical family (vslam_control.studies.study.run_critical): starts at the undesired
+``--starts critical`` is the near-critical family (vslam_control.studies.task.run_critical): starts at the undesired
 critical points of the observer's and the controller's potentials, perturbed by each ε of ``--epsilons``; its
 cells are fixed (observer family: hybrid and continuous observers with the warped controller; controller family:
 warped and smooth controllers with the hybrid observer started exact). The results page of a random study gets a
@@ -123,14 +123,15 @@ def _figures(spec, runs: list[dict], out: Path) -> list[Path]:
     from vslam_control.recording.plots import critical_figure, study_figures
 
     if spec.critical:
-        from vslam_control.studies.study import critical_times
+        from vslam_control.studies.cells import critical_times
 
         return [critical_figure(runs, out, critical_times(spec, runs)[0])]
     return study_figures(runs, out, threshold_m=spec.threshold_m)
 
 
 def _run(args) -> int:
-    from vslam_control.studies.study import aggregate, spec_from_dict
+    from vslam_control.studies.cells import aggregate
+    from vslam_control.studies.study import spec_from_dict
 
     if args.from_dir:
         study, runs = _load_study(args.from_dir, '--from')
@@ -211,14 +212,9 @@ def _execute(spec, args):
 
 def _write_study(spec, runs: list[dict], out: Path, execution: dict | None = None,
                  failed: list[dict] | None = None) -> dict:
-    from vslam_control.studies.study import (
-        CRITICAL_FAMILIES,
-        ORIENTATION_GRID_DEG,
-        POSITION_GRID_M,
-        aggregate,
-        controller_reachability,
-        spec_dict,
-    )
+    from vslam_control.studies.cells import aggregate
+    from vslam_control.studies.starts import controller_reachability
+    from vslam_control.studies.study import CRITICAL_FAMILIES, ORIENTATION_GRID_DEG, POSITION_GRID_M, spec_dict
 
     cells = aggregate(spec, runs)
     figures = _figures(spec, runs, out) if runs else []          # every run failed: nothing to draw

@@ -235,7 +235,7 @@ def _noise_section(cells: list[dict], spec: dict, factor: float) -> list[str]:
 
 def _jump_section(cells: list[dict], runs: list[dict]) -> list[str]:
     """The whole-study maximum of observer jumps per run, and the runs above MANY_JUMPS per cell (from the runs)."""
-    from vslam_control.studies.study import MANY_JUMPS
+    from vslam_control.studies.cells import MANY_JUMPS
 
     if not runs:
         return []

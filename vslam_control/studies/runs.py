@@ -19,7 +19,7 @@ resume are one code path:
   exits at once.
 
 A record depends only on (spec, cell, run): the same bytes from a local process and from a Dask worker, apart from
-the wall-clock fields (``study.TIMING_FIELDS``).
+the wall-clock fields (``task.TIMING_FIELDS``).
 """
 
 from __future__ import annotations
@@ -139,7 +139,7 @@ def run_record(payload: Payload, task: tuple) -> dict:
     """One run of the study: its record, or a failed record with the error (never an exception).
 
     A worker whose code differs from the client's returns ``{'_refused': ...}``: the client stops the study."""
-    from vslam_control.studies.study import run_task
+    from vslam_control.studies.task import run_task
 
     spec = payload.spec
     if payload.fingerprint is not None and payload.fingerprint != code_fingerprint():
