@@ -211,7 +211,7 @@ def measure(steps: int = 3000, composed: bool = False) -> float:
     """Steps per wall second of the bare ring (separate processes unless ``composed``)."""
     import rclpy
 
-    from vslam_control.cli.run import DomainLock, dds_environment, fastdds_profile
+    from vslam_control.cli.dds import DomainLock, dds_environment, fastdds_profile
 
     lock = DomainLock()
     with tempfile.TemporaryDirectory(prefix='dds_ring_') as tmp:

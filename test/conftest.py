@@ -80,7 +80,7 @@ def rng():
 def domain_lock():
     """A ROS_DOMAIN_ID nobody else uses while the block runs: taken from the lock vslam_run takes its own from
     (DomainLock), so a test never shares a domain with a concurrent run, a concurrent suite or another test."""
-    from vslam_control.cli.run import DomainLock
+    from vslam_control.cli.dds import DomainLock
 
     lock = DomainLock()
     try:

@@ -143,7 +143,7 @@ def detector_alone(params: Path, *extra):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from vslam_control.cli.run import DomainLock
+    from vslam_control.cli.dds import DomainLock
     from vslam_control.contract import messages as m
     from vslam_control.ros.node_common import topic_qos
 
@@ -337,7 +337,7 @@ def _fuzz_message(m, rng, i, cam, good, last_image_ns):
 
 
 def test_detector_survives_1000_corrupted_images_and_camera_infos(tmp_path):
-    from vslam_control.cli.run import write_params
+    from vslam_control.cli.node_options import write_params
     from vslam_control.contract import messages as m
 
     # VGA frames keep the 1,000 messages light (the detector's checks do not depend on the size)

@@ -282,7 +282,7 @@ def test_the_controller_and_vslam_run_act_on_intrusion_reports_only():
     pytest.importorskip('rclpy')
     from rclpy.serialization import serialize_message
 
-    from vslam_control.cli.run import IntrusionMonitor
+    from vslam_control.cli.intrusion_monitor import IntrusionMonitor
     from vslam_control.ros.controller_node import ControllerNode
 
     beat, intrusion = _heartbeat_and_intrusion()

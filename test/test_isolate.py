@@ -134,7 +134,7 @@ def runs(can_isolate, tmp_path_factory):
     """An isolated run and a plain one (the control) at the same time, each watched by an outsider on its domain from
     its ROS_DOMAIN_ID line until it ends; the outsider of the isolated run publishes torques all along. While the
     isolated run steps, where each of its processes lives is recorded."""
-    from vslam_control.cli.run import fastdds_profile
+    from vslam_control.cli.dds import fastdds_profile
 
     tmp = tmp_path_factory.mktemp('isolate')
     bags = {'isolated': tmp / 'isolated', 'plain': tmp / 'plain'}
@@ -203,7 +203,7 @@ def test_the_control_an_outsider_sees_a_plain_run_hears_its_torques_and_could_pu
 
 
 def test_every_process_of_an_isolated_run_is_in_its_namespaces_with_shared_memory_of_its_own(runs):
-    from vslam_control.cli.run import NODE_MODULES
+    from vslam_control.cli.pipeline_run import NODE_MODULES
 
     where = runs['where']
     assert where, 'the isolated run ended before it was seen stepping'

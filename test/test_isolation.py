@@ -31,7 +31,7 @@ def test_two_runs_at_once_are_isolated(tmp_path):
 
 
 def test_fastdds_profiles_keep_discovery_local_or_on_the_link(tmp_path):
-    from vslam_control.cli.run import dds_environment, fastdds_profile
+    from vslam_control.cli.dds import dds_environment, fastdds_profile
 
     env = dds_environment(42, tmp_path / 'p.xml')
     assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST' and env['ROS_DOMAIN_ID'] == '42'
@@ -74,7 +74,8 @@ def audited():
 def test_every_process_of_a_run_starts_without_a_shell_on_the_runs_domain(tmp_path, audited, capfd):
     """vslam_run (its main() in this process, so that every process start is audited): each node is the venv's
     python with an argv list (no shell), on the run's own domain, with localhost-only discovery."""
-    from vslam_control.cli.run import NODE_MODULES, main
+    from vslam_control.cli.pipeline_run import NODE_MODULES
+    from vslam_control.cli.run import main
 
     bag = tmp_path / 'audited'
     assert main(['--duration', '0.3', '--bag', str(bag), '--no-metrics']) == 0

@@ -293,7 +293,7 @@ def test_a_dying_node_is_named_and_the_bag_is_closed(tmp_path):
     assert (bag / 'metadata.yaml').is_file()
 
 
-# run.py: 130 after SIGINT (as a shell reports Ctrl-C), 1 after SIGTERM (a failure like any other)
+# cli/pipeline_run.py: 130 after SIGINT (as a shell reports Ctrl-C), 1 after SIGTERM (a failure like any other)
 @pytest.mark.parametrize('sig, code', [(signal.SIGINT, 130), (signal.SIGTERM, 1)], ids=['SIGINT', 'SIGTERM'])
 def test_a_signal_stops_the_run_cleanly_and_the_bag_is_complete(tmp_path, sig, code):
     bag = tmp_path / 'interrupted'

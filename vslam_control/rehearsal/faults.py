@@ -126,14 +126,15 @@ class Injection:
 
 def injection(fault: Fault) -> Injection:
     """Read what ``fault`` injects from its own definition (the same parsers vslam_run and vslam_sim use)."""
-    from vslam_control.cli.run import _parse_faults, build_parser
+    from vslam_control.cli.node_options import parse_faults
+    from vslam_control.cli.run import build_parser
     from vslam_control.contract import topics as tp
     from vslam_control.scenario.components import build_measurement_delay
     from vslam_control.scenario.schema import SHARED, load_scenario
 
     scn = load_scenario(fault.config, [*fault.overrides, f'simulator_node.duration_s={fault.duration}'])
     args = build_parser().parse_args(list(fault.run_args))
-    kills, restarts, extra = _parse_faults(args, tp.pipeline_nodes(scn.value(SHARED, 'sensor')))
+    kills, restarts, extra = parse_faults(args, tp.pipeline_nodes(scn.value(SHARED, 'sensor')))
     dt, every = scn.control_dt, scn.camera_every
     n = int(round(fault.duration / dt))
     delay = build_measurement_delay(scn)
