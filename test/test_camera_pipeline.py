@@ -101,7 +101,7 @@ def test_the_camera_path_reports_its_health_on_diagnostics(camera_bag):
     """The camera path's nodes (camera_node, marker_detector_node instead of landmark_node) send their heartbeats
     (vslam_control/recording/health.py) at 0 s and 1 s of the 1.2 s run; the detector finds markers in every frame (OK)."""
     from vslam_control.recording.health import ERROR, OK
-    from vslam_control.rehearsal.faults import read_diagnostics
+    from vslam_control.rehearsal.evidence import read_diagnostics
 
     bag, _ = camera_bag
     beats = read_diagnostics(bag)['heartbeats']

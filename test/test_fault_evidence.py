@@ -1,4 +1,4 @@
-"""faults.read_fault_evidence on a synthetic bag: what a vslam_run bag says about its faults, read back exactly.
+"""evidence.read_fault_evidence on a synthetic bag: what a vslam_run bag says about its faults, read back exactly.
 
 No run: a hand-written bag and run report with a known kill, observer rejoin, occlusion, torque clamps, late frames
 and one non-finite torque command (which the replay itself refuses to load, so the evidence is read first).
@@ -11,13 +11,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from vslam_control.contract import topics as tp
 from vslam_control.recording.bag import BagWriter
-from vslam_control.rehearsal.faults import (
-    FAULTS,
-    dead_reckoning_runs,
-    fault_evidence,
-    read_fault_evidence,
-    torque_clamps_between,
-)
+from vslam_control.rehearsal.evidence import read_fault_evidence
+from vslam_control.rehearsal.fault_checks import dead_reckoning_runs, torque_clamps_between
+from vslam_control.rehearsal.faults import FAULTS, fault_evidence
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 T = TS.types

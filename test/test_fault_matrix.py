@@ -17,16 +17,8 @@ import numpy as np
 import pytest
 
 from vslam_control.recording.metrics import error_series, recovery_metrics, relative_rotation_angles
-from vslam_control.rehearsal.faults import (
-    FAULTS,
-    KILL_TOLERANCE_S,
-    dead_reckoning_runs,
-    fault_evidence,
-    injection,
-    run_fault,
-    torque_clamps_between,
-    without_fault,
-)
+from vslam_control.rehearsal.fault_checks import KILL_TOLERANCE_S, dead_reckoning_runs, torque_clamps_between
+from vslam_control.rehearsal.faults import FAULTS, fault_evidence, injection, run_fault, without_fault
 from vslam_control.scenario.schema import load_scenario
 
 # Runs while no other test of any suite on this machine runs (conftest.py): these runs judge a recorder that

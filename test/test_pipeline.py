@@ -68,7 +68,7 @@ def test_every_node_reports_its_health_on_diagnostics_and_a_plain_run_has_no_err
     """Each node's heartbeat (vslam_control/recording/health.py) is in the bag: at 0 s and 1 s of the 1.5 s run (the simulator's
     first status is at its first camera step), OK but for the controller's start-up hold, never an ERROR."""
     from vslam_control.recording.health import OK, WARN
-    from vslam_control.rehearsal.faults import read_diagnostics
+    from vslam_control.rehearsal.evidence import read_diagnostics
 
     bag, _ = composed_bag
     d = read_diagnostics(bag)

@@ -68,7 +68,7 @@ def run_attack(attack: Attack, workdir: Path | None = None) -> dict:
     """Run one attack (see the module docstring); the result holds the numbers of the README row, the run's
     stderr, its report and the replayed log."""
     from vslam_control.recording.bag import read_run_log
-    from vslam_control.rehearsal.faults import read_diagnostics
+    from vslam_control.rehearsal.evidence import read_diagnostics
     from vslam_control.scenario.components import build_robot
     from vslam_control.scenario.schema import load_scenario
 
@@ -130,7 +130,7 @@ def run_attack(attack: Attack, workdir: Path | None = None) -> dict:
         'max_tracking_error_after_attack_m': float(err_m[after].max()) if after.any() else 0.0,
         'skipped_messages': info.get('skipped_messages', {}),
         'report': report, 'log': log, 'info': info,
-        **health,                # heartbeats, intrusion_reports, controller_safe_mode (faults.read_diagnostics)
+        **health,                # heartbeats, intrusion_reports, controller_safe_mode (evidence.read_diagnostics)
     }
 
 

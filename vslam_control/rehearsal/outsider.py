@@ -1,7 +1,7 @@
 """An outside participant: an independent rclpy node that joins a run's domain and publishes on its input topics.
 
 What an attacker on the same machine can do (issue 13): the domain id is printed, the discovery settings are easy
-to reproduce. Used by the intrusion rows of the fault matrix (faults.py ``ATTACKS``), by ``test_intrusion.py`` and
+to reproduce. Used by the intrusion rows of the fault matrix (attacks.py ``ATTACKS``), by ``test_intrusion.py`` and
 by ``bench/flood.py``; never by the pipeline itself.
 
     python -m vslam_control.rehearsal.outsider DOMAIN [--kinds future,current,malformed] [--topics ...] [--name rogue]
