@@ -35,7 +35,7 @@ REMOTE_NODES = ('observer_node', 'controller_node')     # the compute host of --
 
 
 class PipelineRun:
-    """One run once ``_run`` has its domain, Fast DDS profile and parameter file, in phases: :meth:`start` (the
+    """One run, once ``cli/run.py`` has its domain, Fast DDS profile and parameter file, in phases: :meth:`start` (the
     recorder, the node processes and their lifecycles), :meth:`watch_once` over and over (record, then one round of
     checks: stop signal, failed transitions, intrusions, stalls, kills and restarts, the end), :meth:`shut_down`, and
     :meth:`finish` (the completeness check, the report, the exit code, the metrics).
@@ -50,7 +50,7 @@ class PipelineRun:
         self.kills, self.restartable, self.restart_extra = faults
         self.bag, self.tmpdir, self.params = bag, tmpdir, params
         self.env, self.node_envs, self.domain, self.link = env, node_envs, domain, link
-        self.stop_signal = stop_signal               # filled by _run's signal handler: stop at the next check
+        self.stop_signal = stop_signal               # filled by run.py's signal handler: stop at the next check
         self.isolation, self.isolation_note = isolation, isolation_note
         self.sensor = scn.value(SHARED, 'sensor')
         self.duration = float(scn.value('simulator_node', 'duration_s'))
