@@ -101,7 +101,7 @@ def test_the_camera_path_reports_its_health_on_diagnostics(camera_bag):
     """The camera path's nodes (camera_node, marker_detector_node instead of landmark_node) send their heartbeats
     (vslam_control/recording/health.py) at 0 s and 1 s of the 1.2 s run; the detector finds markers in every frame (OK)."""
     from vslam_control.recording.health import ERROR, OK
-    from vslam_control.rehearsal.faults import read_diagnostics
+    from vslam_control.rehearsal.evidence import read_diagnostics
 
     bag, _ = camera_bag
     beats = read_diagnostics(bag)['heartbeats']
@@ -143,7 +143,7 @@ def detector_alone(params: Path, *extra):
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from vslam_control.cli.run import DomainLock
+    from vslam_control.cli.dds import DomainLock
     from vslam_control.contract import messages as m
     from vslam_control.ros.node_common import topic_qos
 
@@ -337,7 +337,7 @@ def _fuzz_message(m, rng, i, cam, good, last_image_ns):
 
 
 def test_detector_survives_1000_corrupted_images_and_camera_infos(tmp_path):
-    from vslam_control.cli.run import write_params
+    from vslam_control.cli.node_options import write_params
     from vslam_control.contract import messages as m
 
     # VGA frames keep the 1,000 messages light (the detector's checks do not depend on the size)

@@ -68,7 +68,7 @@ def test_every_node_reports_its_health_on_diagnostics_and_a_plain_run_has_no_err
     """Each node's heartbeat (vslam_control/recording/health.py) is in the bag: at 0 s and 1 s of the 1.5 s run (the simulator's
     first status is at its first camera step), OK but for the controller's start-up hold, never an ERROR."""
     from vslam_control.recording.health import OK, WARN
-    from vslam_control.rehearsal.faults import read_diagnostics
+    from vslam_control.rehearsal.evidence import read_diagnostics
 
     bag, _ = composed_bag
     d = read_diagnostics(bag)
@@ -293,7 +293,7 @@ def test_a_dying_node_is_named_and_the_bag_is_closed(tmp_path):
     assert (bag / 'metadata.yaml').is_file()
 
 
-# run.py: 130 after SIGINT (as a shell reports Ctrl-C), 1 after SIGTERM (a failure like any other)
+# cli/pipeline_run.py: 130 after SIGINT (as a shell reports Ctrl-C), 1 after SIGTERM (a failure like any other)
 @pytest.mark.parametrize('sig, code', [(signal.SIGINT, 130), (signal.SIGTERM, 1)], ids=['SIGINT', 'SIGTERM'])
 def test_a_signal_stops_the_run_cleanly_and_the_bag_is_complete(tmp_path, sig, code):
     bag = tmp_path / 'interrupted'
