@@ -62,8 +62,8 @@ class PipelineRun:
         self.configure_failed, self.failure_node = False, ''
 
     def run(self) -> int:
-        self.start()
         try:
+            self.start()
             while not self.watch_once():
                 pass
             _drain(self.executor, self.recorder)
@@ -247,13 +247,23 @@ class PipelineRun:
         """The nodes stopped (recording what they publish on their way out), then the recorder and rclpy."""
         import rclpy
 
-        self.progress.done()
-        self.sup.stop(lambda: self.executor.spin_once(timeout_sec=0.02))
-        self.lifecycle.close()
-        _drain(self.executor, self.recorder)                # what the nodes published while shutting down
-        self.recorder.close()
-        self.executor.shutdown()
-        self.recorder.destroy_node()
+        # Also after a start that failed half-way: whatever was started is stopped, nothing is left running.
+        have = {name: getattr(self, name, None) is not None for name in ('progress', 'sup', 'lifecycle', 'executor',
+                                                                          'recorder')}
+        if have['progress']:
+            self.progress.done()
+        if have['sup']:
+            self.sup.stop(lambda: self.executor.spin_once(timeout_sec=0.02))
+        if have['lifecycle']:
+            self.lifecycle.close()
+        if have['recorder'] and have['executor']:
+            _drain(self.executor, self.recorder)            # what the nodes published while shutting down
+        if have['recorder']:
+            self.recorder.close()
+        if have['executor']:
+            self.executor.shutdown()
+        if have['recorder']:
+            self.recorder.destroy_node()
         rclpy.try_shutdown()
 
     def finish(self) -> int:

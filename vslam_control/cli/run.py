@@ -109,19 +109,22 @@ def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
     def on_signal(signum, _frame):
         stop_signal.append(signum)
 
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     if args.netns and args.composed:
         raise ConfigError('--netns', 'needs separate node processes (not --composed)')
+    # Everything taken from here on (the domain lock, the veth link, the signal handlers) is given back in the
+    # finally, also when the parameter file or the link cannot be made: main() runs in-process in the tests.
     lock = DomainLock()
     link = None
-    with tempfile.TemporaryDirectory(prefix='vslam_run_') as tmp:
-        tmpdir = Path(tmp)
-        params = tmpdir / 'params.yaml'
-        (tmpdir / 'reports').mkdir()
-        write_params(scn, args.mode, params, tmpdir / 'reports')
-        profile = tmpdir / 'fastdds_profile.xml'
-        node_envs: dict[str, dict] = {}
-        try:
+    old: dict = {}
+    try:
+        with tempfile.TemporaryDirectory(prefix='vslam_run_') as tmp:
+            tmpdir = Path(tmp)
+            params = tmpdir / 'params.yaml'
+            (tmpdir / 'reports').mkdir()
+            write_params(scn, args.mode, params, tmpdir / 'reports')
+            profile = tmpdir / 'fastdds_profile.xml'
+            node_envs: dict[str, dict] = {}
+            old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
             if args.netns:
                 from vslam_control.cli.netns import VethLink
 
@@ -139,13 +142,12 @@ def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
             return PipelineRun(args, scn, nodes, faults, bag=bag, tmpdir=tmpdir, params=params, env=env,
                                node_envs=node_envs, domain=lock.domain, link=link, stop_signal=stop_signal,
                                isolation=isolation, isolation_note=isolation_note).run()
-        finally:
-            if link is not None:
-                link.close()
-            lock.release()
-            for s, h in old.items():
-                signal.signal(s, h)
-
+    finally:
+        if link is not None:
+            link.close()
+        lock.release()
+        for s, h in old.items():
+            signal.signal(s, h)
 
 if __name__ == '__main__':
     sys.exit(main())
