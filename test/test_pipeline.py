@@ -240,6 +240,40 @@ def test_bad_configuration_exits_2_before_anything_starts(tmp_path):
     assert not bag.exists()
 
 
+_HALF_STARTED = """
+import os, signal, sys
+import rclpy
+from vslam_control.cli import run
+from vslam_control.ros import lifecycle_manager
+
+def refuse(self, name):
+    raise RuntimeError('bring-up refused (test)')
+
+lifecycle_manager.LifecycleManager.bring_up = refuse
+before = signal.getsignal(signal.SIGINT)
+try:
+    run.main(sys.argv[1:])
+except RuntimeError as exc:
+    print('raised', exc)
+children = [p for p in os.listdir('/proc') if p.isdigit() and open(f'/proc/{p}/stat').read().split(') ')[1].split()[1]
+            == str(os.getpid()) and open(f'/proc/{p}/stat').read().split(') ')[1].split()[0] != 'Z']
+print('children', len(children))
+print('handler restored', signal.getsignal(signal.SIGINT) is before)
+print('rclpy ok', rclpy.ok())
+"""
+
+
+def test_a_start_that_fails_half_way_leaves_nothing_running(tmp_path):
+    """The node processes are started, then bringing them up fails: vslam_run stops the processes it started, shuts
+    rclpy down and gives its signal handlers back (main() runs in-process in the tests and the harnesses)."""
+    proc = subprocess.run([sys.executable, '-c', _HALF_STARTED, '--composed', '--duration', '0.3', '--bag',
+                           str(tmp_path / 'bag'), '--no-metrics'], capture_output=True, text=True, timeout=120,
+                          cwd=ROOT)
+    out = proc.stdout.splitlines()
+    assert 'raised bring-up refused (test)' in out, proc.stdout + proc.stderr
+    assert 'children 0' in out and 'handler restored True' in out and 'rclpy ok False' in out, proc.stdout
+
+
 def _children(pid: int) -> dict[int, str]:
     out = {}
     for d in Path('/proc').iterdir():
