@@ -36,7 +36,8 @@ def _nodes(steps: int, out_file: str | None, bus=None):
     from rclpy.parameter import Parameter
 
     from vslam_control.contract import messages as m
-    from vslam_control.ros.node_common import CountedPublisher, topic_qos
+    from vslam_control.ros.local_bus import CountedPublisher
+    from vslam_control.ros.qos import topic_qos
 
     counts: dict[str, int] = {}
     # The pipeline's nodes run with use_sim_time (the ROS convention for a simulation), so each subscribes to
@@ -163,7 +164,7 @@ def _counter():
 
     from vslam_control.contract import messages as m
     from vslam_control.contract.topics import TOPICS
-    from vslam_control.ros.node_common import topic_qos
+    from vslam_control.ros.qos import topic_qos
 
     class Counter(Node):
         def __init__(self):
@@ -181,7 +182,7 @@ def _spin(nodes, done=None, bus=None):
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
 
-    from vslam_control.ros.node_common import spin
+    from vslam_control.ros.spinning import spin
 
     ex = EventsExecutor()
     for n in nodes:
@@ -256,7 +257,7 @@ def main() -> int:
         import rclpy
 
         from vslam_control.contract.topics import TOPICS
-        from vslam_control.ros.node_common import LocalBus
+        from vslam_control.ros.local_bus import LocalBus
 
         rclpy.init(args=[])
         bus = LocalBus({t.publisher for t in TOPICS})        # the ring stands in for all four pipeline nodes

@@ -38,7 +38,7 @@ def flooder(domain: int, rate: float) -> int:
 
     from vslam_control.contract import messages as m
     from vslam_control.contract.topics import BY_NAME
-    from vslam_control.ros.node_common import topic_qos
+    from vslam_control.ros.qos import topic_qos
 
     rclpy.init(domain_id=domain)
     node = Node('flooder')

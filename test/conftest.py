@@ -102,7 +102,7 @@ def ros_env(domain: int, **extra) -> dict:
 
 
 def node_ready_line(name: str) -> str:
-    """What a node process prints on stderr once SIGINT/SIGTERM stop it cleanly (node_common.run_nodes)."""
+    """What a node process prints on stderr once SIGINT/SIGTERM stop it cleanly (spinning.run_nodes)."""
     return f'{name}: ready'
 
 
@@ -197,7 +197,7 @@ def probe(ros_domain):
 
     from vslam_control.contract import messages as m
     from vslam_control.contract.topics import FORWARD_COMMAND_TOPICS, TOPICS
-    from vslam_control.ros.node_common import topic_qos
+    from vslam_control.ros.qos import topic_qos
 
     domain = ros_domain
     ctx = Context()

@@ -145,7 +145,7 @@ def detector_alone(params: Path, *extra):
 
     from vslam_control.cli.run import DomainLock
     from vslam_control.contract import messages as m
-    from vslam_control.ros.node_common import topic_qos
+    from vslam_control.ros.qos import topic_qos
 
     lock = DomainLock()
     ctx = Context()

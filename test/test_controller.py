@@ -337,7 +337,7 @@ def test_controller_status_publishes_the_raw_counter(robot, monkeypatch):
     from vslam_control.contract import messages as m
     from vslam_control.contract.topics import CONTROLLER_STATUS
     from vslam_control.ros.controller_node import ControllerNode
-    from vslam_control.ros.node_common import StepClock
+    from vslam_control.ros.step_clock import StepClock
 
     scn = load_scenario('paper.yaml', ['controller.startup_hold=false'])
     ctl = build_controller(scn, robot, Q0)

@@ -14,8 +14,8 @@ from vslam_control.contract.topics import OBSERVER_STATUS
 from vslam_control.method.dense_observer import expm_dense
 from vslam_control.method.lie import rpy_matrix
 from vslam_control.method.observer import VslamObserver
-from vslam_control.ros.node_common import StepClock
 from vslam_control.ros.observer_node import ObserverNode
+from vslam_control.ros.step_clock import StepClock
 from vslam_control.scenario.components import (
     build_delayed_correction,
     build_landmark_sensor,

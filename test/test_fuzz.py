@@ -14,7 +14,7 @@ it), test_input_drops has it as each node's last case.
 The windows, as the sender knows them. simulator_node (lockstep): the one step it waits for. controller_node
 (lockstep): on all three inputs, the step it computes and up to HOLD_STEPS after it (held until their step); the run
 starts at step K0 (the controller joins there), so the steps before it were never accepted. observer_node
-(realtime): per topic, after the last step accepted, up to a wall-clock bound (node_common.WallBound) that is at
+(realtime): per topic, after the last step accepted, up to a wall-clock bound (input_gate.WallBound) that is at
 least that step + 249 (the bound's 250-step slack, less a rounding) and below FAR for the whole test (asserted);
 stamps in between are never sent. landmark_node (lockstep): the step after the last pose accepted (a pose for every
 step); it reads the pose only on camera steps, once its gate (ledger included) took it, so there a malformed pose

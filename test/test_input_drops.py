@@ -1,5 +1,5 @@
 """One bad input at a time: the node drops it, counts it under exactly its ``topic:reason`` (the first of its checks
-that fails), answers the valid ones, and no other counter moves (node_common.InputGate; the counts are in each
+that fails), answers the valid ones, and no other counter moves (input_gate.InputGate; the counts are in each
 node's status as dropped_messages and drops).
 
 The checks, in order (issue 13): the frame, on topics with a fixed one (wrong_frame); the stamp (negative_stamp, and
@@ -315,7 +315,7 @@ def test_controller_node_counts_each_dropped_input(probe, idx, subtests):
     cases.run('joint states: a negative stamp', f'{js}:negative_stamp', lambda: joints(-MS))
     cases.run('joint states: half a step after the awaited one: off_grid', f'{js}:off_grid',
               lambda: joints(k() + MS // 2))
-    # Lockstep holds inputs up to HOLD steps ahead of the step it computes (node_common.HOLD_STEPS, the topics'
+    # Lockstep holds inputs up to HOLD steps ahead of the step it computes (input_gate.HOLD_STEPS, the topics'
     # history depth): one sent early is taken, so the step's own input, sent later, is in turn a duplicate; only after
     # the hold is a stamp future, and it moves nothing (the stall of issue 13): the awaited input, which counts()
     # sends next, is still taken.

@@ -55,7 +55,7 @@ class Outsider:
 
         from vslam_control.contract import messages
         from vslam_control.contract.topics import BY_NAME
-        from vslam_control.ros.node_common import topic_qos
+        from vslam_control.ros.qos import topic_qos
 
         self.ctx = Context()
         rclpy.init(context=self.ctx, domain_id=domain)

@@ -1,4 +1,4 @@
-"""The pipeline nodes are managed (lifecycle) nodes (issue 15, part 5; node_common.PipelineNode).
+"""The pipeline nodes are managed (lifecycle) nodes (issue 15, part 5; pipeline_node.PipelineNode).
 
 configure validates the parameters and builds the model and publishers, activate makes the subscriptions,
 deactivate stops the inputs (the controller instead answers with its safe torque), cleanup and shutdown release

@@ -1,11 +1,11 @@
-"""In-process hand-off between composed nodes (node_common.LocalBus) and the publishers' reusable messages."""
+"""In-process hand-off between composed nodes (local_bus.LocalBus) and the publishers' reusable messages."""
 
 import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
 
 from vslam_control.contract import messages as m
-from vslam_control.ros.node_common import CountedPublisher, LocalBus
+from vslam_control.ros.local_bus import CountedPublisher, LocalBus
 
 ALL_FOUR = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node')
 
@@ -119,7 +119,8 @@ def test_realtime_reporting_is_put_off_in_order_and_lockstep_reporting_is_not():
     order it was put off; lockstep work runs at once (a lockstep step must not depend on the loop being idle)."""
     from types import SimpleNamespace
 
-    from vslam_control.ros.node_common import SLACK, PipelineNode, run_slack
+    from vslam_control.ros.pipeline_node import PipelineNode
+    from vslam_control.ros.pipeline_outputs import SLACK, run_slack
 
     SLACK.clear()
     ran: list = []

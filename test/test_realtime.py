@@ -92,7 +92,7 @@ def test_wall_bound_lets_fresh_states_through_behind_an_old_first_one():
     """The first message a realtime node gets is often an old one (the transient-local history a late subscriber is
     sent first). For the first 2 s the bound allows 2 s beyond the best lag seen, so the fresh states behind it are
     taken; afterwards the normal 0.25 s slack holds; a stamp hours ahead is refused throughout."""
-    from vslam_control.ros.node_common import WallBound
+    from vslam_control.ros.input_gate import WallBound
 
     dt = 1e-3
     t = [100.0]

@@ -296,7 +296,7 @@ def test_the_recorder_publishes_the_derived_topics_live_where_their_types_exist(
 
     from vslam_control.contract.topics import BY_NAME, TOPICS
     from vslam_control.recording.visualization import DerivedTopics
-    from vslam_control.ros.node_common import qos_profile
+    from vslam_control.ros.qos import qos_profile
     from vslam_control.ros.recorder import BagRecorder, _message_class
     from vslam_control.scenario.schema import load_scenario
 
@@ -460,7 +460,7 @@ def test_vslam_viz_publishes_the_derived_topics_of_a_launched_pipeline(ros_domai
 
     from vslam_control.contract import messages as m
     from vslam_control.contract.topics import BY_NAME
-    from vslam_control.ros.node_common import qos_profile
+    from vslam_control.ros.qos import qos_profile
 
     exe = Path(sys.executable).parent / 'vslam_viz'
     if not exe.exists():

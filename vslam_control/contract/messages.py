@@ -78,7 +78,7 @@ def fill_pose(pose, R: np.ndarray, p: np.ndarray) -> None:
 
 def make_pose_stamped(ns: int, frame_id: str, R: np.ndarray, p: np.ndarray, into=None):
     """A PoseStamped; ``into`` is filled instead of a new one (a publisher's reusable message, see
-    node_common.CountedPublisher.message: building the nested message objects costs more than filling them)."""
+    local_bus.CountedPublisher.message: building the nested message objects costs more than filling them)."""
     if into is None:
         from geometry_msgs.msg import PoseStamped
         into = PoseStamped()
@@ -376,7 +376,7 @@ def status_values(msg, name: str) -> dict[str, str] | None:
 
 
 def parse_drops(text: str) -> dict[str, int]:
-    """A status's ``drops`` value ('topic:reason=n;...', node_common.InputGate.summary) as a dict."""
+    """A status's ``drops`` value ('topic:reason=n;...', input_gate.InputGate.summary) as a dict."""
     out: dict[str, int] = {}
     for item in filter(None, (text or '').split(';')):
         key, _, n = item.rpartition('=')

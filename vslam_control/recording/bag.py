@@ -205,7 +205,7 @@ def _command_interface(params: Mapping, custom: Mapping, counts: Mapping[str, in
 
 
 def _step_ns(params: Mapping) -> int | None:
-    """The control step in ns as the nodes compute it (node_common.StepClock), None if the rate is not given."""
+    """The control step in ns as the nodes compute it (step_clock.StepClock), None if the rate is not given."""
     rate = params.get('control_rate_hz')
     if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         return None

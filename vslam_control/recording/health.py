@@ -44,7 +44,7 @@ PERIOD_S = 1.0
 DEAD_RECKONING_WARN_S = 0.1
 #: how far past a due report the simulated clock must be, with no status meanwhile, for an idle report
 IDLE_AFTER_S = 0.5
-#: the key of the intrusion reports (node_common.PipelineNode._on_intrusion); never in a heartbeat
+#: the key of the intrusion reports (pipeline_inputs.PipelineInputs._on_intrusion); never in a heartbeat
 INTRUSION_KEY = 'intrusion_kind'
 
 

@@ -51,7 +51,7 @@ class Outsider:
         from rclpy.context import Context
         from rclpy.node import Node
 
-        from vslam_control.ros.node_common import topic_qos
+        from vslam_control.ros.qos import topic_qos
 
         unknown = [k for k in kinds if k not in KINDS]
         if unknown:
@@ -71,7 +71,7 @@ class Outsider:
         self.sent: dict[str, dict[str, int]] = {t: {} for t in topics}
 
     def create_publishers(self) -> None:
-        from vslam_control.ros.node_common import topic_qos
+        from vslam_control.ros.qos import topic_qos
 
         self.pubs = {t: self.node.create_publisher(m.msg_class(BY_NAME[t].msgtype.rsplit('/', 1)[-1]), t,
                                                    topic_qos(t)) for t in self.topics}

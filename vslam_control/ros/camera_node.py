@@ -12,7 +12,8 @@ from __future__ import annotations
 import sys
 
 from vslam_control.contract import messages as m
-from vslam_control.ros.node_common import FrameSensorNode, run_node
+from vslam_control.ros.frame_sensor import FrameSensorNode
+from vslam_control.ros.spinning import run_node
 from vslam_control.scenario.components import build_simulated_camera
 
 

@@ -14,9 +14,9 @@ from vslam_control.ros.camera_node import CameraNode
 from vslam_control.ros.controller_node import ControllerNode
 from vslam_control.ros.landmark_node import LandmarkNode
 from vslam_control.ros.marker_detector_node import MarkerDetectorNode
-from vslam_control.ros.node_common import run_nodes
 from vslam_control.ros.observer_node import ObserverNode
 from vslam_control.ros.simulator_node import SimulatorNode
+from vslam_control.ros.spinning import run_nodes
 
 SENSOR_NODES = {'ideal': [LandmarkNode], 'camera': [CameraNode, MarkerDetectorNode]}
 

@@ -21,8 +21,11 @@ import numpy as np
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import COMMAND_TOPIC, CONTROLLER_STATUS, OBSERVER_STATUS
 from vslam_control.method.command_delay import DelayCompensator, StampClock
+from vslam_control.ros.input_gate import HOLD_STEPS, WallBound, digest
 from vslam_control.ros.intrusion import CONFLICT, Intrusion
-from vslam_control.ros.node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
+from vslam_control.ros.pipeline_node import PipelineNode
+from vslam_control.ros.spinning import run_node
+from vslam_control.ros.step_clock import StepClock
 from vslam_control.scenario.components import (
     build_controller,
     build_measurement_delay,

@@ -4,8 +4,8 @@ activate, for each node by name (``/<node>/change_state``, lifecycle_msgs/srv/Ch
 Non-blocking: :meth:`LifecycleManager.poll` advances every node one stage when its service or its answer is there,
 so vslam_run's loop keeps recording and supervising while the nodes come up (a restarted node is brought up the
 same way, mid-run). A ChangeState answer carries only ``success``; the reason a node gives for a failed configure
-is its own log line ``configure failed: <reason>`` (node_common.PipelineNode.on_configure), which the caller reads
-from the node's log.
+is its own log line ``configure failed: <reason>`` (pipeline_lifecycle.PipelineLifecycle.on_configure), which the
+caller reads from the node's log.
 """
 
 from __future__ import annotations

@@ -28,7 +28,10 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import DETECTOR_STATUS
 from vslam_control.perception.detector import ImageError, MarkerDetector
-from vslam_control.ros.node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, run_node
+from vslam_control.ros.input_gate import HOLD_STEPS, WallBound
+from vslam_control.ros.pipeline_node import PipelineNode
+from vslam_control.ros.spinning import run_node
+from vslam_control.ros.step_clock import StepClock
 from vslam_control.scenario.components import build_marker_detector
 
 HELD_IMAGES = 10          # images kept while no camera_info has arrived yet

@@ -20,7 +20,10 @@ import numpy as np
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import OBSERVER_STATUS
 from vslam_control.errors import ConfigError
-from vslam_control.ros.node_common import HOLD_STEPS, PipelineNode, StepClock, WallBound, digest, run_node
+from vslam_control.ros.input_gate import HOLD_STEPS, WallBound, digest
+from vslam_control.ros.pipeline_node import PipelineNode
+from vslam_control.ros.spinning import run_node
+from vslam_control.ros.step_clock import StepClock
 from vslam_control.scenario.components import build_delayed_correction, build_measurement_delay, build_observer
 
 # Physically implausible inputs are dropped before they reach the filter state (a 1e300 twist is finite but

@@ -24,7 +24,7 @@ from rclpy.node import Node
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import Topic
 from vslam_control.recording.bag import BagWriter
-from vslam_control.ros.node_common import qos_profile
+from vslam_control.ros.qos import qos_profile
 
 
 class BagRecorder(Node):

@@ -26,7 +26,11 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import COMMAND_TOPIC, SIMULATOR_STATUS, topics_for
 from vslam_control.method.controller import safe_hold_torque
-from vslam_control.ros.node_common import PipelineNode, StepClock, digest, request_stop, run_node, run_slack
+from vslam_control.ros.input_gate import digest
+from vslam_control.ros.pipeline_node import PipelineNode
+from vslam_control.ros.pipeline_outputs import run_slack
+from vslam_control.ros.spinning import request_stop, run_node
+from vslam_control.ros.step_clock import StepClock
 from vslam_control.scenario.components import build_robot, build_simulator, command_order
 
 TICK_HISTORY = 100_000     # realtime ticks kept for the final percentiles (100 s at 1 kHz, 1.6 MB)

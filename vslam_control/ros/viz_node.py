@@ -20,8 +20,9 @@ from vslam_control.contract import messages as m
 from vslam_control.contract.topics import BY_NAME
 from vslam_control.errors import ConfigError
 from vslam_control.recording.visualization import DerivedTopics
-from vslam_control.ros.node_common import qos_profile, run_node
+from vslam_control.ros.qos import qos_profile
 from vslam_control.ros.recorder import _message_class
+from vslam_control.ros.spinning import run_node
 from vslam_control.scenario.schema import load_scenario
 
 

@@ -1,0 +1,72 @@
+"""The inputs of a pipeline node (PipelineNode): its subscriptions (over DDS, or on the in-process bus; made on
+activate), the per-message source check, and what an intrusion on them does."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile
+
+from vslam_control.contract import messages as m
+from vslam_control.ros.intrusion import Intrusion
+from vslam_control.ros.qos import topic_qos
+
+
+class PipelineInputs:
+    """PipelineNode's inputs: subscribe, watch, source_ok, the input-hygiene status and the intrusion report."""
+
+    def subscribe(self, msg_type, topic: str, callback: Callable, latest_only: bool = False) -> None:
+        """Subscribe with the topic's QoS, in-process if its publisher is composed with this node: at once while
+        active, else when the node is activated (configure only notes it).
+
+        ``latest_only``: keep only the newest unread message (depth 1, RELIABLE, volatile; compatible with the
+        topic's publisher), for realtime inputs where an older sample behind a newer one is worthless.
+        """
+        self._sub_specs.append((msg_type, topic, callback, latest_only))
+        if self.active:
+            self._make_subscription(msg_type, topic, callback, latest_only)
+
+    def _make_subscription(self, msg_type, topic: str, callback: Callable, latest_only: bool) -> None:
+        if self.bus is not None and self.bus.carries(topic):
+            self.bus.subscribe(topic, callback)
+            self._subs.append((topic, None, callback))
+            return
+        qos = topic_qos(topic)
+        if latest_only:
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=qos.reliability,
+                             durability=DurabilityPolicy.VOLATILE)
+        sub = self.create_subscription(msg_type, topic, callback, qos)
+        self._subs.append((topic, sub, callback))
+        self.watch(topic, sub)
+
+    def watch(self, topic: str, subscription) -> None:
+        """Check the publishers of ``subscription`` (an input on the table's ``topic``) on every message."""
+        if self.guard is not None:
+            self.guard.watch(topic, subscription)
+
+    def _on_intrusion(self, intrusion: Intrusion) -> None:
+        """Latched: logged with topic and node, counted, /diagnostics ERROR, then the node's own reaction."""
+        self.get_logger().error(f'intrusion: {intrusion.describe()}')
+        vals = {'intrusion_kind': intrusion.kind, 'topic': intrusion.topic, 'publisher': intrusion.publisher,
+                'detail': intrusion.detail, 'intrusions': len(self.guard.intrusions) if self.guard else 1}
+        self.pub_diagnostics.publish(m.make_status(self.gate.dt_ns * max(self.gate.last_k, 0), self.get_name(),
+                                                   vals, level=2, message='intrusion: ' + intrusion.describe()))
+        self.intruded(intrusion)
+
+    def intruded(self, intrusion: Intrusion) -> None:
+        """The node's reaction to an intrusion on its inputs (default: none beyond the report)."""
+
+    @property
+    def intrusions(self) -> int:
+        return len(self.guard.intrusions) if self.guard is not None else 0
+
+    def input_status(self) -> dict:
+        """The input-hygiene fields of every node's status: drops by reason and intrusions."""
+        return {'dropped_messages': self.gate.total, 'drops': self.gate.summary(), 'intrusions': self.intrusions}
+
+    def source_ok(self, topic: str) -> bool:
+        """The per-message source check (one publisher on the subscription, or the lockstep step checks)."""
+        if self.guard is None or self.guard.source_ok(topic):
+            return True
+        return self.gate.drop(topic, 'untrusted_source', 'more than one publisher: the message cannot be '
+                              'attributed')
