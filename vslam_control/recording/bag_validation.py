@@ -54,7 +54,7 @@ AHEAD_OF_CLOCK_STEPS = 5000
 
 
 def _step_ns(params: Mapping) -> int | None:
-    """The control step in ns as the nodes compute it (node_common.StepClock), None if the rate is not given."""
+    """The control step in ns as the nodes compute it (ros/step_clock.StepClock), None if the rate is not given."""
     rate = params.get('control_rate_hz')
     if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         return None
