@@ -20,7 +20,7 @@ from vslam_control.contract.messages import parse_float, parse_floats
 from vslam_control.errors import ConfigError, first_line
 from vslam_control.recording.bag_reader import bag_metadata, read_streams, scrub
 from vslam_control.recording.bag_repair import rebuild_bag, single_mcap
-from vslam_control.recording.bag_validation import int_or_none, reasons_text
+from vslam_control.recording.bag_validation import Streams, int_or_none, reasons_text
 from vslam_control.recording.bag_writer import SCENARIO_KEY
 from vslam_control.recording.metrics import RunLog
 
@@ -122,33 +122,9 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     ConfigError (one line, naming the bag as given) for a path that is not a bag, missing topics, or a required topic
     without a single valid message.
     """
-    import tempfile
-
     shown = os.fspath(bag_dir)
     bag = Path(bag_dir)
-    params = _run_params(bag) if bag.is_dir() else {}
-    recovered = None
-    with tempfile.TemporaryDirectory(prefix='vslam_replay_') as tmp:
-        damaged = single_mcap(bag) is not None and not (bag / 'metadata.yaml').is_file()
-        if not damaged:
-            try:
-                streams, counts, types = read_streams(bag, shown=shown, params=params)
-            except ConfigError as exc:
-                if 'lacks topics' in exc.message or 'wrong type' in exc.message or single_mcap(bag) is None:
-                    raise
-                damaged = True
-        if damaged:
-            # No metadata (recorder killed) or an unreadable file: read what the MCAP file still holds.
-            mcap_path = single_mcap(bag)
-            copy = Path(tmp) / 'recovered'
-            try:
-                recovered = rebuild_bag(mcap_path, copy)
-            except (ConfigError, KeyError, ValueError, OSError) as exc:
-                detail = scrub(first_line(exc), copy, shown)
-                raise ConfigError('bag', f'{shown}: cannot recover {mcap_path.name}: {detail}') from None
-            if recovered['messages'] == 0:
-                raise ConfigError('bag', f'{shown}: nothing readable in {mcap_path.name}')
-            streams, counts, types = read_streams(copy, shown=shown, params=params)
+    streams, counts, types, recovered = _validated_streams(bag, shown)
     empty = [name for name in streams.required if not streams.kept[name]]
     if empty:
         raise ConfigError('bag', f'{shown}: no valid message left on ' + '; '.join(
@@ -181,29 +157,11 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     held = {k: int(np.count_nonzero(stamps[k][v] != t_ns)) for k, v in idx.items()}
     t = t_ns / 1e9
 
-    # Observer potential: at the sample with the status stamp (or the latest earlier one), NaN elsewhere.
     obs = streams.status('/vslam/status')
-    obs_ns = np.array([ns for ns, _ in obs], dtype=np.int64)
-    obs_u = np.array([parse_float(v or '') for v in _status_column(obs, 'potential')], dtype=float)
-    observer_potential = np.full(len(t_ns), math.nan)
-    at = _hold_index(t_ns, obs_ns)
-    ok = (at >= 0) & (obs_ns <= t_ns[-1])           # statuses before the first or after the last sample are dropped
-    observer_potential[at[ok]] = obs_u[ok]            # ascending stamps: the last status of a sample wins
-
-    # Controller potential and everything else of the controller status: last message at or before each sample.
     ctl = streams.status('/controller/status')
-    ctl_ns = np.array([ns for ns, _ in ctl], dtype=np.int64)
-    ctl_u = np.array([parse_float(v or '') for v in _status_column(ctl, 'potential')], dtype=float)
-    controller_potential = np.full(len(t_ns), math.nan)
-    if ctl:
-        ci = _hold_index(ctl_ns, t_ns)
-        controller_potential[ci >= 0] = ctl_u[ci[ci >= 0]]
-
-    window_text = (_last_value(ctl, 'window_start_s'), _last_value(ctl, 'window_end_s'))
-    window = (parse_float(window_text[0] or ''), parse_float(window_text[1] or ''))
-    if not all(math.isfinite(w) for w in window) or window[0] > window[1]:
-        warnings.append(f'controller status has no valid window ({window_text}); using the whole run')
-        window = (float(t[0]), float(t[-1]))
+    observer_potential = _observer_potential(obs, t_ns)
+    controller_potential = _controller_potential(ctl, t_ns)
+    window = _square_window(ctl, t, warnings)
 
     tau_max = _effort_limits(ctl, names, warnings, shown, cmd)
     hold = [parse_float(v) for v in _status_column(ctl, 'hold_release_time_s') if v is not None]
@@ -258,6 +216,65 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     if foreign is not None:
         info['foreign_publishers'] = foreign
     return log, info
+
+
+def _validated_streams(bag: Path, shown: str) -> tuple[Streams, dict, dict, dict | None]:
+    """The bag's validated streams, message counts and types; from what its MCAP file still holds when the bag is
+    damaged (no metadata: the recorder was killed; or an unreadable file), with what was recovered (else None)."""
+    import tempfile
+
+    params = _run_params(bag) if bag.is_dir() else {}
+    with tempfile.TemporaryDirectory(prefix='vslam_replay_') as tmp:
+        damaged = single_mcap(bag) is not None and not (bag / 'metadata.yaml').is_file()
+        if not damaged:
+            try:
+                return (*read_streams(bag, shown=shown, params=params), None)
+            except ConfigError as exc:
+                if 'lacks topics' in exc.message or 'wrong type' in exc.message or single_mcap(bag) is None:
+                    raise
+        mcap_path = single_mcap(bag)
+        copy = Path(tmp) / 'recovered'
+        try:
+            recovered = rebuild_bag(mcap_path, copy)
+        except (ConfigError, KeyError, ValueError, OSError) as exc:
+            detail = scrub(first_line(exc), copy, shown)
+            raise ConfigError('bag', f'{shown}: cannot recover {mcap_path.name}: {detail}') from None
+        if recovered['messages'] == 0:
+            raise ConfigError('bag', f'{shown}: nothing readable in {mcap_path.name}')
+        return (*read_streams(copy, shown=shown, params=params), recovered)
+
+
+def _observer_potential(obs: list[tuple[int, dict[str, str]]], t_ns: np.ndarray) -> np.ndarray:
+    """At the sample with the status stamp (or the latest earlier one), NaN elsewhere: the observer reports on
+    camera frames only."""
+    obs_ns = np.array([ns for ns, _ in obs], dtype=np.int64)
+    obs_u = np.array([parse_float(v or '') for v in _status_column(obs, 'potential')], dtype=float)
+    potential = np.full(len(t_ns), math.nan)
+    at = _hold_index(t_ns, obs_ns)
+    ok = (at >= 0) & (obs_ns <= t_ns[-1])           # statuses before the first or after the last sample are dropped
+    potential[at[ok]] = obs_u[ok]                     # ascending stamps: the last status of a sample wins
+    return potential
+
+
+def _controller_potential(ctl: list[tuple[int, dict[str, str]]], t_ns: np.ndarray) -> np.ndarray:
+    """The last controller status at or before each sample (NaN before the first)."""
+    ctl_ns = np.array([ns for ns, _ in ctl], dtype=np.int64)
+    ctl_u = np.array([parse_float(v or '') for v in _status_column(ctl, 'potential')], dtype=float)
+    potential = np.full(len(t_ns), math.nan)
+    if ctl:
+        ci = _hold_index(ctl_ns, t_ns)
+        potential[ci >= 0] = ctl_u[ci[ci >= 0]]
+    return potential
+
+
+def _square_window(ctl: list[tuple[int, dict[str, str]]], t: np.ndarray, warnings: list[str]) -> tuple[float, float]:
+    """The square's time window as the controller reported it; the whole run (and a warning) if it did not."""
+    window_text = (_last_value(ctl, 'window_start_s'), _last_value(ctl, 'window_end_s'))
+    window = (parse_float(window_text[0] or ''), parse_float(window_text[1] or ''))
+    if not all(math.isfinite(w) for w in window) or window[0] > window[1]:
+        warnings.append(f'controller status has no valid window ({window_text}); using the whole run')
+        window = (float(t[0]), float(t[-1]))
+    return window
 
 
 def _effort_limits(ctl: list[tuple[int, dict[str, str]]], names: list[str], warnings: list[str],
