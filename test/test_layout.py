@@ -194,3 +194,57 @@ def test_module_sizes():
         if n > 600:
             doc = ast.get_docstring(ast.parse(path.read_text())) or ''
             assert 'over 600 lines' in doc, f'{path.relative_to(ROOT)}: {n} lines and no reason in its docstring'
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one node (Tarjan): each holds an import circle."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in list(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def import_graph(found: list[Import], rules: dict[str, set[str]] | None = None) -> dict[str, set[str]]:
+    """Module → modules it imports; with ``rules``, between the rows of the rules table (parts and single modules)."""
+    def node(rel: str) -> str:
+        return rel if rules is None or rel in rules else part_of(rel)
+    graph: dict[str, set[str]] = {}
+    for imp in found:
+        if imp.target.endswith('.py') and imp.target != '__init__.py':
+            a, b = node(imp.module), node(imp.target)
+            if a != b:
+                graph.setdefault(a, set()).add(b)
+    return graph
+
+
+def test_no_import_circle(found):
+    """No circle between modules (lazy imports inside functions count: they only hide a circle), nor between the
+    rows of the rules table."""
+    assert _cycles(import_graph(found)) == []
+    assert _cycles(import_graph(found, readme_rules())) == []
+    circle = imports_of('world/plant.py', 'from vslam_control.scenario.components import build_robot')
+    assert _cycles(import_graph(found + circle, readme_rules())), 'the circle check misses a circle'
