@@ -31,9 +31,9 @@ def vslam_run(*args, timeout=240):
     return subprocess.run([*RUN, *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
-def assert_matches_offline(bag: Path, duration: float, tol: float = 1e-9):
+def assert_matches_offline(bag: Path, duration: float, tol: float = 1e-9, overrides: tuple[str, ...] = ()):
     log, info = read_run_log(bag)
-    off = run_closed_loop(load_scenario('paper.yaml', [f'simulator.duration_s={duration}'])).log
+    off = run_closed_loop(load_scenario('paper.yaml', [f'simulator.duration_s={duration}', *overrides])).log
     n = len(off.t)
     assert len(log.t) == n, info['message_counts']
     for f in ('t', 'p_true', 'R_true', 'p_hat', 'R_hat', 'p_des', 'R_des', 'tau'):
@@ -99,6 +99,19 @@ def test_replay_writes_metrics_and_figures(composed_bag, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert (out / 'metrics.json').is_file() and (out / 'timeseries.csv').is_file()
     assert len(list(out.glob('fig*.png'))) == 5
+
+
+def test_lockstep_with_the_twist_from_the_joint_states_reproduces_the_offline_loop(tmp_path):
+    """``twist_source: joint_states``: the observer takes J(q)q̇ of /joint_states (a biased velocity sensor on
+    /ee_twist is read by nobody), and the composed lockstep loop still equals the offline loop run so, to 1e-9."""
+    overrides = ('twist_source=joint_states', 'simulator_node.twist_bias_linear=[0.02,0,0]')
+    bag = tmp_path / 'joints'
+    proc = vslam_run('--composed', '--duration', '1.0', '--bag', str(bag), '--no-metrics',
+                     *[a for o in overrides for a in ('--set', o)])
+    assert proc.returncode == 0, proc.stderr
+    log, info = assert_matches_offline(bag, 1.0, overrides=overrides)
+    with_bias_read = run_closed_loop(load_scenario('paper.yaml', ['simulator.duration_s=1.0', overrides[1]])).log
+    assert np.max(np.abs(log.p_hat - with_bias_read.p_hat)) > 1e-4      # the twist did not come from /ee_twist
 
 
 def test_lockstep_separate_processes_reproduce_the_offline_loop(tmp_path):

@@ -22,7 +22,8 @@ class IntrusionMonitor:
         self.grace_s = float(scn.value(SHARED, 'duplicate_publisher_grace_s'))
         trusted = trusted_publishers(scn)
         allowed = {t.name: frozenset('/' + n for n in allowed_publishers(t, sensor)) | trusted.get(t.name, frozenset())
-                   for t in topics_for(sensor, scn.value(SHARED, 'command_interface'))}
+                   for t in topics_for(sensor, scn.value(SHARED, 'command_interface'),
+                                       scn.value(SHARED, 'twist_source'))}
         self.sim_time_s = sim_time_s
         self.found: list[str] = []                        # one line per intrusion, in the order seen
         self.first_seen_s: dict[tuple[str, str], float] = {}

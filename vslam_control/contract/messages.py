@@ -166,6 +166,20 @@ def joint_vector(msg, field: str, names: list[str], ignore_extra: bool = False, 
     return out
 
 
+def joint_state_arrays(msg, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """q and q̇ of a JointState in the order of ``names``, as every reader of /joint_states takes them.
+
+    By name, in any order; joints the model does not have are ignored (joint_state_broadcaster publishes every joint
+    of the hardware, e.g. a gripper's fingers), a missing one makes the state malformed. The effort is not used, but
+    a state with a bad one is bad; NaN there is "not reported" (joint_state_broadcaster's value for a joint without an
+    effort state interface). Raises MessageError."""
+    q = joint_vector(msg, 'position', names, ignore_extra=True)
+    dq = joint_vector(msg, 'velocity', names, ignore_extra=True)
+    if len(msg.effort):
+        joint_vector(msg, 'effort', names, ignore_extra=True, nan_ok=True)
+    return q, dq
+
+
 def command_vector(msg, order: np.ndarray) -> np.ndarray:
     """A std_msgs/Float64MultiArray command (one value per joint in the order of /**.joints) in model order:
     ``order[i]`` is the model index of the array's i-th joint. The layout is not read (forward_command_controller

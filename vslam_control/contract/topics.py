@@ -5,7 +5,7 @@ Plain data (no rclpy), so the recorder, the replay and the tests read the same t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 @dataclass(frozen=True)
@@ -99,6 +99,9 @@ SENSOR_NODES = {'ideal': ('landmark_node',), 'camera': ('camera_node', 'marker_d
 # The same QoS as the step topics (a reliable, volatile subscriber, which is what forward_command_controller
 # creates, matches it).
 COMMAND_INTERFACES = ('joint_state', 'forward_command')
+#: Where the observer takes the camera's body twist from: the simulator's velocity sensor (/ee_twist), or J(q)q̇ of
+#: the joint states (an arm has encoders, rarely an end-effector velocity sensor).
+TWIST_SOURCES = ('ee_twist', 'joint_states')
 FORWARD_COMMAND_TOPICS: tuple[Topic, ...] = (
     Topic('/effort_controller/commands', 'std_msgs/msg/Float64MultiArray', 'controller_node', ('simulator_node',),
           DATA, 'effort per joint in the order of /**.joints, no stamp (ros2_control forward_command_controller)'),
@@ -107,9 +110,22 @@ FORWARD_COMMAND_TOPICS: tuple[Topic, ...] = (
 COMMAND_TOPIC = {'joint_state': '/effort_command', 'forward_command': '/effort_controller/commands'}
 
 
-def topics_for(sensor: str, command_interface: str = 'joint_state') -> tuple[Topic, ...]:
-    """The topic table of a pipeline whose landmark sensor is ``sensor`` (ideal or camera) and whose torques go out
-    through ``command_interface`` (joint_state: /effort_command; forward_command: /effort_controller/commands)."""
+def topics_for(sensor: str, command_interface: str = 'joint_state',
+               twist_source: str = 'ee_twist') -> tuple[Topic, ...]:
+    """The topic table of a pipeline whose landmark sensor is ``sensor`` (ideal or camera), whose torques go out
+    through ``command_interface`` (joint_state: /effort_command; forward_command: /effort_controller/commands) and
+    whose observer takes its twist from ``twist_source`` (ee_twist, or joint_states: /joint_states has the observer
+    as a second subscriber and /ee_twist none)."""
+    if twist_source not in TWIST_SOURCES:
+        raise ValueError(f"unknown twist source '{twist_source}' ({' or '.join(TWIST_SOURCES)})")
+    table = _for_sensor_and_interface(sensor, command_interface)
+    if twist_source == 'ee_twist':
+        return table
+    readers = {'/joint_states': ('controller_node', 'observer_node'), '/ee_twist': ()}
+    return tuple(replace(t, subscribers=readers[t.name]) if t.name in readers else t for t in table)
+
+
+def _for_sensor_and_interface(sensor: str, command_interface: str) -> tuple[Topic, ...]:
     if sensor == 'ideal':
         table = TOPICS
     elif sensor == 'camera':

@@ -137,15 +137,8 @@ class ControllerNode(PipelineNode):
         lo, hi = self._window(self.k_next - 1)
         if not gate.admit(topic, k, lo, hi):
             return
-        # By name, in any order; joints the model does not have are ignored (joint_state_broadcaster publishes every
-        # joint of the hardware, e.g. a gripper's fingers), a missing one makes the state malformed.
         try:
-            q = m.joint_vector(msg, 'position', self.names, ignore_extra=True)
-            dq = m.joint_vector(msg, 'velocity', self.names, ignore_extra=True)
-            if len(msg.effort):
-                # not used, but a state with a bad one is bad; NaN is "not reported" (joint_state_broadcaster's
-                # value for a joint without an effort state interface)
-                m.joint_vector(msg, 'effort', self.names, ignore_extra=True, nan_ok=True)
+            q, dq = m.joint_state_arrays(msg, self.names)
         except m.MessageError as exc:
             return gate.drop(topic, 'malformed', str(exc))
         if not gate.accept(topic, k, lo, hi, digest(q, dq)):

@@ -1,7 +1,8 @@
 """observer_node: the hybrid VSLAM observer on SLAM_n(3) as a node.
 
-Input: /ee_twist (every control step) and /landmarks (camera steps). Output: /vslam/pose every step,
-/vslam/status on camera frames, /vslam/map at a lower rate.
+Input: the camera's body twist every control step, from /ee_twist or (``/**.twist_source: joint_states``, what a
+real arm has) as J(q)q̇ of /joint_states through the robot model, the same code the controller runs; /landmarks
+(camera steps). Output: /vslam/pose every step, /vslam/status on camera frames, /vslam/map at a lower rate.
 
 lockstep: step k is processed once its twist and every frame delivered at step k have arrived (on camera steps,
 that step's frame; with injected latency, the frames the shared schedule delivers then): correct with the frames,
@@ -24,7 +25,12 @@ from vslam_control.ros.input_gate import HOLD_STEPS, WallBound, digest
 from vslam_control.ros.pipeline_node import PipelineNode
 from vslam_control.ros.spinning import run_node
 from vslam_control.ros.step_clock import StepClock
-from vslam_control.scenario.components import build_delayed_correction, build_measurement_delay, build_observer
+from vslam_control.scenario.components import (
+    build_delayed_correction,
+    build_measurement_delay,
+    build_observer,
+    build_robot,
+)
 
 # Physically implausible inputs are dropped before they reach the filter state (a 1e300 twist is finite but
 # would overflow the state to Inf).
@@ -65,7 +71,13 @@ class ObserverNode(PipelineNode):
         self.pub_pose = self.counted_publisher(m.msg_class('PoseStamped'), '/vslam/pose')
         self.pub_map = self.counted_publisher(m.msg_class('PointCloud2'), '/vslam/map')
         self.pub_status = self.counted_publisher(m.msg_class('DiagnosticArray'), '/vslam/status')
-        self.subscribe(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist)
+        self.twist_topic = '/joint_states' if shared['twist_source'] == 'joint_states' else '/ee_twist'
+        if self.twist_topic == '/joint_states':
+            self.robot = build_robot(self.scn)
+            self.joint_names = list(self.robot.joint_names)
+            self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_twist)
+        else:
+            self.subscribe(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist)
         self.subscribe(m.msg_class('PointCloud2'), '/landmarks', self._on_landmarks)
 
     def apply_scenario(self, scn, changed) -> None:
@@ -74,9 +86,19 @@ class ObserverNode(PipelineNode):
         self.observer.reconfigure(estimator_config(scn))
 
     # ------------------------------------------------------------------ inputs
+    def twist_of(self, msg) -> np.ndarray:
+        """The camera frame's body twist [ω; v] of a twist message (/ee_twist) or a joint state (/joint_states:
+        J(q)q̇ by the robot model's kinematics, as the controller and the simulator compute it). Raises
+        MessageError."""
+        if self.twist_topic == '/ee_twist':
+            return m.twist_to_array(msg.twist)
+        q, dq = m.joint_state_arrays(msg, self.joint_names)
+        return self.robot.kinematics(q, dq).z
+
     def _on_twist(self, msg) -> None:
-        topic, gate = '/ee_twist', self.gate
-        k = gate.step_of(topic, msg.header, self.camera_frame)
+        topic, gate = self.twist_topic, self.gate
+        # a twist is given in the camera frame; a joint state has no frame of its own (joint_state_broadcaster)
+        k = gate.step_of(topic, msg.header, self.camera_frame if topic == '/ee_twist' else None)
         if k is None or not self.source_ok(topic):
             return
         # lockstep: the step being processed and, held, up to HOLD_STEPS after it (any before the first twist);
@@ -86,7 +108,7 @@ class ObserverNode(PipelineNode):
         if not gate.admit(topic, k, lo, hi):
             return
         try:
-            z = m.twist_to_array(msg.twist)
+            z = self.twist_of(msg)
         except m.MessageError as exc:
             return gate.drop(topic, 'malformed', str(exc))
         if max(map(abs, z.tolist())) > MAX_RATE:

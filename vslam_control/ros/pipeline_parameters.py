@@ -42,7 +42,8 @@ class PipelineParameters:
         namespace = self.get_namespace()
         allowed = {t.name: frozenset(fqn(namespace, n) for n in allowed_publishers(t, sensor))
                    | trusted.get(t.name, frozenset())
-                   for t in topics_for(sensor, shared['command_interface']) if self.NODE_NAME in t.subscribers}
+                   for t in topics_for(sensor, shared['command_interface'], shared['twist_source'])
+                   if self.NODE_NAME in t.subscribers}
         self.guard = guard = SourceGuard(self, allowed, shared['duplicate_publisher_grace_s'], self._on_intrusion,
                                          realtime=mode == 'realtime', enabled=shared['intrusion_detection'])
         self.gate.epoch = guard.epoch_of

@@ -120,7 +120,8 @@ class SimulatorNode(PipelineNode):
         """Start only when every pipeline topic has its publisher and its subscribers (and the recorders)."""
         extra = int(self.get_parameter('expected_recorders').value)
         missing = []
-        for t in topics_for(self.scn.value('/**', 'sensor'), self.command_interface):
+        shared = self.scn.sections['/**']
+        for t in topics_for(shared['sensor'], self.command_interface, shared['twist_source']):
             subs = len(t.subscribers) + extra
             have = self.subscriber_count(t.name)
             if have < subs:

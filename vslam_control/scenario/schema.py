@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from vslam_control.contract.topics import COMMAND_INTERFACES
+from vslam_control.contract.topics import COMMAND_INTERFACES, TWIST_SOURCES
 from vslam_control.errors import ConfigError
 
 SHARED = '/**'
@@ -116,6 +116,10 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            'stamped with the state they answer; forward_command: std_msgs/Float64MultiArray on '
            "/effort_controller/commands in the order of joints, what ros2_control's forward_command_controller "
            'reads (no stamp)', choices=COMMAND_INTERFACES),
+        _p('twist_source', 'str', 'ee_twist', "where the observer takes the camera frame's body twist from: "
+           'ee_twist: the velocity sensor on /ee_twist (the simulator has one; its noise and bias apply); '
+           'joint_states: J(q)q̇ of /joint_states through the robot model, the same code as the controller (a real '
+           'arm: no /ee_twist needed)', choices=TWIST_SOURCES),
         _p('joints', 'str[]', [], 'the actuated joints in the order of the forward_command array (the joints of the '
            "forward_command_controller in controllers.yaml): every joint of the model exactly once (empty: the "
            "model's order)"),

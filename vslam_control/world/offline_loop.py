@@ -31,7 +31,7 @@ from vslam_control.scenario.components import (
     build_robot,
     build_simulator,
 )
-from vslam_control.scenario.schema import Scenario
+from vslam_control.scenario.schema import SHARED, Scenario
 
 
 # --------------------------------------------------------------------------- the offline loop
@@ -97,12 +97,15 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
     fusion, delay = loop.fusion, loop.delay
     in_flight: deque = deque()             # camera frames taken, not yet delivered (latency)
     every_pose = getattr(cam, 'needs_every_pose', False)
+    # /**.twist_source joint_states: the observer's twist is J(q)q̇ of the encoders' q, q̇ (what observer_node
+    # computes from /joint_states), not the velocity sensor's reading
+    twist_from_joints = scn.value(SHARED, 'twist_source') == 'joint_states'
     fusion.start(0)
     wall0 = time.perf_counter()
     for k in range(n):
         t = k * dt
         kin = robot.kinematics(sim.q, sim.dq)
-        z_meas = twist_sensor.measure(kin.z)
+        z_meas = kin.z if twist_from_joints else twist_sensor.measure(kin.z)
         if every_pose:
             cam.observe(k, kin.R, kin.p)
         if k % every == 0:
