@@ -1,5 +1,5 @@
 """The camera's body twist from the joint states (``/**.twist_source: joint_states``): J(q)q̇ through the robot model,
-the same code as the controller and the simulator, so an arm without an end-effector velocity sensor needs no
+the code the simulator's /ee_twist comes from, so an arm without an end-effector velocity sensor needs no
 /ee_twist."""
 
 from types import SimpleNamespace
@@ -34,7 +34,7 @@ def test_the_twist_of_a_joint_state_equals_the_simulators_ee_twist(rng):
     for _ in range(50):
         q = rng.uniform(robot.q_lower, robot.q_upper)
         dq = rng.normal(scale=0.5, size=robot.nv)
-        published = m.make_twist_stamped(7, FRAME, ideal_sensor.measure(robot.kinematics(q, dq).z))
+        published = m.make_twist_stamped(7, FRAME, ideal_sensor.measure(robot.camera_state(q, dq)[2]))
         state = m.make_joint_state(7, [names[i] for i in order] + ['gripper_finger'],
                                    np.append(q[order], 0.01), np.append(dq[order], 0.0),
                                    np.append(np.zeros(len(names)), np.nan))

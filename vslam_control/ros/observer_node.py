@@ -1,8 +1,8 @@
 """observer_node: the hybrid VSLAM observer on SLAM_n(3) as a node.
 
 Input: the camera's body twist every control step, from /ee_twist or (``/**.twist_source: joint_states``, what a
-real arm has) as J(q)q̇ of /joint_states through the robot model, the same code the controller runs; /landmarks
-(camera steps). Output: /vslam/pose every step, /vslam/status on camera frames, /vslam/map at a lower rate.
+real arm has) as J(q)q̇ of /joint_states through the robot model, the code the simulator's /ee_twist comes from;
+/landmarks (camera steps). Output: /vslam/pose every step, /vslam/status on camera frames, /vslam/map at a lower rate.
 
 lockstep: step k is processed once its twist and every frame delivered at step k have arrived (on camera steps,
 that step's frame; with injected latency, the frames the shared schedule delivers then): correct with the frames,
@@ -88,12 +88,12 @@ class ObserverNode(PipelineNode):
     # ------------------------------------------------------------------ inputs
     def twist_of(self, msg) -> np.ndarray:
         """The camera frame's body twist [ω; v] of a twist message (/ee_twist) or a joint state (/joint_states:
-        J(q)q̇ by the robot model's kinematics, as the controller and the simulator compute it). Raises
-        MessageError."""
+        J(q)q̇ by RobotModel.camera_state, the simulator's own /ee_twist code: one forward-kinematics pass, no
+        Jacobian, equal to the controller's J q̇). Raises MessageError."""
         if self.twist_topic == '/ee_twist':
             return m.twist_to_array(msg.twist)
         q, dq = m.joint_state_arrays(msg, self.joint_names)
-        return self.robot.kinematics(q, dq).z
+        return self.robot.camera_state(q, dq)[2]
 
     def _on_twist(self, msg) -> None:
         topic, gate = self.twist_topic, self.gate

@@ -118,8 +118,8 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            'reads (no stamp)', choices=COMMAND_INTERFACES),
         _p('twist_source', 'str', 'ee_twist', "where the observer takes the camera frame's body twist from: "
            'ee_twist: the velocity sensor on /ee_twist (the simulator has one; its noise and bias apply); '
-           'joint_states: J(q)q̇ of /joint_states through the robot model, the same code as the controller (a real '
-           'arm: no /ee_twist needed)', choices=TWIST_SOURCES),
+           'joint_states: J(q)q̇ of /joint_states through the robot model, the code behind the simulator /ee_twist '
+           '(a real arm: no /ee_twist needed)', choices=TWIST_SOURCES),
         _p('joints', 'str[]', [], 'the actuated joints in the order of the forward_command array (the joints of the '
            "forward_command_controller in controllers.yaml): every joint of the model exactly once (empty: the "
            "model's order)"),
