@@ -7,7 +7,7 @@ import pytest
 
 from vslam_control.errors import ConfigError
 from vslam_control.scenario.schema import SCHEMA, load_scenario, resolve_data_file
-from vslam_control.world.offline_loop import ClosedLoop
+from vslam_control.world.offline_loop import ClosedLoop, run_closed_loop
 
 
 def test_paper_and_realistic_scenarios_load_and_build():
@@ -38,7 +38,6 @@ def test_overrides_take_aliases_and_yaml_values():
     ('observer.k_oo=1', 'observer_node.k_oo'),
     ('controller.variant=fancy', 'controller_node.variant'),
     ('controller.kd=[1, 2]', 'controller_node.kd'),
-    ('camera_rate_hz=300', '/**.camera_rate_hz'),
     ('simulator.q0="abc"', 'simulator_node.q0'),
     ('landmarks.fov_deg=true', 'landmark_node.fov_deg'),
 ])
@@ -56,6 +55,17 @@ def test_schema_errors_name_the_parameter(override, param):
     ('ee_frame=no_such_frame', '/**.ee_frame'),
     ('simulator.q0=[0, 0, 0]', 'simulator_node.q0'),
 ])
+def test_a_camera_rate_off_the_step_grid_is_refused_for_lockstep_and_offline_runs_only():
+    scn = load_scenario('paper.yaml', ['camera_rate_hz=300'])       # realtime takes frames by their stamps
+    assert scn.camera_steps_nominal == 3
+    with pytest.raises(ConfigError) as exc:
+        scn.camera_every
+    assert exc.value.param == '/**.camera_rate_hz' and 'lockstep and offline' in str(exc.value)
+    with pytest.raises(ConfigError) as exc:
+        run_closed_loop(scn)
+    assert exc.value.param == '/**.camera_rate_hz'
+
+
 def test_build_errors_name_the_parameter(override, param):
     overrides = [override]
     if override.startswith('anchor_ids'):

@@ -91,6 +91,8 @@ def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
         raise ConfigError('--path-rate', f'must be > 0 (got {args.path_rate})')
     scn = load_scenario(args.config, overrides)
     ClosedLoop(scn)                                      # validate every section before anything starts
+    if args.mode == 'lockstep':
+        _ = scn.camera_every                             # the step grid (ConfigError if the rates do not divide)
     nodes = pipeline_nodes(scn.value(SHARED, 'sensor'))
     faults = parse_faults(args, nodes)
     if ('controller_node' in faults[1] and args.mode == 'lockstep'

@@ -35,6 +35,9 @@ class CameraNode(FrameSensorNode):
         truth = self.camera.renderer.layout.landmark_points(shared['landmarks_per_marker'])
         self.pub_truth.publish(m.make_point_cloud(0, shared['base_frame'], *truth))
 
+    def reads_every_pose(self) -> bool:
+        return self.every_pose
+
     def needs_pose(self, k: int) -> bool:
         return self.every_pose or self.steps.is_camera_step(k)
 
@@ -44,8 +47,7 @@ class CameraNode(FrameSensorNode):
     def take_frame(self, k: int, R, p):
         return self.camera.image(k)
 
-    def publish_frame(self, k: int, image) -> None:
-        ns = self.steps.ns(k)
+    def publish_frame(self, ns: int, image) -> None:
         self.pub_info.publish(m.make_camera_info(ns, self.camera_frame, self.intrinsics))
         self.pub_image.publish(m.make_image(ns, self.camera_frame, image, into=self.pub_image.message()))
         self.report_health(ns, self.input_status())

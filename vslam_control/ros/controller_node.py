@@ -21,7 +21,7 @@ import numpy as np
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import COMMAND_TOPIC, CONTROLLER_STATUS, OBSERVER_STATUS
 from vslam_control.method.command_delay import DelayCompensator, StampClock
-from vslam_control.ros.input_gate import HOLD_STEPS, WallBound, digest
+from vslam_control.ros.input_gate import HOLD_STEPS, StampWindow, WallBound, digest
 from vslam_control.ros.intrusion import CONFLICT, Intrusion
 from vslam_control.ros.pipeline_node import PipelineNode
 from vslam_control.ros.spinning import run_node
@@ -62,7 +62,15 @@ class ControllerNode(PipelineNode):
         self.k_next = 0
         self.joined = False               # lockstep: the first joint state fixes the step (mid-run restarts)
         self.last_status_k = -1
-        self.wall = WallBound(self.steps.dt)
+        self.realtime = self.mode == 'realtime'
+        # realtime: every time from the stamps, in ns on the arm's clock; t = 0 of the reference and the start-up
+        # hold is the first joint state answered
+        self.wall = WallBound(1e-9 if self.realtime else self.steps.dt)
+        self.origin_ns = 0
+        self.clock_jump: str | None = None     # latched: the arm's clock stepped (safe mode, no lunge)
+        self._last_answer_ns: int | None = None
+        self._next_status_ns = 0
+        self.status_period_ns = int(round(1e9 / self.scn.sections['/**']['camera_rate_hz']))
         # realtime: the estimate carried to the joint state's step, the state predicted to the step the torque
         # will act at (command_delay.py); the delay is timed from the joint states' stamps
         self.compensate = self.mode == 'realtime' and bool(self.scn.value('controller_node', 'delay_compensation'))
@@ -88,6 +96,12 @@ class ControllerNode(PipelineNode):
         self.subscribe(m.msg_class('PoseStamped'), '/vslam/pose', self._on_pose)
         self.subscribe(m.msg_class('DiagnosticArray'), '/vslam/status', self._on_status)
         self.subscribe(m.msg_class('DiagnosticArray'), '/diagnostics', self._on_diagnostics)
+        if self.realtime:
+            self.windows = {'/joint_states': StampWindow(self.gate, '/joint_states', self.wall),
+                            '/vslam/pose': StampWindow(self.gate, '/vslam/pose', self.wall),
+                            # a realtime observer may report two frames at one stamp: equal stamps are taken
+                            '/vslam/status': StampWindow(self.gate, '/vslam/status', self.wall, strictly_newer=False)}
+            self.windows['/joint_states'].on_jump = self._clock_jumped
 
     def activate(self) -> None:
         if self.deactivated:
@@ -123,10 +137,8 @@ class ControllerNode(PipelineNode):
 
     # ------------------------------------------------------------------ inputs
     def _window(self, last: int) -> tuple[int, int]:
-        """The steps an input may claim now: lockstep the one being computed and, held, up to HOLD_STEPS after it
-        (any, before the first joint state), realtime anything newer than ``last`` up to the wall clock's bound."""
-        if self.mode == 'realtime':
-            return last + 1, self.wall.hi()
+        """lockstep: the steps an input may claim now, the one being computed and, held, up to HOLD_STEPS after it
+        (any, before the first joint state). (realtime: StampWindow.)"""
         return self.k_next, self.k_next + HOLD_STEPS if self.joined else 2 ** 62
 
     def _on_joints(self, msg) -> None:
@@ -134,6 +146,8 @@ class ControllerNode(PipelineNode):
         k = gate.step_of(topic, msg.header)
         if k is None or not self.source_ok(topic):
             return
+        if self.realtime:
+            return self._on_joints_realtime(msg, k)
         lo, hi = self._window(self.k_next - 1)
         if not gate.admit(topic, k, lo, hi):
             return
@@ -142,20 +156,6 @@ class ControllerNode(PipelineNode):
         except m.MessageError as exc:
             return gate.drop(topic, 'malformed', str(exc))
         if not gate.accept(topic, k, lo, hi, digest(q, dq)):
-            return
-        if self.mode == 'realtime':
-            # answer every joint state at once with the latest estimate (none yet: nothing to answer with)
-            self.wall.seen(k)
-            self.k_next = k + 1
-            self.stamp_clock.note(k * self.steps.dt, time.monotonic())
-            if not self.compensate:
-                if self.latest_pose is not None:
-                    self._answer(k, q, dq, self.latest_pose)
-                return
-            kin = self.robot.kinematics(q, dq)
-            self.compensator.note_pose(k, kin.R, kin.p)
-            if self.latest_pose is not None:
-                self._answer_ahead(k, q, dq, kin)
             return
         if not self.joined:
             self.joined, self.k_next = True, k
@@ -176,14 +176,53 @@ class ControllerNode(PipelineNode):
         self.states[k] = (q, dq, self.robot.kinematics(q, dq))
         self._advance()
 
+    def _on_joints_realtime(self, msg, ns: int) -> None:
+        """realtime: answer the joint state stamped ``ns`` at once with the latest estimate (none yet: nothing to
+        answer with)."""
+        topic, gate, window = '/joint_states', self.gate, self.windows['/joint_states']
+        if not window.admit(ns):
+            return
+        try:
+            q, dq = m.joint_state_arrays(msg, self.names)
+        except m.MessageError as exc:
+            return gate.drop(topic, 'malformed', str(exc))
+        if not gate.accept(topic, ns, window.lo, window.hi, digest(q, dq)):
+            return
+        window.taken(ns)
+        self.k_next = ns + 1
+        self.stamp_clock.note(ns * 1e-9, time.monotonic())
+        if not self.compensate:
+            if self.latest_pose is not None:
+                self._answer(ns, q, dq, self.latest_pose)
+            return
+        kin = self.robot.kinematics(q, dq)
+        self.compensator.note_pose(ns, kin.R, kin.p)
+        if self.latest_pose is not None:
+            self._answer_ahead(ns, q, dq, kin)
+
+    def _clock_jumped(self, topic: str, direction: int, ns: int) -> None:
+        """The arm's clock stepped: the reference's time means nothing any more, so the arm is held (safe mode,
+        latched for the run) instead of being driven to wherever the reference is at the new time."""
+        if self.clock_jump is None:
+            self.clock_jump = f"the arm's clock jumped {'back' if direction < 0 else 'ahead'} (to {ns} ns)"
+            self.get_logger().error(f'safe mode for the rest of the run (gravity compensation and damping): '
+                                    f'{self.clock_jump}')
+        self._last_answer_ns = None
+
     def _on_pose(self, msg) -> None:
         topic, gate = '/vslam/pose', self.gate
         k = gate.step_of(topic, msg.header, self.base_frame)
         if k is None or not self.source_ok(topic):
             return
-        lo, hi = self._window(self.latest_pose_k if self.latest_pose is not None else -1)
-        if not gate.admit(topic, k, lo, hi):
-            return
+        if self.realtime:
+            window = self.windows[topic]
+            if not window.admit(k):
+                return
+            lo, hi = window.lo, window.hi
+        else:
+            lo, hi = self._window(self.latest_pose_k if self.latest_pose is not None else -1)
+            if not gate.admit(topic, k, lo, hi):
+                return
         try:
             pose = m.pose_to_arrays(msg.pose)
         except m.MessageError as exc:
@@ -196,16 +235,21 @@ class ControllerNode(PipelineNode):
             self.poses[k] = pose
             self._advance()
         else:
-            self.wall.seen(k)
+            window.taken(k)
 
     def _on_status(self, msg) -> None:
         topic, gate = '/vslam/status', self.gate
         k = gate.step_of(topic, msg.header)
         if k is None or not self.source_ok(topic):
             return
-        lo, hi = self._window(self.last_status_k)
-        if not gate.admit(topic, k, lo, hi):
-            return
+        if self.realtime:
+            window = self.windows[topic]
+            if not window.admit(k):
+                return
+        else:
+            lo, hi = self._window(self.last_status_k)
+            if not gate.admit(topic, k, lo, hi):
+                return
         vals = m.status_values(msg, OBSERVER_STATUS)
         if vals is None:
             return gate.drop(topic, 'malformed', 'no vslam_observer status')
@@ -217,8 +261,7 @@ class ControllerNode(PipelineNode):
         if self.mode == 'realtime':
             # A realtime observer may correct two frames at one step (the twist for the next had not come): several
             # statuses per step are legitimate here, so no ledger; future and stale stamps were dropped above.
-            self.last_status_k = k - 1
-            self.wall.seen(k)
+            window.taken(k)
             if self.controller is not None:
                 self.controller.note_observer_report(*report)
             return
@@ -256,9 +299,16 @@ class ControllerNode(PipelineNode):
             self._answer(k, q, dq, self.poses.pop(k), self.reports.pop(k, None), kin)
             self.k_next = k + 1
 
+    def _start_law(self, k: int, q) -> None:
+        """The first state answered: the reference starts at its pose, its time (realtime: the origin) is 0."""
+        self.controller = build_controller(self.scn, self.robot, q)
+        if self.realtime:
+            self.origin_ns = k
+            self.get_logger().info(f"time origin: the joint state stamped {k} ns on the arm's clock")
+
     def _answer(self, k: int, q, dq, pose, report=None, kin=None) -> None:
         if self.controller is None:
-            self.controller = build_controller(self.scn, self.robot, q)
+            self._start_law(k, q)
         if report is not None:
             self.controller.note_observer_report(*report)
         self._compute(k, q, dq, pose, kin)
@@ -267,41 +317,56 @@ class ControllerNode(PipelineNode):
         """realtime with delay compensation: the latest estimate carried to step k, then (q, q̇), the estimate and
         the reference to the step the torque will act at, k + a (a: the state's age now, from the stamps)."""
         if self.controller is None:
-            self.controller = build_controller(self.scn, self.robot, q)
+            self._start_law(k, q)
         dt = self.steps.dt
         # Composed with the simulator, the answer is handed over before the executor can run the next tick: the age
         # is 0 by construction (the simulator measures p99 0), and the wall-clock estimate, which cannot see how late
         # that tick will be, would predict a step too far after a late tick.
-        age = 0 if self.drive_in_process else self.stamp_clock.age_steps(k * dt, time.monotonic(), dt)
+        age = 0 if self.drive_in_process else self.stamp_clock.age_steps(k * 1e-9, time.monotonic(), dt)
         q, dq, R_hat, p_hat, kin, a = self.compensator.ahead(q, dq, kin, *self.latest_pose, self.latest_pose_k, k,
                                                              self.last_tau, age)
         self._compute(k, q, dq, (R_hat, p_hat), kin, ahead_steps=a)
 
     def _compute(self, k: int, q, dq, pose, kin=None, ahead_steps: int = 0) -> None:
-        ctl = self.controller
-        age = (k - self.latest_pose_k) * self.steps.dt if self.mode == 'realtime' else 0.0
+        ctl, dt = self.controller, self.steps.dt
+        if self.realtime:
+            # the reference's time and the law's step from the stamps (the interval since the last answer, at
+            # most 5 nominal periods: a gap is not integrated as one long step)
+            t = (k - self.origin_ns) * 1e-9
+            age = (k - self.latest_pose_k) * 1e-9
+            if self._last_answer_ns is not None:
+                dt = min(max((k - self._last_answer_ns) * 1e-9, 0.0), 5 * self.steps.dt)
+            self._last_answer_ns = k
+        else:
+            t, age = k * dt, 0.0
         # The command keeps the stamp k of the state it answers (the drive times its age by it); a state predicted
         # ahead is controlled at its own time.
-        out = ctl.step((k + ahead_steps) * self.steps.dt, q, dq, pose[0], pose[1], self.steps.dt, kin,
-                       estimate_age_s=age, force_safe=self.intrusion is not None or self.deactivated)
+        out = ctl.step(t + ahead_steps * self.steps.dt, q, dq, pose[0], pose[1], dt, kin, estimate_age_s=age,
+                       force_safe=self.intrusion is not None or self.deactivated or self.clock_jump is not None)
         self.last_tau = out.tau
         if out.safe_mode != self._last_safe:
             self._last_safe = out.safe_mode
             why = ('(intrusion)' if self.intrusion is not None else '(deactivated)' if self.deactivated
-                   else f'(estimate age {age:.3f} s)')
-            text = f'safe mode at t = {k * self.steps.dt:.3f} s {why}'
+                   else '(clock jump)' if self.clock_jump is not None else f'(estimate age {age:.3f} s)')
+            text = f'safe mode at t = {t:.3f} s {why}'
             if out.safe_mode:
                 self.get_logger().warning('entering ' + text)
             else:
                 self.get_logger().info('leaving ' + text)
-        ns = self.steps.ns(k)
+        ns = k if self.realtime else self.steps.ns(k)
         if self.command_order is None:
             self.pub_cmd.publish(m.make_joint_state(ns, self.names, effort=out.tau, into=self.pub_cmd.message()))
         else:
             self.pub_cmd.publish(m.make_float64_array(out.tau[self.command_order], into=self.pub_cmd.message()))
         self.pub_des.publish(m.make_pose_stamped(ns, self.base_frame, out.reference_R, out.reference_p,
                                                  into=self.pub_des.message()))
-        if (self.steps.is_camera_step(k) or out.jumped or out.holding != self._last_holding
+        if self.realtime:
+            periodic = k >= self._next_status_ns
+            if periodic:
+                self._next_status_ns = k + self.status_period_ns
+        else:
+            periodic = self.steps.is_camera_step(k)
+        if (periodic or out.jumped or out.holding != self._last_holding
                 or out.safe_mode != self._last_safe_published):
             self._last_holding = out.holding
             self._last_safe_published = out.safe_mode
@@ -315,7 +380,8 @@ class ControllerNode(PipelineNode):
                     'effort_limits': ctl.tau_max, 'joint_names': ','.join(self.names),
                     'command_interface': self.command_interface, 'command_joints': ','.join(self.command_joints),
                     'safe_mode': out.safe_mode, 'estimate_age_s': age,
-                    'intrusion': self.intrusion or '', 'deactivated': self.deactivated, **self.input_status()}
+                    'intrusion': self.intrusion or '', 'deactivated': self.deactivated,
+                    'clock_jump': self.clock_jump or '', 'time_origin_ns': self.origin_ns, **self.input_status()}
             holding, timeout = out.holding, ctl.cfg.estimate_timeout_s
 
             def report() -> None:

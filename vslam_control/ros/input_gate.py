@@ -156,6 +156,10 @@ class WallBound:
         slack = self.start_slack if now - self._first < self.start_s else self.slack
         return int(now / self.unit_s + self.offset + slack)
 
+    def reset(self) -> None:
+        """Forget the origin (the source's clock jumped): the next message is taken on trust again."""
+        self.offset = self._first = None
+
     def seen(self, k: int) -> None:
         now = self._now()
         off = k - now / self.unit_s
@@ -163,6 +167,74 @@ class WallBound:
             if self._first is None:
                 self._first = now
             self.offset = off
+
+
+#: realtime: this many messages of one topic in a row refused as older (or newer) than the window say that the
+#: source's clock jumped, not that single messages came out of order (reordering never refuses a run of them)
+CLOCK_JUMP_MESSAGES = 25
+
+
+class StampWindow:
+    """realtime: which stamps of one topic a node takes, on the clock of whatever stamps them (an arm's ROS time,
+    a camera driver's clock; nanoseconds, no grid).
+
+    A stamp is taken if it is newer than the last one taken (``strictly_newer``; else not older than
+    ``history_ns`` before it, for frames that may come out of order) and not ahead of the node's estimate of that
+    clock now (WallBound, in ns). Refused stamps are counted by the gate (``stale``, ``future``). A run of
+    :data:`CLOCK_JUMP_MESSAGES` refused in one direction is the source's clock stepping (an NTP step, a restarted
+    drive): reported once as a jump (``on_jump(topic, direction, stamp_ns)``, direction −1 back, +1 ahead), counted
+    under ``topic:clock_jump``, and the window restarts at the new clock, so the node follows the new time instead of
+    refusing it for ever. What a jump means for the node's state is the node's decision (the controller holds).
+    """
+
+    def __init__(self, gate: InputGate, topic: str, wall: WallBound, strictly_newer: bool = True,
+                 history_ns: int = 0, jump_messages: int = CLOCK_JUMP_MESSAGES):
+        self.gate, self.topic, self.wall = gate, topic, wall
+        self.strictly_newer = strictly_newer
+        self.history_ns = int(history_ns)
+        self.jump_messages = int(jump_messages)
+        self.last_ns: int | None = None
+        self.lo, self.hi = -2 ** 62, 2 ** 62
+        self.jumps = 0
+        self._run = 0                  # refused in a row, signed by direction
+        self.on_jump: Callable[[str, int, int], None] = lambda topic, direction, ns: None
+
+    def admit(self, ns: int) -> bool:
+        """The cheap check before the message is parsed (counts a refusal); sets :attr:`lo` and :attr:`hi`, the
+        window for InputGate.accept. A stamp already taken is left to accept (a duplicate, or a conflict)."""
+        last = self.last_ns
+        if last is None:
+            self.lo = -2 ** 62
+        else:
+            self.lo = last + 1 if self.strictly_newer else last - self.history_ns
+        self.hi = hi = self.wall.hi()
+        if ns < self.lo and ns not in self.gate._ledger.get(self.topic, ()):
+            return self._refused(ns, -1, 'stale', f'stamp {ns} ns, {(last - ns) * 1e-9:.6f} s before the newest '
+                                 f'taken ({last} ns)')
+        if ns > hi:
+            return self._refused(ns, +1, 'future', f'stamp {ns} ns is {(ns - hi) * 1e-9:.3f} s ahead of this '
+                                 "node's estimate of the source's clock")
+        return True
+
+    def taken(self, ns: int) -> None:
+        """The message passed every check: its stamp moves the window."""
+        self._run = 0
+        if self.last_ns is None or ns > self.last_ns:
+            self.last_ns = ns
+        self.wall.seen(ns)
+
+    def _refused(self, ns: int, direction: int, reason: str, detail: str) -> bool:
+        self._run = self._run + direction if self._run * direction >= 0 else direction
+        self.gate.drop(self.topic, reason, detail)
+        if abs(self._run) >= self.jump_messages:
+            self._run = 0
+            self.jumps += 1
+            self.gate.drop(self.topic, 'clock_jump', f"the source's clock jumped {'back' if direction < 0 else 'ahead'}"
+                           f' (stamp {ns} ns)')
+            self.last_ns = None
+            self.wall.reset()
+            self.on_jump(self.topic, direction, ns)
+        return False
 
 
 def digest(*arrays) -> int:

@@ -36,10 +36,10 @@ class LandmarkNode(FrameSensorNode):
     def take_frame(self, k: int, R, p):
         return self.camera.measure(R, p, k * self.steps.dt)
 
-    def publish_frame(self, k: int, frame) -> None:
+    def publish_frame(self, ns: int, frame) -> None:
         ids, pts = frame
-        self.pub.publish(m.make_point_cloud(self.steps.ns(k), self.camera_frame, ids, pts))
-        self.report_health(self.steps.ns(k), {'landmarks': len(ids), **self.input_status()})
+        self.pub.publish(m.make_point_cloud(ns, self.camera_frame, ids, pts))
+        self.report_health(ns, {'landmarks': len(ids), **self.input_status()})
 
 
 def main(args: list[str] | None = None) -> int:

@@ -21,7 +21,7 @@ import numpy as np
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import OBSERVER_STATUS
 from vslam_control.errors import ConfigError
-from vslam_control.ros.input_gate import HOLD_STEPS, WallBound, digest
+from vslam_control.ros.input_gate import HOLD_STEPS, StampWindow, WallBound, digest
 from vslam_control.ros.pipeline_node import PipelineNode
 from vslam_control.ros.spinning import run_node
 from vslam_control.ros.step_clock import StepClock
@@ -54,7 +54,9 @@ class ObserverNode(PipelineNode):
             raise ConfigError('observer_node.directions', 'known directions need a direction-sensor topic, which '
                               'the ROS pipeline does not have yet; use them offline (vslam_sim)')
         self.observer = build_observer(self.scn, None)
-        self.fusion = build_delayed_correction(self.scn, self.observer)
+        self.realtime = self.mode == 'realtime'
+        # realtime: every time from the stamps, in ns on the arm's clock (the camera's shifted onto it)
+        self.fusion = build_delayed_correction(self.scn, self.observer, 1e-9 if self.realtime else None)
         self.delay = build_measurement_delay(self.scn)
         self.steps = StepClock(self.scn)
         shared = self.scn.sections['/**']
@@ -64,8 +66,11 @@ class ObserverNode(PipelineNode):
         self.k_next = 0
         self.joined = False               # the first twist fixes the step (a mid-run restart joins the run there)
         self.last_frame_k = -1
-        self.wall = WallBound(self.steps.dt)
+        self.wall = WallBound(1e-9 if self.realtime else self.steps.dt)
         self._last_twist: tuple[int, np.ndarray] | None = None
+        obs = self.scn.sections['observer_node']
+        self.camera_offset_ns = int(round(obs['camera_time_offset_s'] * 1e9))
+        self.origin_ns: int | None = None     # realtime: the first twist's stamp (the estimator's t = 0)
         self.frames_done = 0
         self.t_last_measured: float | None = None
         self.pub_pose = self.counted_publisher(m.msg_class('PoseStamped'), '/vslam/pose')
@@ -75,10 +80,17 @@ class ObserverNode(PipelineNode):
         if self.twist_topic == '/joint_states':
             self.robot = build_robot(self.scn)
             self.joint_names = list(self.robot.joint_names)
-            self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_twist)
+            self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_twist,
+                           latest_only=self.realtime)
         else:
-            self.subscribe(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist)
+            self.subscribe(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist, latest_only=self.realtime)
         self.subscribe(m.msg_class('PointCloud2'), '/landmarks', self._on_landmarks)
+        if self.realtime:
+            self.twist_window = StampWindow(self.gate, self.twist_topic, self.wall)
+            self.twist_window.on_jump = self._clock_jumped
+            # frames may come out of order: any stamp the pose history still covers
+            self.frame_window = StampWindow(self.gate, '/landmarks', self.wall, strictly_newer=False,
+                                            history_ns=int(obs['latency_horizon_s'] * 1e9))
 
     def apply_scenario(self, scn, changed) -> None:
         """New gains (or InEKF noise levels), checked like at start-up (positive, stability bound, synergy gap)."""
@@ -95,25 +107,31 @@ class ObserverNode(PipelineNode):
         q, dq = m.joint_state_arrays(msg, self.joint_names)
         return self.robot.camera_state(q, dq)[2]
 
+    def _twist_checked(self, msg, topic: str) -> np.ndarray | None:
+        """The twist of an input message, or None if it is malformed or implausible (counted)."""
+        try:
+            z = self.twist_of(msg)
+        except m.MessageError as exc:
+            return self.gate.drop(topic, 'malformed', str(exc)) or None
+        if max(map(abs, z.tolist())) > MAX_RATE:
+            return self.gate.drop(topic, 'implausible', f'|z| > {MAX_RATE:g}') or None
+        return z
+
     def _on_twist(self, msg) -> None:
         topic, gate = self.twist_topic, self.gate
         # a twist is given in the camera frame; a joint state has no frame of its own (joint_state_broadcaster)
         k = gate.step_of(topic, msg.header, self.camera_frame if topic == '/ee_twist' else None)
         if k is None or not self.source_ok(topic):
             return
-        # lockstep: the step being processed and, held, up to HOLD_STEPS after it (any before the first twist);
-        # realtime: newer, not ahead of the wall clock
+        if self.realtime:
+            return self._on_twist_realtime(msg, topic, k)
+        # lockstep: the step being processed and, held, up to HOLD_STEPS after it (any before the first twist)
         lo = self.k_next
-        hi = self.wall.hi() if self.mode == 'realtime' else (self.k_next + HOLD_STEPS if self.joined else 2 ** 62)
+        hi = self.k_next + HOLD_STEPS if self.joined else 2 ** 62
         if not gate.admit(topic, k, lo, hi):
             return
-        try:
-            z = self.twist_of(msg)
-        except m.MessageError as exc:
-            return gate.drop(topic, 'malformed', str(exc))
-        if max(map(abs, z.tolist())) > MAX_RATE:
-            return gate.drop(topic, 'implausible', f'|z| > {MAX_RATE:g}')
-        if not gate.accept(topic, k, lo, hi, digest(z)):
+        z = self._twist_checked(msg, topic)
+        if z is None or not gate.accept(topic, k, lo, hi, digest(z)):
             return
         if not self.joined:
             self.joined = True
@@ -124,54 +142,86 @@ class ObserverNode(PipelineNode):
                 del self.frames[j]
         if self.fusion.step is None:
             self.fusion.start(k)
-        if self.mode == 'realtime':
-            self.wall.seen(k)
-            # The estimate at t_k: the previous twist held since its stamp (exact for a zero-order-hold twist).
-            if self._last_twist is not None:
-                k_prev, z_prev = self._last_twist
-                self.fusion.propagate(z_prev, (k - k_prev) * self.steps.dt, k)
-            self._publish_pose(k)
-            self._last_twist = (k, z)
-            self.k_next = k + 1
-            return
         self.twists[k] = z
         self._advance()
+
+    def _on_twist_realtime(self, msg, topic: str, ns: int) -> None:
+        """realtime: the estimate at the twist's stamp ``ns`` (the previous twist held since its own stamp: exact
+        for a zero-order-hold twist, whatever the interval), published at once."""
+        window = self.twist_window
+        if not window.admit(ns):
+            return
+        z = self._twist_checked(msg, topic)
+        if z is None or not self.gate.accept(topic, ns, window.lo, window.hi, digest(z)):
+            return
+        window.taken(ns)
+        if self._last_twist is None:
+            self.origin_ns = ns if self.origin_ns is None else self.origin_ns
+            self.fusion.start(ns)
+        else:
+            ns_prev, z_prev = self._last_twist
+            self.fusion.propagate(z_prev, (ns - ns_prev) * 1e-9, ns)
+        self.fusion.hold(z)
+        self._last_twist = (ns, z)
+        self._publish_pose(ns)
+
+    def _clock_jumped(self, topic: str, direction: int, ns: int) -> None:
+        """The arm's clock stepped: the estimate is kept, its history and the held twist are dropped (no twist is
+        integrated across the jump), and it goes on from the next stamp."""
+        self.get_logger().error(f"the arm's clock jumped {'back' if direction < 0 else 'ahead'} (to {ns} ns on "
+                                f'{topic}): the estimate goes on from the new time, without integrating across')
+        self._last_twist = None
+        if self.fusion.step is not None:
+            self.fusion.restart(ns)
+            self._last_twist = None
 
     def _on_landmarks(self, msg) -> None:
         topic, gate = '/landmarks', self.gate
         k = gate.step_of(topic, msg.header, self.camera_frame)
         if k is None or not self.source_ok(topic):
             return
-        if self.mode == 'realtime':
-            lo, hi = self.last_frame_k + 1, self.wall.hi()
-        else:
-            # lockstep: frames are taken on camera steps only (one that is not would never be due: held for ever)
-            if not self.steps.is_camera_step(k):
-                return gate.drop(topic, 'not_camera_step', f'step {k} is not a camera step')
-            # a frame is due (sensors.MeasurementDelay) at exactly the step being processed
-            due = self.delay.arrival(k)
-            if self.joined and due > self.k_next + HOLD_STEPS:
-                return gate.drop(topic, 'future', f'frame of step {k} due at step {due}, processing {self.k_next}')
-            lo, hi = (k if due >= self.k_next else k + 1), k
+        if self.realtime:
+            return self._on_frame_realtime(msg, topic, k)
+        # lockstep: frames are taken on camera steps only (one that is not would never be due: held for ever)
+        if not self.steps.is_camera_step(k):
+            return gate.drop(topic, 'not_camera_step', f'step {k} is not a camera step')
+        # a frame is due (sensors.MeasurementDelay) at exactly the step being processed
+        due = self.delay.arrival(k)
+        if self.joined and due > self.k_next + HOLD_STEPS:
+            return gate.drop(topic, 'future', f'frame of step {k} due at step {due}, processing {self.k_next}')
+        lo, hi = (k if due >= self.k_next else k + 1), k
         if not gate.admit(topic, k, lo, hi):
             return
+        frame = self._frame_checked(msg, topic)
+        if frame is None or not gate.accept(topic, k, lo, hi, digest(*frame)):
+            return
+        self.frames[k] = frame
+        self._advance()
+
+    def _frame_checked(self, msg, topic: str) -> tuple[np.ndarray, np.ndarray] | None:
         try:
             ids, pts = m.point_cloud_to_arrays(msg)
         except m.MessageError as exc:
-            return gate.drop(topic, 'malformed', str(exc))
+            return self.gate.drop(topic, 'malformed', str(exc)) or None
         if len(pts) and np.any(np.abs(pts) > MAX_RANGE_M):
-            return gate.drop(topic, 'implausible', f'a point beyond {MAX_RANGE_M:g} m')
-        if not gate.accept(topic, k, lo, hi, digest(ids, pts)):
+            return self.gate.drop(topic, 'implausible', f'a point beyond {MAX_RANGE_M:g} m') or None
+        return ids, pts
+
+    def _on_frame_realtime(self, msg, topic: str, camera_ns: int) -> None:
+        """realtime: a frame stamped ``camera_ns`` on the camera's clock, applied at its time on the arm's clock
+        (camera_ns − camera_time_offset_s) against the pose history, whenever it comes (late, out of order)."""
+        if self.fusion.step is None:
+            return self.gate.drop(topic, 'before_first_twist', 'no estimate to correct yet (no twist taken)')
+        ns = camera_ns - self.camera_offset_ns
+        window = self.frame_window
+        if not window.admit(ns):
             return
-        if self.mode == 'realtime':
-            self.last_frame_k = k
-            self.wall.seen(k)
-            step_now = k if self.fusion.step is None else max(self.fusion.step, k)
-            if self._correct(step_now, [(k, ids, pts)]):
-                self._publish_map(step_now)
+        frame = self._frame_checked(msg, topic)
+        if frame is None or not self.gate.accept(topic, ns, window.lo, window.hi, digest(*frame)):
             return
-        self.frames[k] = (ids, pts)
-        self._advance()
+        window.taken(ns)
+        if self._correct(self.fusion.step, [(ns, *frame)]):
+            self._publish_map(self.fusion.step)
 
     # ------------------------------------------------------------------ stepping
     def _advance(self) -> None:
@@ -188,30 +238,45 @@ class ObserverNode(PipelineNode):
             self.fusion.propagate(self.twists.pop(k), self.steps.dt, k + 1)
             self.k_next = k + 1
 
+    def _seconds(self, ticks: int) -> float:
+        """A stamp or an interval in seconds: ns in realtime, control steps in lockstep."""
+        return ticks * 1e-9 if self.realtime else ticks * self.steps.dt
+
+    def _stamp_ns(self, k: int) -> int:
+        return k if self.realtime else self.steps.ns(k)
+
     def _correct(self, k: int, frames: list[tuple[int, np.ndarray, np.ndarray]]) -> bool:
-        """Apply the frames delivered at step k (stamps j ≤ k, oldest first); one status for them, stamped k.
+        """Apply the frames delivered at step (realtime: stamp) k (stamps j ≤ k, oldest first; realtime also
+        later ones); one status for them, stamped k.
 
         True if a frame was applied (the map may have changed)."""
-        got = self.fusion.correct_frames(frames, self.steps.dt)
+        if self.realtime:
+            got = self.fusion.correct_frames(frames, 1e-9, self.origin_ns or 0)
+        else:
+            got = self.fusion.correct_frames(frames, self.steps.dt)
         for _ in range(got.rejected):                    # not finite: the estimate was restored
             self.gate.drop('/landmarks', 'nonfinite_result')
         if got.last_measured_step is not None:
-            self.t_last_measured = got.last_measured_step * self.steps.dt
+            self.t_last_measured = self._seconds(got.last_measured_step)
         rep, j, n = got.report, got.stamp_step, got.measurements
         if rep is None:
             return False
-        t = k * self.steps.dt
+        t = self._seconds(k)
         staleness = float('nan') if self.t_last_measured is None else t - self.t_last_measured
         vals = {'potential': rep.potential, 'potential_before_jump': rep.potential_before_jump,
                 'jumped': got.jumped, 'jumps': self.observer.jumps, 'visible_map': rep.visible_map,
                 'visible_anchors': rep.visible_anchors, 'measurements': n,
                 'landmarks_in_map': len(self.observer.landmark_ids), 'jump_enabled': rep.jump_enabled,
                 'gain_scale': rep.gain_scale, 'substeps': rep.substeps, 'staleness_s': staleness,
-                'frame_stamp_s': j * self.steps.dt, 'latency_s': (k - j) * self.steps.dt,
+                'frame_stamp_s': self._seconds(j), 'latency_s': self._seconds(k - j),
                 'late_frames_compensated': self.fusion.compensated,
                 'late_frames_uncompensated': self.fusion.uncompensated,
                 'mode': 'corrected' if n else 'dead_reckoning', **self.input_status()}
-        ns = self.steps.ns(k)
+        if self.realtime:
+            # how late the frame came: its exposure (on the arm's clock) against the newest twist's stamp, and
+            # the clock jumps of the twist's source
+            vals['clock_jumps'] = self.twist_window.jumps
+        ns = self._stamp_ns(k)
 
         def report() -> None:
             self.pub_status.publish(m.make_status(ns, OBSERVER_STATUS, vals, level=0 if n else 1,
@@ -223,12 +288,12 @@ class ObserverNode(PipelineNode):
 
     def _publish_map(self, k: int) -> None:
         if self.frames_done % MAP_EVERY_FRAMES == 0 and self.observer.landmark_ids:
-            ns, ids, pts = self.steps.ns(k), np.array(self.observer.landmark_ids), self.observer.map_positions()
+            ns, ids, pts = self._stamp_ns(k), np.array(self.observer.landmark_ids), self.observer.map_positions()
             self.later(lambda: self.pub_map.publish(m.make_point_cloud(ns, self.base_frame, ids, pts)))
 
     def _publish_pose(self, k: int) -> None:
         R, p = self.observer.pose
-        self.pub_pose.publish(m.make_pose_stamped(self.steps.ns(k), self.base_frame, R, p,
+        self.pub_pose.publish(m.make_pose_stamped(self._stamp_ns(k), self.base_frame, R, p,
                                                   into=self.pub_pose.message()))
 
 

@@ -69,7 +69,10 @@ def declare_scenario(node: Node, section: str) -> tuple[Scenario, str]:
     if mode not in MODES:
         raise ConfigError(f'{section}.mode', f"unknown mode '{mode}' (choose one of {', '.join(MODES)})")
     raw = {s: {'ros__parameters': v} for s, v in values.items() if v}
-    return build_scenario(raw, node.get_name()), mode
+    scn = build_scenario(raw, node.get_name())
+    if mode == 'lockstep':
+        _ = scn.camera_every        # the step grid: the camera rate must divide the control rate (ConfigError)
+    return scn, mode
 
 
 #: the arguments rclpy was initialised with (run_nodes): where a node finds its parameter files

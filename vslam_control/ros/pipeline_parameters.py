@@ -35,7 +35,8 @@ class PipelineParameters:
 
         scn, mode = declare_scenario(self, section)
         self.gate = InputGate(self)                   # a configure after cleanup starts its counts afresh
-        self.gate.dt_ns = int(round(scn.control_dt * 1e9))
+        # realtime: stamps on whatever clock stamps them, in ns (no grid); lockstep: the step grid
+        self.gate.dt_ns = 1 if mode == 'realtime' else int(round(scn.control_dt * 1e9))
         shared = scn.sections[SHARED]
         sensor = shared['sensor']
         trusted = trusted_publishers(scn)

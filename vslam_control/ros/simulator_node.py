@@ -31,7 +31,7 @@ from vslam_control.ros.pipeline_node import PipelineNode
 from vslam_control.ros.pipeline_outputs import run_slack
 from vslam_control.ros.spinning import request_stop, run_node
 from vslam_control.ros.step_clock import StepClock
-from vslam_control.scenario.components import build_robot, build_simulator, command_order
+from vslam_control.scenario.components import build_arm_clock, build_robot, build_simulator, command_order
 
 TICK_HISTORY = 100_000     # realtime ticks kept for the final percentiles (100 s at 1 kHz, 1.6 MB)
 
@@ -52,6 +52,20 @@ class SimulatorNode(PipelineNode):
         self.n_steps = int(round(self.scn.value('simulator_node', 'duration_s') / self.clock_steps.dt))
         self.names = list(self.robot.joint_names)
         self.tau_applied = np.zeros(self.robot.nv)
+        v = self.scn.sections['simulator_node']
+        # realtime on the wall clock: a ros2_control arm's stamps (epoch ns at each update, jittered), its joint
+        # list, no /clock; the steps clock: k·dt from 0, /clock (lockstep always)
+        self.arm_clock = v['arm_clock'] if self.mode == 'realtime' else 'steps'
+        self.schedule, self.layout = build_arm_clock(self.scn, self.robot)
+        if self.layout.names == self.names and not self.layout.nan_efforts:
+            self.layout = None          # the model's joints in its order, measured efforts: sent as they are
+        self.publish_twist = bool(v['publish_ee_twist'])
+        self.clock_offset_ns = int(round(v['clock_offset_s'] * 1e9))
+        self.state_ns = 0                  # the stamp of the newest state published
+        self.epoch_ns = 0                  # wall: the system time of update time 0
+        self.next_update_s = 0.0
+        self.last_update_s = 0.0
+        self.rt_tau: np.ndarray | None = None     # wall: the torque the last update read, applied until the next
         self.done = False
         self.exit_code = 0
 
@@ -140,24 +154,36 @@ class SimulatorNode(PipelineNode):
             self._publish_state()
         else:
             self._t0 = time.monotonic() - self.sim.step_index * self.clock_steps.dt
+            if self.arm_clock == 'wall':
+                return self._start_arm()
             self._publish_state()
             self._rt_timer = self.create_timer(self.clock_steps.dt, self._on_tick, clock=self._steady)
 
     # ------------------------------------------------------------------ stepping
-    def _publish_state(self) -> None:
-        k = self.sim.step_index
-        ns = self.clock_steps.ns(k)
+    def _publish_state(self, ns: int | None = None) -> None:
+        """The state now, stamped ``ns`` (default: its step on the steps clock)."""
+        if ns is None:
+            ns = self.clock_steps.ns(self.sim.step_index)
+        self.state_ns = ns
         R, p, z = self.robot.camera_state(self.sim.q, self.sim.dq)
-        z_meas = self.twist_sensor.measure(z)
         # Lockstep's critical path first: twist → observer → pose → controller, the truth → camera → frame (camera
         # steps), the joint state; /clock, which no step waits for, last.
-        self.pub_twist.publish(m.make_twist_stamped(ns, self.camera_frame, z_meas, into=self.pub_twist.message()))
+        if self.publish_twist:
+            z_meas = self.twist_sensor.measure(z)
+            self.pub_twist.publish(m.make_twist_stamped(ns, self.camera_frame, z_meas,
+                                                        into=self.pub_twist.message()))
         self.pub_gt.publish(m.make_pose_stamped(ns, self.base_frame, R, p, into=self.pub_gt.message()))
-        self.pub_js.publish(m.make_joint_state(ns, self.names, self.sim.q, self.sim.dq, self.tau_applied,
-                                               into=self.pub_js.message()))
-        clk = self.pub_clock.message()
-        m.fill_stamp(clk.clock, ns)
-        self.pub_clock.publish(clk)
+        if self.layout is None:
+            self.pub_js.publish(m.make_joint_state(ns, self.names, self.sim.q, self.sim.dq, self.tau_applied,
+                                                   into=self.pub_js.message()))
+        else:
+            self.pub_js.publish(m.make_joint_state(ns, self.layout.names,
+                                                   *self.layout.arrays(self.sim.q, self.sim.dq, self.tau_applied),
+                                                   into=self.pub_js.message()))
+        if self.arm_clock == 'steps':
+            clk = self.pub_clock.message()
+            m.fill_stamp(clk.clock, ns)
+            self.pub_clock.publish(clk)
 
     def _on_command(self, msg) -> None:
         if self.done:
@@ -170,9 +196,9 @@ class SimulatorNode(PipelineNode):
         if not self.source_ok(topic):
             self.untrusted_until = time.monotonic() + 0.5
             return
-        k_now = self.sim.step_index
         # lockstep waits for exactly the answer to step k; realtime takes any answer newer than the one it has,
-        # never one for a state not yet published
+        # never one for a state not yet published (stamps in ns there)
+        k_now = self.sim.step_index if self.mode == 'lockstep' else self.state_ns
         lo = k_now if self.mode == 'lockstep' else (self.latest_command[0] + 1 if self.latest_command else 0)
         if not gate.admit(topic, k_cmd, lo, k_now):
             return
@@ -222,9 +248,10 @@ class SimulatorNode(PipelineNode):
             self.get_logger().error('holding the arm with the safe torque from now on (gravity compensation and '
                                     'damping): the command topic cannot be trusted')
 
-    def _advance(self, tau: np.ndarray, publish: bool = True) -> None:
-        """Integrate one step with τ, publish the new state, then (camera steps) the status nobody waits for."""
-        self.sim.step(tau)                          # the plant enforces the limits (and counts the clamps)
+    def _advance(self, tau: np.ndarray, publish: bool = True, dt: float | None = None) -> None:
+        """Integrate one step with τ (over ``dt``, default the period), publish the new state, then (camera steps)
+        the status nobody waits for."""
+        self.sim.step(tau, dt)                      # the plant enforces the limits (and counts the clamps)
         self.tau_applied = self.sim.tau_applied
         if self.sim.step_index >= self.n_steps:
             self._finish()
@@ -267,8 +294,9 @@ class SimulatorNode(PipelineNode):
             tau = self.latest_command[1]           # forward_command: the newest array; no stamp, so no age
             age = -1
         else:
-            k_cmd, tau = self.latest_command
-            age = k - k_cmd                        # 0: the answer to state k came before its tick (in-process)
+            ns_cmd, tau = self.latest_command
+            # in steps; 0: the answer to state k came before its tick (in-process)
+            age = int(round((self.state_ns - ns_cmd) / self.clock_steps.dt_ns))
             self.command_age_max = max(self.command_age_max, age + n - 1)
             self.stale_steps += (age > 1) + n - 1
         if len(self.tick_late_s):
@@ -281,9 +309,65 @@ class SimulatorNode(PipelineNode):
                 return
         self._advance(tau)
 
+    # ------------------------------------------------------------------ a ros2_control arm (arm_clock wall)
+    def _start_arm(self) -> None:
+        """Updates on the schedule of a controller manager, stamped with the system clock (plus the arm's offset),
+        from the first one on; the timer polls at the period and runs every update that has come due."""
+        self.epoch_ns = time.time_ns() - int(round((time.monotonic() - self._t0) * 1e9)) + self.clock_offset_ns
+        self.last_update_s = self.next_update_s = self.schedule.next()
+        self._publish_state(self._arm_ns(self.next_update_s))
+        self.next_update_s = self.schedule.next()
+        self._rt_timer = self.create_timer(self.clock_steps.dt / 4, self._on_arm_tick, clock=self._steady)
+
+    def _arm_ns(self, t: float) -> int:
+        return self.epoch_ns + int(round(t * 1e9))
+
+    def _on_arm_tick(self) -> None:
+        """Every update now due, as ros2_control's read → update → write: the arm moved from the last update to
+        this one under the torque that update read (any interval: the updates are jittered), the state is
+        published stamped with the update's time, and the newest command is read for the next interval
+        (forward_command_controller: the last one received, however old)."""
+        now = time.monotonic() - self._t0
+        due = 0
+        while not self.done and self.next_update_s <= now:
+            due += 1
+            t = self.next_update_s
+            tau = self._arm_torque()
+            self.deadline_misses += due > 1
+            self._advance(tau, publish=False, dt=t - self.last_update_s)
+            if self.done:
+                return
+            self.last_update_s = t
+            self._publish_state(self._arm_ns(t))
+            if self.sim.step_index % self.clock_steps.every == 0:
+                self._publish_status()
+            self.next_update_s = self.schedule.next()
+            if len(self.tick_late_s):
+                i = self.ticks % len(self.tick_late_s)
+                self.tick_late_s[i], self.tick_age[i] = now - t, -1
+                self.ticks += 1
+
+    def _arm_torque(self) -> np.ndarray:
+        """The torque of the interval that ends now: the newest command (or, with none yet, an untrusted command
+        topic or an intrusion, the drive's safe hold)."""
+        if self.intrusion is not None or time.monotonic() < self.untrusted_until or self.latest_command is None:
+            self.safe_hold_steps += self.intrusion is not None or time.monotonic() < self.untrusted_until
+            self.stale_steps += self.latest_command is None
+            return safe_hold_torque(self.robot, self.sim.q, self.sim.dq, self.hold_bandwidth)
+        ns_cmd, tau = self.latest_command
+        if ns_cmd is not None:
+            age = int(round((self.state_ns - ns_cmd) / self.clock_steps.dt_ns))
+            self.command_age_max = max(self.command_age_max, age)
+            self.stale_steps += age > 1
+        return tau
+
     def _publish_status(self, final: bool = False) -> None:
         k = self.sim.step_index
-        lag = (time.monotonic() - self._t0) - k * self.clock_steps.dt if self.mode == 'realtime' else 0.0
+        if self.mode == 'lockstep':
+            lag = 0.0
+        else:
+            done_s = self.last_update_s if self.arm_clock == 'wall' else k * self.clock_steps.dt
+            lag = (time.monotonic() - self._t0) - done_s
         # forward_command carries no stamp: the age of a command, and so stale commands, cannot be measured (NaN)
         unstamped = self.command_interface == 'forward_command' and self.mode == 'realtime'
         vals = {'mode': self.mode, 'step': k, 'done': final, 'deadline_misses': self.deadline_misses,
@@ -297,7 +381,7 @@ class SimulatorNode(PipelineNode):
                 'torque_clamps': self.sim.torque_clamps}
         if final and self.mode == 'realtime':
             vals.update(self._tick_percentiles())
-        ns = self.clock_steps.ns(k)
+        ns = self.clock_steps.ns(k) if self.arm_clock == 'steps' else self.state_ns
 
         def report() -> None:
             self.pub_status.publish(m.make_status(ns, SIMULATOR_STATUS, vals))

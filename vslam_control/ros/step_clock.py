@@ -11,7 +11,7 @@ class StepClock:
     def __init__(self, scn: Scenario):
         self.dt = scn.control_dt
         self.dt_ns = int(round(self.dt * 1e9))
-        self.every = scn.camera_every
+        self.every = scn.camera_steps_nominal     # lockstep nodes checked scn.camera_every at configure
 
     def ns(self, k: int) -> int:
         return k * self.dt_ns

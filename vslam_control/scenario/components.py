@@ -19,6 +19,7 @@ from vslam_control.method.observer import ObserverConfig, VslamObserver
 from vslam_control.method.robot import Friction, RobotModel
 from vslam_control.method.trajectory import SquareTrajectory
 from vslam_control.scenario.schema import SHARED, Scenario, xyz_rows
+from vslam_control.world.arm_clock import JointStateLayout, UpdateSchedule
 from vslam_control.world.latency import DelayedCorrection
 from vslam_control.world.plant import ArmSimulator
 from vslam_control.world.sensors import (
@@ -117,6 +118,19 @@ def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator, Twi
     sensor = TwistSensor(TwistSensorConfig(v['twist_noise_angular'], v['twist_noise_linear'],
                                            tuple(v['twist_bias_angular']), tuple(v['twist_bias_linear']), v['seed']))
     return sim, sensor
+
+
+def build_arm_clock(scn: Scenario, robot: RobotModel) -> tuple[UpdateSchedule, JointStateLayout]:
+    """The rehearsed ros2_control arm's update times and joint-state layout (simulator_node, arm_clock wall)."""
+    v = scn.sections['simulator_node']
+    schedule = UpdateSchedule(scn.control_dt, v['update_jitter_s'], v['late_update_fraction'], v['late_update_s'],
+                              v['update_seed'])
+    try:
+        layout = JointStateLayout(robot.joint_names, v['extra_joints'], v['shuffle_joints'], v['nan_efforts'],
+                                  v['update_seed'])
+    except ValueError as exc:
+        raise ConfigError('simulator_node.extra_joints', str(exc)) from None
+    return schedule, layout
 
 
 def build_landmark_sensor(scn: Scenario):
@@ -242,7 +256,7 @@ def build_measurement_delay(scn: Scenario) -> MeasurementDelay:
     """The camera-link latency schedule (fault injection; zero by default)."""
     s = scn.sections[SHARED]
     return MeasurementDelay(s['latency_s'], s['latency_jitter_s'], s['latency_seed'], scn.control_dt,
-                            scn.camera_every)
+                            scn.camera_steps_nominal)
 
 
 def build_direction_sensor(scn: Scenario) -> DirectionSensor | None:
@@ -312,11 +326,12 @@ def build_observer(scn: Scenario, true_start: tuple[np.ndarray, np.ndarray] | No
     return VslamObserver(observer_config(scn), r0, p0)
 
 
-def build_delayed_correction(scn: Scenario, observer) -> DelayedCorrection:
-    """The observer with the pose history that applies late frames at their stamp (spec §12)."""
+def build_delayed_correction(scn: Scenario, observer, tick_s: float | None = None) -> DelayedCorrection:
+    """The observer with the pose history that applies late frames at their stamp (spec §12); stamps in control
+    steps, or (``tick_s``: realtime, 1e-9) in that many seconds each."""
     v = scn.sections['observer_node']
     return DelayedCorrection(observer, int(math.ceil(v['latency_horizon_s'] / scn.control_dt)),
-                             enabled=v['latency_compensation'])
+                             enabled=v['latency_compensation'], tick_s=scn.control_dt if tick_s is None else tick_s)
 
 
 def law_config(scn: Scenario):

@@ -76,7 +76,8 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('base_frame', 'str', 'base_link', 'frame_id of base-frame quantities (REP-103)'),
         _p('camera_frame', 'str', 'camera', 'frame_id of camera-frame quantities; added to the model at the mount'),
         _p('control_rate_hz', 'float', 1000.0, 'simulation and control rate', min=10.0, max=20000.0),
-        _p('camera_rate_hz', 'float', 100.0, 'landmark measurement rate; must divide the control rate',
+        _p('camera_rate_hz', 'float', 100.0, 'camera frame rate; in lockstep and offline runs it must divide the '
+           'control rate (realtime: any rate, frames taken by their stamps)',
            min=1.0, max=20000.0),
         _p('anchor_ids', 'int[]', [], 'ids of the anchor landmarks (calibrated fiducials, spec §5.3 F1)'),
         _p('anchor_positions', 'float[]', [], 'calibrated base-frame anchor positions, x y z per anchor [m]',
@@ -89,6 +90,9 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('latency_jitter_s', 'float', 0.0, 'fault injection: extra latency, uniform in [0, jitter], per frame; '
            'frames stay in order [s]', min=0.0, max=0.5),
         _p('latency_seed', 'int', 3, 'seed of the latency jitter', min=0, max=2**31 - 1),
+        _p('camera_clock_offset_s', 'float', 0.0, "realtime rehearsal: the simulated camera stamps its frames on its "
+           "own clock, this far ahead of the arm's (observer_node.camera_time_offset_s is what the observer is told) "
+           '[s]', min=-10.0, max=10.0),
         # The camera path (issue 11): shared because the simulated camera, the detector and the observer (anchor
         # corners) all need the markers' family, sizes and layout rule.
         _p('sensor', 'str', 'ideal', 'ideal: landmark_node measures the true points; camera: camera_node renders '
@@ -148,6 +152,24 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            'the URDF effort limits (the controller does not know)', min=0.0, max=1.0),
         _p('torque_fault_window', 'float[]', [], 'when torque_limit_scale applies [t0 t1] (empty: always) [s]',
            length=(0, 2)),
+        # The rehearsal of a real arm (issue 25): what a ros2_control arm sends, in realtime.
+        _p('arm_clock', 'str', 'steps', 'realtime stamps of the arm: steps, k·dt from 0 (the simulated clock, '
+           "published on /clock); wall: the system clock at each update (epoch ns, what ros2_control's "
+           'joint_state_broadcaster stamps), with the update jitter below; no /clock', choices=('steps', 'wall')),
+        _p('clock_offset_s', 'float', 0.0, "arm_clock wall: the arm's clock minus this machine's [s]",
+           min=-1e6, max=1e6),
+        _p('update_jitter_s', 'float', 0.0, 'arm_clock wall: std of the update times about their period [s]',
+           min=0.0, max=0.1),
+        _p('late_update_fraction', 'float', 0.0, 'arm_clock wall: fraction of updates that come late_update_s late',
+           min=0.0, max=1.0),
+        _p('late_update_s', 'float', 0.002, 'arm_clock wall: how late those updates come [s]', min=0.0, max=1.0),
+        _p('update_seed', 'int', 5, 'seed of the update jitter and of the joint order', min=0, max=2**31 - 1),
+        _p('extra_joints', 'str[]', [], '/joint_states also lists these joints (a gripper: position 0, NaN effort)'),
+        _p('shuffle_joints', 'bool', False, '/joint_states lists the joints in a seeded order of its own, not the '
+           "model's"),
+        _p('nan_efforts', 'bool', False, '/joint_states has NaN effort for every joint (no effort state interface)'),
+        _p('publish_ee_twist', 'bool', True, 'publish the velocity sensor on /ee_twist (a real arm has none: set '
+           'twist_source joint_states)'),
     ),
     'landmark_node': (
         _p('landmark_ids', 'int[]', [], 'ids of the map landmarks (unknown to the observer)'),
@@ -221,6 +243,9 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('max_substeps', 'int', 50, 'most exact flow steps per camera frame', min=1, max=10000),
         _p('latency_compensation', 'bool', True, 'apply a late frame at its stamp and carry the correction to '
            'now (exact, spec §12); false: correct the current estimate (the latency error stays)'),
+        _p('camera_time_offset_s', 'float', 0.0, "realtime: the camera's clock minus the arm's; a frame stamped t on "
+           "the camera's clock was exposed at t minus this on the arm's (a driver stamping the host receive time: "
+           'its mean latency) [s]', min=-10.0, max=10.0),
         _p('latency_horizon_s', 'float', 0.25, 'how far back poses are kept for late frames [s]', min=0.0, max=10.0),
         _p('initial_position', 'float[]', [3.6, 1.0, 0.0], 'initial position estimate p̂(0) [m]', length=3),
         _p('initial_rpy', 'float[]', [0.0, 0.0, 0.0], 'initial attitude estimate R̂(0) (rpy, base frame) [rad]',
@@ -420,10 +445,29 @@ class Scenario:
         return 1.0 / self.sections[SHARED]['control_rate_hz']
 
     @property
-    def camera_every(self) -> int:
-        """Control steps per camera frame."""
+    def camera_divides(self) -> bool:
+        """Whether the camera rate divides the control rate into whole steps (the grid of lockstep and offline
+        runs; realtime takes frames at any rate, by their stamps)."""
         s = self.sections[SHARED]
+        ratio = s['control_rate_hz'] / s['camera_rate_hz']
+        return abs(ratio - round(ratio)) <= 1e-9 and round(ratio) >= 1
+
+    @property
+    def camera_every(self) -> int:
+        """Control steps per camera frame: the step grid of lockstep and offline runs (ConfigError if the camera
+        rate does not divide the control rate)."""
+        s = self.sections[SHARED]
+        if not self.camera_divides:
+            raise ConfigError(f'{SHARED}.camera_rate_hz',
+                              f"{s['camera_rate_hz']:g} Hz must divide control_rate_hz ({s['control_rate_hz']:g}) "
+                              'into whole steps in lockstep and offline runs (realtime takes any camera rate)')
         return int(round(s['control_rate_hz'] / s['camera_rate_hz']))
+
+    @property
+    def camera_steps_nominal(self) -> int:
+        """Control steps per camera frame, rounded (at least 1): the grid's value where the rate divides."""
+        s = self.sections[SHARED]
+        return max(1, int(round(s['control_rate_hz'] / s['camera_rate_hz'])))
 
     def resolve(self, relative: str) -> Path:
         return resolve_data_file(relative, self.path.parent if self.path else None)
@@ -524,10 +568,6 @@ def build_scenario(raw: dict, name: str, path: Path | None = None, overrides=())
 
 def _cross_checks(scn: Scenario) -> None:
     shared = scn.sections[SHARED]
-    ratio = shared['control_rate_hz'] / shared['camera_rate_hz']
-    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-        raise ConfigError(f'{SHARED}.camera_rate_hz',
-                          f"must divide control_rate_hz ({shared['control_rate_hz']}) into whole steps")
     if len(shared['anchor_positions']) != 3 * len(shared['anchor_ids']):
         raise ConfigError(f'{SHARED}.anchor_positions',
                           f"needs 3 values per anchor id ({len(shared['anchor_ids'])} ids)")

@@ -4,12 +4,14 @@
   Pinocchio's ABA under a zero-order-hold torque), torque and joint limits, injected actuator faults.
 - :mod:`.sensors`: the landmark camera (range × bearing, field of view, occluder, dropouts), the direction sensor,
   the body-velocity sensor, the measurement delay.
+- :mod:`.arm_clock`: a ros2_control arm's update times (jitter, late updates) and joint-state layout (its own
+  order, extra joints, NaN efforts), for the realtime rehearsal of a real arm.
 - :mod:`.latency`: late camera frames applied exactly at their stamp (spec §12).
 - :mod:`.offline_loop`: the closed loop in one process (``run_closed_loop``, ``ClosedLoop``), and the kernels'
   warm-up (``compile_kernels``).
 
-The models (plant, sensors, latency) import only the method, so that ``scenario/`` can build them; the offline
-loop sits above the scenario and runs what it builds (README, Layout).
+The models (plant, sensors, latency, arm_clock) import only the method, so that ``scenario/`` can build them; the
+offline loop sits above the scenario and runs what it builds (README, Layout).
 """
 
-__all__ = ['latency', 'offline_loop', 'plant', 'sensors']
+__all__ = ['arm_clock', 'latency', 'offline_loop', 'plant', 'sensors']

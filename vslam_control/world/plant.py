@@ -39,8 +39,9 @@ class ArmSimulator:
     def t(self) -> float:
         return self.step_index * self.dt
 
-    def step(self, tau: np.ndarray) -> None:
-        """Advance one period with classical RK4 on (q, q̇); friction is part of the right-hand side.
+    def step(self, tau: np.ndarray, dt: float | None = None) -> None:
+        """Advance one period (``dt``: an interval of its own, the realtime rehearsal's jittered updates) with
+        classical RK4 on (q, q̇); friction is part of the right-hand side.
 
         The four forward-dynamics evaluations are Pinocchio's ABA; everything between them (the stage points, the
         friction torque, the RK4 combination, the torque and joint limits) is in kernels_arm.plant_*.
@@ -52,7 +53,7 @@ class ArmSimulator:
         w = self.torque_fault_window
         if self.torque_limit_scale < 1.0 and (w is None or w[0] <= self.t < w[1]):
             scale = self.torque_limit_scale                    # injected actuator fault
-        work, h, vs = self._work, self.dt, self.friction.velocity_scale
+        work, h, vs = self._work, self.dt if dt is None else float(dt), self.friction.velocity_scale
         q, dq, tau_row, q_s, tau_s, dq2, dq3, dq4 = self._rows
         aba = self.robot.aba
         # M q̈ + C q̇ + g + F(q̇) = τ (paper eq. 13): q̈ = ABA(q, q̇, τ − F(q̇)) at each stage
