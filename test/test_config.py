@@ -47,6 +47,17 @@ def test_schema_errors_name_the_parameter(override, param):
     assert exc.value.param == param
 
 
+def test_a_camera_rate_off_the_step_grid_is_refused_for_lockstep_and_offline_runs_only():
+    scn = load_scenario('paper.yaml', ['camera_rate_hz=300'])       # realtime takes frames by their stamps
+    assert scn.camera_steps_nominal == 3
+    with pytest.raises(ConfigError) as exc:
+        _ = scn.camera_every
+    assert exc.value.param == '/**.camera_rate_hz' and 'lockstep and offline' in str(exc.value)
+    with pytest.raises(ConfigError) as exc:
+        run_closed_loop(scn)
+    assert exc.value.param == '/**.camera_rate_hz'
+
+
 @pytest.mark.parametrize('override,param', [
     ('controller.G=[1, 1, -1, 1]', 'controller_node.G'),
     ('controller.kd=[-5]', 'controller_node.kd'),
@@ -55,17 +66,6 @@ def test_schema_errors_name_the_parameter(override, param):
     ('ee_frame=no_such_frame', '/**.ee_frame'),
     ('simulator.q0=[0, 0, 0]', 'simulator_node.q0'),
 ])
-def test_a_camera_rate_off_the_step_grid_is_refused_for_lockstep_and_offline_runs_only():
-    scn = load_scenario('paper.yaml', ['camera_rate_hz=300'])       # realtime takes frames by their stamps
-    assert scn.camera_steps_nominal == 3
-    with pytest.raises(ConfigError) as exc:
-        scn.camera_every
-    assert exc.value.param == '/**.camera_rate_hz' and 'lockstep and offline' in str(exc.value)
-    with pytest.raises(ConfigError) as exc:
-        run_closed_loop(scn)
-    assert exc.value.param == '/**.camera_rate_hz'
-
-
 def test_build_errors_name_the_parameter(override, param):
     overrides = [override]
     if override.startswith('anchor_ids'):
