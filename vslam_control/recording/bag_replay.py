@@ -33,7 +33,12 @@ def _run_params(bag: Path) -> dict:
         return {}
     shared = data.get('/**') if isinstance(data, dict) else None
     shared = shared.get('ros__parameters') if isinstance(shared, dict) else None
-    return shared if isinstance(shared, dict) else {}
+    shared = dict(shared) if isinstance(shared, dict) else {}
+    sim = data.get('simulator_node') if isinstance(data, dict) else None
+    sim = sim.get('ros__parameters') if isinstance(sim, dict) else None
+    if isinstance(sim, dict) and isinstance(sim.get('mode'), str):
+        shared.setdefault('mode', sim['mode'])       # the nodes' mode: realtime stamps are on no grid
+    return shared
 
 
 def _hold_index(stamps: np.ndarray, t_ns: np.ndarray) -> np.ndarray:
@@ -49,8 +54,18 @@ def _status_column(status: list[tuple[int, dict[str, str]]], key: str) -> list[s
     return [values.get(key) for _, values in status]
 
 
-def _jump_times(status: list[tuple[int, dict[str, str]]]) -> np.ndarray:
-    return np.array([ns for ns, values in status if values.get('jumped', '').strip().lower() == 'true'],
+def _time_origin_ns(ctl: list[tuple[int, dict[str, str]]]) -> int:
+    """The stamp the controller's reference time counts from (realtime: its first joint state, on the arm's
+    clock; lockstep: 0), as its status reports it (0 if it does not)."""
+    text = _last_value(ctl, 'time_origin_ns')
+    try:
+        return int(text) if text is not None else 0
+    except ValueError:
+        return 0
+
+
+def _jump_times(status: list[tuple[int, dict[str, str]]], origin_ns: int = 0) -> np.ndarray:
+    return np.array([ns - origin_ns for ns, values in status if values.get('jumped', '').strip().lower() == 'true'],
                     dtype=np.int64) / 1e9
 
 
@@ -155,10 +170,11 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
     idx = {k: v[first:] for k, v in aligned.items()}
     stamps = {'/controller/desired_pose': des_ns, '/vslam/pose': hat_ns, cmd: tau_ns}
     held = {k: int(np.count_nonzero(stamps[k][v] != t_ns)) for k, v in idx.items()}
-    t = t_ns / 1e9
-
     obs = streams.status('/vslam/status')
     ctl = streams.status('/controller/status')
+    # times from the controller's origin: the reference's time, also on an arm's epoch-stamped clock
+    origin_ns = _time_origin_ns(ctl)
+    t = (t_ns - origin_ns) / 1e9
     observer_potential = _observer_potential(obs, t_ns)
     controller_potential = _controller_potential(ctl, t_ns)
     window = _square_window(ctl, t, warnings)
@@ -178,7 +194,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
         R_des=r_des[idx['/controller/desired_pose']], p_hat=p_hat[idx['/vslam/pose']],
         R_hat=r_hat[idx['/vslam/pose']], tau=tau[idx[cmd]], tau_max=tau_max, joint_names=names,
         observer_potential=observer_potential, controller_potential=controller_potential,
-        observer_jump_times=_jump_times(obs), controller_jump_times=_jump_times(ctl),
+        observer_jump_times=_jump_times(obs, origin_ns), controller_jump_times=_jump_times(ctl, origin_ns),
         window=(float(window[0]), float(window[1])), scenario=scenario, landmarks=landmarks, map_estimate=map_estimate,
         hold_release_time=hold[-1] if hold else None)
     try:

@@ -24,6 +24,7 @@ from vslam_control.contract.messages import (
     pose_to_arrays,
     status_values,
 )
+from vslam_control.recording.health import inputs_status_name
 
 POSE = 'geometry_msgs/msg/PoseStamped'
 JOINT_STATE = 'sensor_msgs/msg/JointState'
@@ -54,7 +55,10 @@ AHEAD_OF_CLOCK_STEPS = 5000
 
 
 def _step_ns(params: Mapping) -> int | None:
-    """The control step in ns as the nodes compute it (ros/step_clock.StepClock), None if the rate is not given."""
+    """The control step in ns as the nodes compute it (ros/step_clock.StepClock), None if the rate is not given or
+    the run was realtime (its stamps are the arm's clock, on no grid)."""
+    if params.get('mode') == 'realtime':
+        return None
     rate = params.get('control_rate_hz')
     if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         return None
@@ -74,6 +78,10 @@ _STATUS_FLOATS: dict[str, dict[str, bool]] = {
     tp.CONTROLLER_STATUS: {'potential': True, 'hold_release_time_s': True, 'window_start_s': False,
                            'window_end_s': False},
 }
+
+
+class _NotASample(Exception):
+    """A message on a replay topic that is not one of its samples and is not counted (a node's input report)."""
 
 
 class _Skip(Exception):
@@ -119,6 +127,8 @@ def _status_payload(name: str, msg) -> dict[str, str]:
     """The KeyValues of the node's DiagnosticStatus; every value the replay reads must parse."""
     values = status_values(msg, name)
     if values is None:
+        if status_values(msg, inputs_status_name(name)) is not None:
+            raise _NotASample()           # the node's report on its inputs (health.InputWatch)
         raise _Skip('no_status_entry')
     for key, nan_ok in _STATUS_FLOATS[name].items():
         if key in values:
@@ -243,6 +253,8 @@ class Streams:
                 payload = _PAYLOADS[topic](msg)
             except (MessageError, ValueError, TypeError, AttributeError):
                 raise _Skip('malformed') from None
+        except _NotASample:
+            return
         except _Skip as skip:
             self.skip(topic, skip.reason)
             return

@@ -407,6 +407,57 @@ class Heartbeat:
         return report
 
 
+# --------------------------------------------------------------------------- inputs taken at all (issue 25)
+#: wall-clock seconds between two judgements of whether a realtime node takes any of its inputs
+INPUT_WATCH_PERIOD_S = 1.0
+#: what the input reports are called: '<node>: inputs' on /diagnostics, '<status name> inputs' on a status topic
+INPUTS_WHAT = 'inputs'
+
+
+def inputs_status_name(status_name: str) -> str:
+    """The name of a node's input report on its own status topic (beside its status ``status_name``)."""
+    return f'{status_name} {INPUTS_WHAT}'
+
+
+class InputWatch:
+    """Whether a realtime node takes any of its inputs, judged every :data:`INPUT_WATCH_PERIOD_S` of wall clock
+    from its activation on, whatever its inputs' stamps say (a node that drops every message publishes nothing
+    else, so its statuses and heartbeats would stay silent and nothing would tell the user why).
+
+    :meth:`tick` gets the cumulative counts of messages taken and dropped (by 'topic:reason'): ERROR when nothing
+    was taken since the last tick and messages were dropped (naming the reasons and counts since then), WARN when
+    nothing at all has come yet, OK once when inputs are taken again after either. None: nothing to say (taking
+    inputs, as before)."""
+
+    def __init__(self) -> None:
+        self._taken = 0
+        self._drops: dict[str, int] = {}
+        self._level = OK
+        self.ticks = 0
+
+    def tick(self, taken: int, drops: Mapping[str, int]) -> Report | None:
+        self.ticks += 1
+        new_drops = {k: n - self._drops.get(k, 0) for k, n in sorted(drops.items()) if n > self._drops.get(k, 0)}
+        took = taken - self._taken
+        self._taken, self._drops = taken, dict(drops)
+        values = {'taken': took, 'taken_total': taken, 'dropped': sum(new_drops.values()),
+                  'drops': _summary(new_drops), 'period_s': INPUT_WATCH_PERIOD_S}
+        if took > 0:
+            level, message = OK, f'{took} input messages taken in the last {INPUT_WATCH_PERIOD_S:g} s'
+        elif new_drops:
+            level = ERROR
+            message = (f'no input taken in the last {INPUT_WATCH_PERIOD_S:g} s; dropped '
+                       + ', '.join(f'{k} ×{n}' for k, n in new_drops.items()))
+        elif taken == 0:
+            level, message = WARN, 'no input message has come yet'
+        else:
+            level, message = WARN, f'no input message in the last {INPUT_WATCH_PERIOD_S:g} s'
+        if level == OK and self._level == OK:
+            return None
+        self._level = level
+        return Report(level, message, values)
+
+
 # --------------------------------------------------------------------------- reading them back (bags, tests)
 @dataclass(frozen=True)
 class HeartbeatRecord:

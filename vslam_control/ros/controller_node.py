@@ -21,6 +21,7 @@ import numpy as np
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import COMMAND_TOPIC, CONTROLLER_STATUS, OBSERVER_STATUS
 from vslam_control.method.command_delay import DelayCompensator, StampClock
+from vslam_control.recording.health import inputs_status_name
 from vslam_control.ros.input_gate import HOLD_STEPS, StampWindow, WallBound, digest
 from vslam_control.ros.intrusion import CONFLICT, Intrusion
 from vslam_control.ros.pipeline_node import PipelineNode
@@ -41,6 +42,7 @@ class ControllerNode(PipelineNode):
                                     'aux_k_theta', 'paper_angles', 'paper_printed_gradient', 'estimate_timeout_s'})
 
     NODE_NAME = 'controller_node'
+    STATUS_NAME = CONTROLLER_STATUS
 
     def setup(self) -> None:
         self.scn, self.mode = self.load_parameters('controller_node')
@@ -252,6 +254,8 @@ class ControllerNode(PipelineNode):
                 return
         vals = m.status_values(msg, OBSERVER_STATUS)
         if vals is None:
+            if m.status_values(msg, inputs_status_name(OBSERVER_STATUS)) is not None:
+                return                    # the observer's report on its inputs (InputWatch), not a correction
             return gate.drop(topic, 'malformed', 'no vslam_observer status')
         potential = m.parse_float(vals.get('potential', 'nan'))
         n_meas = m.parse_float(vals.get('measurements', 'nan'))

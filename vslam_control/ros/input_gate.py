@@ -27,6 +27,7 @@ class InputGate:
     def __init__(self, node: Node):
         self.node = node
         self.drops: dict[str, int] = {}
+        self.taken: dict[str, int] = {}          # messages accepted, by topic
         self._next_warning: dict[str, float] = {}
         self._ledger: dict[str, dict[int, tuple[int | None, int]]] = {}
         self.dt_ns = 1
@@ -119,6 +120,7 @@ class InputGate:
         if k < lo:
             return self.drop(topic, 'stale', f'step {k} while waiting for step {lo}')
         ledger[k] = (digest, self.epoch(topic, False))
+        self.taken[topic] = self.taken.get(topic, 0) + 1
         if k > self.last_k:
             self.last_k = k
         if len(ledger) > self.LEDGER_STEPS:

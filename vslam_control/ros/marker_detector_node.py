@@ -39,6 +39,7 @@ HELD_IMAGES = 10          # images kept while no camera_info has arrived yet
 
 class MarkerDetectorNode(PipelineNode):
     NODE_NAME = 'marker_detector_node'
+    STATUS_NAME = DETECTOR_STATUS
 
     def setup(self) -> None:
         self.scn, self.mode = self.load_parameters('marker_detector_node')

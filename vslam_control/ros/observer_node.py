@@ -46,6 +46,7 @@ class ObserverNode(PipelineNode):
                                     'inekf_landmark_noise_m', 'inekf_anchor_noise_m', 'inekf_direction_noise'})
 
     NODE_NAME = 'observer_node'
+    STATUS_NAME = OBSERVER_STATUS
 
     def setup(self) -> None:
         self.scn, self.mode = self.load_parameters('observer_node')
@@ -71,6 +72,7 @@ class ObserverNode(PipelineNode):
         obs = self.scn.sections['observer_node']
         self.camera_offset_ns = int(round(obs['camera_time_offset_s'] * 1e9))
         self.origin_ns: int | None = None     # realtime: the first twist's stamp (the estimator's t = 0)
+        self._report_ns = -1                  # realtime: the stamp of the last status
         self.frames_done = 0
         self.t_last_measured: float | None = None
         self.pub_pose = self.counted_publisher(m.msg_class('PoseStamped'), '/vslam/pose')
@@ -220,8 +222,10 @@ class ObserverNode(PipelineNode):
         if frame is None or not self.gate.accept(topic, ns, window.lo, window.hi, digest(*frame)):
             return
         window.taken(ns)
-        if self._correct(self.fusion.step, [(ns, *frame)]):
-            self._publish_map(self.fusion.step)
+        # stamped with the estimate's time, made unique: two frames corrected between two twists are two reports
+        k = self._report_ns = max(self.fusion.step, self._report_ns + 1)
+        if self._correct(k, [(ns, *frame)]):
+            self._publish_map(k)
 
     # ------------------------------------------------------------------ stepping
     def _advance(self) -> None:
@@ -273,9 +277,7 @@ class ObserverNode(PipelineNode):
                 'late_frames_uncompensated': self.fusion.uncompensated,
                 'mode': 'corrected' if n else 'dead_reckoning', **self.input_status()}
         if self.realtime:
-            # how late the frame came: its exposure (on the arm's clock) against the newest twist's stamp, and
-            # the clock jumps of the twist's source
-            vals['clock_jumps'] = self.twist_window.jumps
+            vals['clock_jumps'] = self.twist_window.jumps       # of the twist's source (the arm's clock)
         ns = self._stamp_ns(k)
 
         def report() -> None:

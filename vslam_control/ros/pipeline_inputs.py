@@ -64,6 +64,39 @@ class PipelineInputs:
         """The input-hygiene fields of every node's status: drops by reason and intrusions."""
         return {'dropped_messages': self.gate.total, 'drops': self.gate.summary(), 'intrusions': self.intrusions}
 
+    #: the DiagnosticStatus name of the node's status topic (``pub_status``), if it has one
+    STATUS_NAME: str | None = None
+
+    def start_input_watch(self) -> None:
+        """realtime: judge at a fixed wall-clock rate whether the node takes any input (recording/health.py
+        InputWatch), so that a node that drops everything says so from its first second."""
+        from rclpy.clock import Clock, ClockType
+
+        from vslam_control.recording.health import INPUT_WATCH_PERIOD_S, InputWatch
+
+        self._input_watch = InputWatch()
+        self.create_timer(INPUT_WATCH_PERIOD_S, self._input_watch_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _input_watch_tick(self) -> None:
+        from vslam_control.recording.health import INPUTS_WHAT, inputs_status_name
+
+        if not self.active:
+            return
+        report = self._input_watch.tick(sum(self.gate.taken.values()), self.gate.drops)
+        if report is None:
+            return
+        ns = self.get_clock().now().nanoseconds
+        if report.level >= 2:
+            self.get_logger().error(report.message)
+        elif report.level:
+            self.get_logger().warning(report.message)
+        self.pub_diagnostics.publish(m.make_status(ns, f'{self.get_name()}: {INPUTS_WHAT}', report.values,
+                                                  level=report.level, message=report.message))
+        pub = getattr(self, 'pub_status', None)
+        if pub is not None and self.STATUS_NAME:
+            pub.publish(m.make_status(ns, inputs_status_name(self.STATUS_NAME), report.values, level=report.level,
+                                      message=report.message))
+
     def source_ok(self, topic: str) -> bool:
         """The per-message source check (one publisher on the subscription, or the lockstep step checks)."""
         if self.guard is None or self.guard.source_ok(topic):

@@ -83,8 +83,11 @@ class PipelineLifecycle:
                 self._make_subscription(*spec)
         self.active = True
         self.activate()
-        if self.bus is not None and getattr(self, 'mode', '') == 'realtime':
-            self.bus.share_clock(self)
+        if getattr(self, 'mode', '') == 'realtime':
+            if getattr(self, '_input_watch', None) is None:
+                self.start_input_watch()
+            if self.bus is not None:
+                self.bus.share_clock(self)
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -120,6 +123,7 @@ class PipelineLifecycle:
             self.remove_on_set_parameters_callback(self._param_callback)
             self._param_callback = None
         self.guard = None
+        self._input_watch = None
         self._heartbeat = None                       # (its idle timer is among the timers above)
 
     def _unsubscribe_all(self) -> None:

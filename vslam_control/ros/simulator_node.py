@@ -38,6 +38,7 @@ TICK_HISTORY = 100_000     # realtime ticks kept for the final percentiles (100 
 
 class SimulatorNode(PipelineNode):
     NODE_NAME = 'simulator_node'
+    STATUS_NAME = SIMULATOR_STATUS
 
     def setup(self) -> None:
         self.scn, self.mode = self.load_parameters('simulator_node')
@@ -230,6 +231,7 @@ class SimulatorNode(PipelineNode):
             return
         if self.mode == 'realtime':
             self.latest_command = (None, tau)
+            gate.taken[topic] = gate.taken.get(topic, 0) + 1
             return
         k = self.sim.step_index
         if not gate.accept(topic, k, k, k, digest(tau)):

@@ -8,6 +8,9 @@ range and description; nodes declare their ROS parameters from it and the
 offline tools validate against it. The file is parsed once, with
 ``yaml.safe_load``, and every value is checked before anything runs; errors
 are :class:`~vslam_control.errors.ConfigError` naming ``section.key``.
+
+The module is over 600 lines because :data:`SCHEMA` is one table of every parameter of every node (about 400
+lines of declarations): split by node, the one place a user reads what a key means would become seven.
 """
 
 from __future__ import annotations
