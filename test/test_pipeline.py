@@ -199,13 +199,16 @@ def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
     bag = tmp_path / 'rt'
     proc = vslam_run('--composed', '--mode', 'realtime', '--duration', '1.0', '--bag', str(bag), '--no-metrics')
     assert proc.returncode == 0, proc.stderr          # 0 also means the bag is complete (checked by vslam_run)
-    statuses, js_steps, cmd_steps = [], [], []
+    statuses, js_steps, cmd_steps, controller = [], [], [], []
     with AnyReader([bag]) as reader:
-        conns = [c for c in reader.connections if c.topic in ('/simulator/status', '/joint_states', '/effort_command')]
+        conns = [c for c in reader.connections if c.topic in ('/simulator/status', '/joint_states', '/effort_command',
+                                                              '/controller/status')]
         for c, _, raw in reader.messages(connections=conns):
             msg = reader.deserialize(raw, c.msgtype)
             if c.topic == '/simulator/status':
                 statuses.append(status_values(msg, 'vslam_simulator'))
+            elif c.topic == '/controller/status':
+                controller.append(status_values(msg, 'vslam_controller'))
             else:
                 k = (msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec) // 10**6
                 (js_steps if c.topic == '/joint_states' else cmd_steps).append(k)
@@ -239,9 +242,12 @@ def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
     assert sorted(proc_cpu['nodes']) == ['controller_node', 'landmark_node', 'observer_node', 'simulator_node']
     assert 0 < proc_cpu['cpu_s'] and 0 < proc_cpu['cpu_fraction'] < 2.5     # 2 cores (and DDS threads)
     assert 0 < report['recorder_cpu']['cpu_s']
-    log, _ = read_run_log(bag)
-    # the replay samples the states that were answered, whatever their number
-    assert np.all(np.isfinite(log.tau)) and set(np.rint(log.t * 1000).astype(int)) <= set(js)
+    log, info = read_run_log(bag)
+    # the replay samples the states that were answered, whatever their number, at times from the controller's
+    # origin (the first state it answered)
+    origin = info['time_origin_ns'] // 1_000_000
+    assert origin in set(js[1:]) and origin == int(controller[-1]['time_origin_ns']) // 1_000_000
+    assert np.all(np.isfinite(log.tau)) and set(np.rint(log.t * 1000).astype(int) + origin) <= set(js)
     assert len(log.t) >= len(js) - 1
 
 

@@ -216,6 +216,7 @@ def read_run_log(bag_dir: str | Path) -> tuple[RunLog, dict]:
         'message_counts': dict(sorted(counts.items())),
         'topic_types': dict(sorted(types.items())),
         'samples': int(len(t_ns)),
+        'time_origin_ns': int(origin_ns),
         'dropped_leading_samples': int(first),
         'held_samples': held,
         'observer_status_messages': len(obs),
