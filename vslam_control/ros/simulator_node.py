@@ -330,12 +330,10 @@ class SimulatorNode(PipelineNode):
         published stamped with the update's time, and the newest command is read for the next interval
         (forward_command_controller: the last one received, however old)."""
         now = time.monotonic() - self._t0
-        due = 0
         while not self.done and self.next_update_s <= now:
-            due += 1
             t = self.next_update_s
             tau = self._arm_torque()
-            self.deadline_misses += due > 1
+            self.deadline_misses += now - t > self.clock_steps.dt     # ran more than a period after it was due
             self._advance(tau, publish=False, dt=t - self.last_update_s)
             if self.done:
                 return
