@@ -95,7 +95,7 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('latency_seed', 'int', 3, 'seed of the latency jitter', min=0, max=2**31 - 1),
         _p('camera_clock_offset_s', 'float', 0.0, "realtime rehearsal: the simulated camera stamps its frames on its "
            "own clock, this far ahead of the arm's (observer_node.camera_time_offset_s is what the observer is told) "
-           '[s]', min=-10.0, max=10.0),
+           '[s]', min=-4e9, max=4e9),
         # The camera path (issue 11): shared because the simulated camera, the detector and the observer (anchor
         # corners) all need the markers' family, sizes and layout rule.
         _p('sensor', 'str', 'ideal', 'ideal: landmark_node measures the true points; camera: camera_node renders '
@@ -248,7 +248,7 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            'now (exact, spec §12); false: correct the current estimate (the latency error stays)'),
         _p('camera_time_offset_s', 'float', 0.0, "realtime: the camera's clock minus the arm's; a frame stamped t on "
            "the camera's clock was exposed at t minus this on the arm's (a driver stamping the host receive time: "
-           'its mean latency) [s]', min=-10.0, max=10.0),
+           'its mean latency; a camera on its boot clock: about minus the epoch) [s]', min=-4e9, max=4e9),
         _p('latency_horizon_s', 'float', 0.25, 'how far back poses are kept for late frames [s]', min=0.0, max=10.0),
         _p('initial_position', 'float[]', [3.6, 1.0, 0.0], 'initial position estimate p̂(0) [m]', length=3),
         _p('initial_rpy', 'float[]', [0.0, 0.0, 0.0], 'initial attitude estimate R̂(0) (rpy, base frame) [rad]',
