@@ -129,7 +129,8 @@ def test_the_landmark_sensor_takes_30_hz_frames_from_500_hz_poses_on_its_own_clo
         exposures = got - offset_ns
         assert set(exposures) <= set(int(s) for s in stamps)       # taken at a pose, stamped on the camera's clock
         period = np.diff(exposures)
-        assert abs(np.mean(period) - 1e9 / 30) < PERIOD_NS / 2       # 30 Hz on average, though 500/30 is no integer
+        # 30 Hz on average, though 500/30 is no integer (a frame every 17 poses would be 29.4 Hz: 0.67 ms off)
+        assert abs(np.mean(period) - 1e9 / 30) < 200_000
         assert np.all(np.abs(period - 1e9 / 30) <= PERIOD_NS + 600_000)
         # each frame published once a pose 40 ms after its exposure had come, so the last 40 ms are still in flight
         assert len(frames) == int(np.count_nonzero(exposures + latency_ns <= stamps[-1]))
