@@ -58,6 +58,7 @@ setup(
             'marker_detector_node = vslam_control.ros.marker_detector_node:main',
             'observer_node = vslam_control.ros.observer_node:main',
             'controller_node = vslam_control.ros.controller_node:main',
+            'command_watchdog_node = vslam_control.ros.command_watchdog_node:main',
             'vslam_composed = vslam_control.ros.composed:main',
             'vslam_viz = vslam_control.ros.viz_node:main',
         ],

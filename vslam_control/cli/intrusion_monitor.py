@@ -7,6 +7,7 @@ from __future__ import annotations
 import sys
 import time
 
+from vslam_control.scenario.components import pipeline_topics
 from vslam_control.scenario.schema import SHARED, trusted_publishers
 
 
@@ -14,16 +15,15 @@ class IntrusionMonitor:
     """vslam_run's own watch on the run's graph (every single-writer topic of the table, and /diagnostics), and the
     intrusions the nodes report on /diagnostics (ros/intrusion.py). The recorder node is its graph view."""
 
-    def __init__(self, recorder, scn, sensor: str, sim_time_s):
-        from vslam_control.contract.topics import allowed_publishers, topics_for
+    def __init__(self, recorder, scn, sensor: str, sim_time_s, mode: str = 'lockstep'):
+        from vslam_control.contract.topics import allowed_publishers
         from vslam_control.ros.intrusion import PublisherWatch
 
         self.enabled = bool(scn.value(SHARED, 'intrusion_detection'))
         self.grace_s = float(scn.value(SHARED, 'duplicate_publisher_grace_s'))
         trusted = trusted_publishers(scn)
         allowed = {t.name: frozenset('/' + n for n in allowed_publishers(t, sensor)) | trusted.get(t.name, frozenset())
-                   for t in topics_for(sensor, scn.value(SHARED, 'command_interface'),
-                                       scn.value(SHARED, 'twist_source'))}
+                   for t in pipeline_topics(scn, mode)}
         self.sim_time_s = sim_time_s
         self.found: list[str] = []                        # one line per intrusion, in the order seen
         self.first_seen_s: dict[tuple[str, str], float] = {}

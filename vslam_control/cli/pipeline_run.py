@@ -28,6 +28,7 @@ NODE_MODULES = {
     'marker_detector_node': 'vslam_control.ros.marker_detector_node',
     'observer_node': 'vslam_control.ros.observer_node',
     'controller_node': 'vslam_control.ros.controller_node',
+    'command_watchdog_node': 'vslam_control.ros.command_watchdog_node',
 }
 IMAGE_TOPICS = ('/camera/image_raw', '/camera/detections')
 COMPOSED_MODULE = 'vslam_control.ros.composed'
@@ -84,7 +85,8 @@ class PipelineRun:
         self.t_start = time.monotonic()
         rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
         self.recorder = self._recorder()
-        self.monitor = IntrusionMonitor(self.recorder, self.scn, self.sensor, lambda: self.recorder.sim_time_ns * 1e-9)
+        self.monitor = IntrusionMonitor(self.recorder, self.scn, self.sensor, lambda: self.recorder.sim_time_ns * 1e-9,
+                                        self.args.mode)
         self._keep_params()
         self.executor = EventsExecutor()
         self.executor.add_node(self.recorder)

@@ -20,6 +20,7 @@ from vslam_control.cli.dds import DomainLock, dds_environment, fastdds_profile
 from vslam_control.cli.node_options import node_parameters, parse_faults, write_params
 from vslam_control.cli.pipeline_run import REMOTE_NODES, PipelineRun
 from vslam_control.errors import ConfigError
+from vslam_control.scenario.components import command_watchdog_on
 from vslam_control.scenario.schema import SHARED, load_scenario
 
 
@@ -75,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
-    from vslam_control.contract.topics import pipeline_nodes
+    from vslam_control.contract.topics import WATCHDOG, pipeline_nodes
     from vslam_control.world.offline_loop import ClosedLoop
 
     overrides = list(args.overrides)
@@ -92,6 +93,14 @@ def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
     scn = load_scenario(args.config, overrides)
     ClosedLoop(scn)                                      # validate every section before anything starts
     nodes = pipeline_nodes(scn.value(SHARED, 'sensor'))
+    if command_watchdog_on(scn, args.mode):
+        if args.composed:
+            raise ConfigError('--composed', '/**.command_watchdog needs separate processes: a composed simulator '
+                              "hears only its in-process controller, never the watchdog's hold")
+        nodes = (*nodes, WATCHDOG)
+    elif scn.value(SHARED, 'command_watchdog'):
+        print(f'vslam_run: /**.command_watchdog: no {WATCHDOG} in {args.mode} (realtime only: a lockstep simulator '
+              'waits for the answer to each step)', file=sys.stderr)
     faults = parse_faults(args, nodes)
     if ('controller_node' in faults[1] and args.mode == 'lockstep'
             and scn.value(SHARED, 'command_interface') == 'forward_command'):

@@ -29,6 +29,8 @@ class Topic:
     subscribers: tuple[str, ...]
     qos: Qos
     meaning: str
+    #: declared second writers besides ``publisher`` (the command watchdog on the command topic and /diagnostics)
+    also_published_by: tuple[str, ...] = ()
 
 
 # Lockstep needs every message delivered: RELIABLE everywhere, deep enough queues for the bag recorder to
@@ -109,20 +111,43 @@ FORWARD_COMMAND_TOPICS: tuple[Topic, ...] = (
 #: the topic that carries the torques, per command interface
 COMMAND_TOPIC = {'joint_state': '/effort_command', 'forward_command': '/effort_controller/commands'}
 
+# The command watchdog (issue 25, item 4; /**.command_watchdog, realtime forward_command only):
+# forward_command_controller has no command timeout, so beside the controller a watchdog reads /joint_states and the
+# command topic and, after command_timeout_s without a command, sends the safe-hold torque on the command topic itself
+# until the commands resume. It is that topic's declared second writer (and a /diagnostics writer), so intrusion
+# detection accepts it and still flags anyone else.
+WATCHDOG = 'command_watchdog_node'
+
 
 def topics_for(sensor: str, command_interface: str = 'joint_state',
-               twist_source: str = 'ee_twist') -> tuple[Topic, ...]:
+               twist_source: str = 'ee_twist', command_watchdog: bool = False) -> tuple[Topic, ...]:
     """The topic table of a pipeline whose landmark sensor is ``sensor`` (ideal or camera), whose torques go out
-    through ``command_interface`` (joint_state: /effort_command; forward_command: /effort_controller/commands) and
+    through ``command_interface`` (joint_state: /effort_command; forward_command: /effort_controller/commands),
     whose observer takes its twist from ``twist_source`` (ee_twist, or joint_states: /joint_states has the observer
-    as a second subscriber and /ee_twist none)."""
+    as a second subscriber and /ee_twist none) and, with ``command_watchdog`` (forward_command only), with the
+    command watchdog as a reader of /joint_states and of the command topic and a second writer of the command topic
+    and /diagnostics."""
     if twist_source not in TWIST_SOURCES:
         raise ValueError(f"unknown twist source '{twist_source}' ({' or '.join(TWIST_SOURCES)})")
     table = _for_sensor_and_interface(sensor, command_interface)
-    if twist_source == 'ee_twist':
+    if twist_source == 'joint_states':
+        readers = {'/joint_states': ('controller_node', 'observer_node'), '/ee_twist': ()}
+        table = tuple(replace(t, subscribers=readers[t.name]) if t.name in readers else t for t in table)
+    if not command_watchdog:
         return table
-    readers = {'/joint_states': ('controller_node', 'observer_node'), '/ee_twist': ()}
-    return tuple(replace(t, subscribers=readers[t.name]) if t.name in readers else t for t in table)
+    if command_interface != 'forward_command':
+        raise ValueError('the command watchdog needs the forward_command interface')
+    command = COMMAND_TOPIC[command_interface]
+
+    def watched(t: Topic) -> Topic:
+        if t.name == command:
+            return replace(t, subscribers=(*t.subscribers, WATCHDOG), also_published_by=(WATCHDOG,))
+        if t.name == '/joint_states':
+            return replace(t, subscribers=(*t.subscribers, WATCHDOG))
+        if t.name == '/diagnostics':
+            return replace(t, also_published_by=(WATCHDOG,))
+        return t
+    return tuple(watched(t) for t in table)
 
 
 def _for_sensor_and_interface(sensor: str, command_interface: str) -> tuple[Topic, ...]:
@@ -146,10 +171,11 @@ def pipeline_nodes(sensor: str) -> tuple[str, ...]:
 
 
 def allowed_publishers(topic: Topic, sensor: str) -> frozenset[str]:
-    """Node names that may publish on ``topic``: its one writer, or every pipeline node (/diagnostics)."""
+    """Node names that may publish on ``topic``: its one writer, or every pipeline node (/diagnostics), and its
+    declared second writers (the command watchdog)."""
     if topic.publisher == ANY_PIPELINE_NODE:
-        return frozenset(pipeline_nodes(sensor))
-    return frozenset((topic.publisher,))
+        return frozenset(pipeline_nodes(sensor)) | frozenset(topic.also_published_by)
+    return frozenset((topic.publisher, *topic.also_published_by))
 
 
 # Derived topics for the ROS tools (RViz, Foxglove, tf2): the robot model, TF, markers, paths and the true errors.

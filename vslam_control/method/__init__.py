@@ -24,12 +24,15 @@ Control:
   (spec §7.2), damped least squares, the start-up hold, torque limits, non-finite torques filtered.
 - :mod:`.command_delay`: realtime delay compensation (the estimate carried to the joint state's step, the state
   predicted to the step the torque acts at).
+- :mod:`.command_watchdog`: the command watchdog's timeout state machine (the safe hold after a command timeout on a
+  forward_command arm; ``ros/command_watchdog_node.py`` is its node).
 
 The compiled kernels of the per-step path (numba; ``NUMBA_DISABLE_JIT=1`` runs the same source as Python):
 - :mod:`.kernels_jit` (the ``njit`` options, the cache), :mod:`.kernels_lie`, :mod:`.kernels_arm` (plant RK4
   stages, camera kinematics), :mod:`.kernels_control`, :mod:`.kernels_observer`, :mod:`.kernels_sensors`.
 """
 
-__all__ = ['command_delay', 'control_laws', 'controller', 'dense_observer', 'estimator', 'inekf', 'kernels_arm',
-           'kernels_control', 'kernels_jit', 'kernels_lie', 'kernels_observer', 'kernels_sensors', 'law_config',
-           'law_design', 'law_potentials', 'lie', 'observer', 'robot', 'trajectory']
+__all__ = ['command_delay', 'command_watchdog', 'control_laws', 'controller', 'dense_observer', 'estimator', 'inekf',
+           'kernels_arm', 'kernels_control', 'kernels_jit', 'kernels_lie', 'kernels_observer',
+           'kernels_sensors', 'law_config', 'law_design', 'law_potentials', 'lie', 'observer', 'robot',
+           'trajectory']

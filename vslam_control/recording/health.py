@@ -309,6 +309,34 @@ def detector_marks(prev: Mapping | None, now: Mapping) -> Iterable[str]:
     return ('empty_frame',) if int(now.get('frames', 0) or 0) > before and not now.get('markers') else ()
 
 
+# --------------------------------------------------------------------------- command_watchdog_node
+def watchdog_conditions(now: Mapping) -> list[Finding]:
+    """ERROR while it holds the arm; WARN for the rest of the run once it has (latched: the controller stopped
+    commanding at least once, which someone must look at)."""
+    fires = _count(now.get('fires', 0))
+    if now.get('state') == 'holding':
+        return [Finding(ERROR, f"holding the arm with the safe torque: no command for {_float(now, 'silence_s'):.3f} s "
+                               f"(timeout {_float(now, 'command_timeout_s'):g} s)")]
+    if fires:
+        return [Finding(WARN, f"the controller stopped commanding {fires} times (the longest silence "
+                              f"{_float(now, 'longest_silence_s'):.3f} s): the arm was held each time, commands "
+                              'resumed')]
+    return []
+
+
+def watchdog_values(now: Mapping, w: Window) -> dict:
+    return {'state': now.get('state', ''), 'command_timeout_s': _float(now, 'command_timeout_s'),
+            'silence_s': _float(now, 'silence_s'), 'commands': _count(now.get('commands', 0)),
+            'fires': _count(now.get('fires', 0)), 'hold_commands': _count(now.get('hold_commands', 0)),
+            'resumes': _count(now.get('resumes', 0)), 'longest_silence_s': _float(now, 'longest_silence_s')}
+
+
+def _watchdog_ok(now: Mapping) -> str:
+    if now.get('state') == 'waiting':
+        return 'waiting for the first command'
+    return f"watching the commands (timeout {_float(now, 'command_timeout_s'):g} s)"
+
+
 def _none(now: Mapping, w: Window | None = None) -> list[Finding]:
     return []
 
@@ -329,6 +357,7 @@ RULES: dict[str, Rule] = {
     'marker_detector_node': Rule('marker detection', detector_conditions, detector_events, detector_values,
                                  lambda now: f"{now.get('markers', 0)} markers in the last frame" if now.get('frames')
                                  else 'calibrated, no image yet', detector_marks),
+    'command_watchdog_node': Rule('command watchdog', watchdog_conditions, _none, watchdog_values, _watchdog_ok),
 }
 
 

@@ -4,7 +4,8 @@ components the offline loop uses (``scenario/components.py``), a ``step``, a pub
 The nodes (each a ``ros2 run`` executable):
 - :mod:`.simulator_node` (the arm, ``/clock``), :mod:`.landmark_node` (the simulated landmark camera),
   :mod:`.camera_node` (rendered images), :mod:`.marker_detector_node` (images → landmarks),
-  :mod:`.observer_node`, :mod:`.controller_node`; :mod:`.composed` (all of them in one process),
+  :mod:`.observer_node`, :mod:`.controller_node`, :mod:`.command_watchdog_node` (the safe hold of a forward_command
+  arm whose controller stops commanding); :mod:`.composed` (all of them in one process),
   :mod:`.viz_node` (``vslam_viz``: the viewers' topics live), :mod:`.recorder` (the bag, in ``vslam_run``).
 
 What they share:
@@ -20,7 +21,8 @@ What they share:
 The attacker node of the intrusion tests is not here: it is ``rehearsal/outsider.py``.
 """
 
-__all__ = ['camera_node', 'composed', 'controller_node', 'frame_sensor', 'input_gate', 'intrusion', 'landmark_node',
-           'lifecycle_manager', 'local_bus', 'marker_detector_node', 'observer_node', 'parameters', 'pipeline_inputs',
-           'pipeline_lifecycle', 'pipeline_node', 'pipeline_outputs', 'pipeline_parameters', 'qos', 'recorder',
-           'simulator_node', 'spinning', 'step_clock', 'viz_node']
+__all__ = ['camera_node', 'command_watchdog_node', 'composed', 'controller_node', 'frame_sensor', 'input_gate',
+           'intrusion', 'landmark_node', 'lifecycle_manager', 'local_bus', 'marker_detector_node',
+           'observer_node', 'parameters', 'pipeline_inputs', 'pipeline_lifecycle', 'pipeline_node',
+           'pipeline_outputs', 'pipeline_parameters', 'qos', 'recorder', 'simulator_node', 'spinning',
+           'step_clock', 'viz_node']

@@ -4,11 +4,12 @@ with the input checks they set up, and changed while running where the node allo
 from __future__ import annotations
 
 from vslam_control.contract import messages as m
-from vslam_control.contract.topics import allowed_publishers, topics_for
+from vslam_control.contract.topics import allowed_publishers
 from vslam_control.errors import ConfigError
 from vslam_control.ros.input_gate import InputGate
 from vslam_control.ros.intrusion import CONFLICT, WATCH_PERIOD_S, Intrusion, SourceGuard, fqn
 from vslam_control.ros.parameters import declare_scenario
+from vslam_control.scenario.components import pipeline_topics
 from vslam_control.scenario.schema import SHARED, Scenario, build_scenario, trusted_publishers
 
 
@@ -42,8 +43,7 @@ class PipelineParameters:
         namespace = self.get_namespace()
         allowed = {t.name: frozenset(fqn(namespace, n) for n in allowed_publishers(t, sensor))
                    | trusted.get(t.name, frozenset())
-                   for t in topics_for(sensor, shared['command_interface'], shared['twist_source'])
-                   if self.NODE_NAME in t.subscribers}
+                   for t in pipeline_topics(scn, mode) if self.NODE_NAME in t.subscribers}
         self.guard = guard = SourceGuard(self, allowed, shared['duplicate_publisher_grace_s'], self._on_intrusion,
                                          realtime=mode == 'realtime', enabled=shared['intrusion_detection'])
         self.gate.epoch = guard.epoch_of

@@ -24,14 +24,14 @@ from rclpy.clock import Clock, ClockType
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from vslam_control.contract import messages as m
-from vslam_control.contract.topics import COMMAND_TOPIC, SIMULATOR_STATUS, topics_for
+from vslam_control.contract.topics import COMMAND_TOPIC, SIMULATOR_STATUS
 from vslam_control.method.controller import safe_hold_torque
 from vslam_control.ros.input_gate import digest
 from vslam_control.ros.pipeline_node import PipelineNode
 from vslam_control.ros.pipeline_outputs import run_slack
 from vslam_control.ros.spinning import request_stop, run_node
 from vslam_control.ros.step_clock import StepClock
-from vslam_control.scenario.components import build_robot, build_simulator, command_order
+from vslam_control.scenario.components import build_robot, build_simulator, command_order, pipeline_topics
 
 TICK_HISTORY = 100_000     # realtime ticks kept for the final percentiles (100 s at 1 kHz, 1.6 MB)
 
@@ -120,8 +120,7 @@ class SimulatorNode(PipelineNode):
         """Start only when every pipeline topic has its publisher and its subscribers (and the recorders)."""
         extra = int(self.get_parameter('expected_recorders').value)
         missing = []
-        shared = self.scn.sections['/**']
-        for t in topics_for(shared['sensor'], self.command_interface, shared['twist_source']):
+        for t in pipeline_topics(self.scn, self.mode):       # (with the command watchdog where it runs)
             subs = len(t.subscribers) + extra
             have = self.subscriber_count(t.name)
             if have < subs:

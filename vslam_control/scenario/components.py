@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from vslam_control.contract.topics import topics_for
 from vslam_control.errors import ConfigError
 from vslam_control.method.control_laws import TaskSpaceLaw
 from vslam_control.method.controller import ControllerConfig, TaskSpaceController
@@ -29,6 +30,19 @@ from vslam_control.world.sensors import (
     TwistSensor,
     TwistSensorConfig,
 )
+
+
+def command_watchdog_on(scn: Scenario, mode: str) -> bool:
+    """Does the pipeline of ``scn`` in ``mode`` run the command watchdog? /**.command_watchdog, in realtime only: a
+    lockstep simulator waits for the answer to each step, and a hold sent after a timeout would be taken as one."""
+    return bool(scn.sections[SHARED]['command_watchdog']) and mode == 'realtime'
+
+
+def pipeline_topics(scn: Scenario, mode: str):
+    """The topic table (contract/topics.py: topics_for) of the pipeline of ``scn`` in ``mode``."""
+    shared = scn.sections[SHARED]
+    return topics_for(shared['sensor'], shared['command_interface'], shared['twist_source'],
+                      command_watchdog_on(scn, mode))
 
 
 # --------------------------------------------------------------------------- builders (shared with the nodes)

@@ -27,10 +27,10 @@ from vslam_control.errors import ConfigError
 
 SHARED = '/**'
 NODES = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node', 'camera_node',
-         'marker_detector_node')
+         'marker_detector_node', 'command_watchdog_node')
 ALIASES = {'shared': SHARED, 'simulator': 'simulator_node', 'landmarks': 'landmark_node',
            'landmark': 'landmark_node', 'observer': 'observer_node', 'controller': 'controller_node',
-           'camera': 'camera_node', 'detector': 'marker_detector_node'}
+           'camera': 'camera_node', 'detector': 'marker_detector_node', 'watchdog': 'command_watchdog_node'}
 SENSORS = ('ideal', 'camera')
 #: marker families (perception/markers.py maps them to OpenCV dictionaries)
 MARKER_FAMILIES = ('apriltag_36h11', 'apriltag_25h9', 'apriltag_16h5', 'aruco_4x4_1000', 'aruco_5x5_1000',
@@ -123,6 +123,11 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('joints', 'str[]', [], 'the actuated joints in the order of the forward_command array (the joints of the '
            "forward_command_controller in controllers.yaml): every joint of the model exactly once (empty: the "
            "model's order)"),
+        # The command watchdog (issue 25, item 4): forward_command_controller has no command timeout.
+        _p('command_watchdog', 'bool', False, 'forward_command, realtime: run command_watchdog_node beside the '
+           'controller; after command_watchdog_node.command_timeout_s without a command it sends the safe-hold '
+           'torque (gravity compensation and damping) on the command topic, as its declared second writer, until '
+           'the commands resume (vslam_run starts it; not in lockstep, not --composed)'),
         _p('duplicate_publisher_grace_s', 'float', 5.0, 'a second publisher endpoint with the expected node name '
            '(a restarted node whose old endpoint has not yet timed out) is tolerated this long [s]',
            min=0.0, max=600.0),
@@ -251,6 +256,10 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('inekf_initial_rotation_std_rad', 'float', 1.0, 'inekf: initial attitude std [rad]', min=1e-9, max=10.0),
         _p('inekf_initial_position_std_m', 'float', 1.0, 'inekf: initial position std [m]', min=1e-9, max=1e3),
     ),
+    'command_watchdog_node': (
+        _p('command_timeout_s', 'float', 0.1, 'hold the arm when no command has come for this long (wall clock) '
+           'once the first has [s]', min=1e-3, max=60.0),
+    ),
     'controller_node': (
         _p('variant', 'str', 'warped', 'warped (spec §7.3), auxiliary (§7.4), smooth, or paper (eq. 21-24)',
            choices=('warped', 'auxiliary', 'smooth', 'paper')),
@@ -322,6 +331,8 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
 BORROWED: dict[str, dict[str, tuple[str, ...]]] = {
     'camera_node': {'landmark_node': ('landmark_ids', 'landmark_positions', 'occlusion_windows')},
     'marker_detector_node': {'landmark_node': ('landmark_ids',)},
+    # the watchdog holds the arm with the controller's own safe torque
+    'command_watchdog_node': {'controller_node': ('hold_bandwidth',)},
 }
 
 
@@ -560,6 +571,9 @@ def _cross_checks(scn: Scenario) -> None:
     if np.linalg.norm(scn.sections['controller_node']['axis']) == 0:
         raise ConfigError('controller_node.axis', 'must be a non-zero vector')
     trusted_publishers(scn)
+    if shared['command_watchdog'] and shared['command_interface'] != 'forward_command':
+        raise ConfigError(f'{SHARED}.command_watchdog', 'needs command_interface forward_command (the stamped '
+                          'joint_state commands carry their own age)')
 
 
 def trusted_publishers(scn: Scenario) -> dict[str, frozenset[str]]:
