@@ -179,9 +179,12 @@ def analyse(bag: Path, t_fault_ns: int, t_end_ns: int, robot, bandwidth: float) 
     if not before:
         return {'error': 'no controller answer before the fault'}
     k_fault = before[-1][1]                          # the last state the controller answered (ns)
-    answers_after = [x for x in des if x[0] >= t_end_ns]
-    # the controller's first answer after the fault (a restarted one, or the stalled one continued), by log time
-    back_ns = answers_after[0][0] if answers_after else None
+    # The controller's first answer after the fault (a restarted one, or the stalled one continued), by log time: the
+    # first after t_end that ends a silence of at least 50 ms (answers sent before the fault and recorded after it
+    # follow the earlier ones without a gap).
+    logs = [x[0] for x in des]
+    back_ns = next((logs[i] for i in range(1, len(logs))
+                    if logs[i] >= t_end_ns and logs[i] - logs[i - 1] >= 50_000_000), None)
     controller_after = [np.asarray(m.data, float) for log, m in d['/effort_controller/commands']
                         if back_ns is not None and log >= back_ns]
     states = sorted(((_ns(m), np.asarray(m.effort, float), np.asarray(m.position, float),
