@@ -59,12 +59,14 @@ def children_of(root: int) -> list[int]:
     return out
 
 
-def rss_bytes(pid: int) -> int | None:
+def rss_bytes(pid: int) -> tuple[int, int] | None:
+    """(VmRSS, RssAnon) in bytes: all resident pages, and the anonymous ones only (the heap, the stacks, numpy
+    buffers: what a leak grows; VmRSS also counts the pages of the libraries and files the process has touched)."""
     try:
-        for line in Path(f'/proc/{pid}/status').read_text().splitlines():
-            if line.startswith('VmRSS:'):
-                return int(line.split()[1]) * 1024
-    except OSError:
+        fields = dict(line.split(':', 1) for line in Path(f'/proc/{pid}/status').read_text().splitlines()
+                      if line.startswith(('VmRSS:', 'RssAnon:')))
+        return int(fields['VmRSS'].split()[0]) * 1024, int(fields['RssAnon'].split()[0]) * 1024
+    except (OSError, KeyError, ValueError):
         pass
     return None
 
@@ -157,7 +159,8 @@ def soak_run(mode: str, duration: float, sample_s: float, config: str) -> dict:
             samples.append((time.monotonic() - t0, sim, rss))
         wall = time.monotonic() - t0
         reader.join(timeout=5.0)
-        series = {label: {'pid': pid, 'series': [[round(w, 3), sim, rss[pid]] for w, sim, rss in samples if pid in rss]}
+        series = {label: {'pid': pid,
+                          'series': [[round(w, 3), sim, *rss[pid]] for w, sim, rss in samples if pid in rss]}
                   for pid, label in _labels(names).items()}
         return {'mode': mode, 'returncode': proc.returncode, 'wall_s': wall, 'duration_s': reader.total_s or duration,
                 'processes': series, 'stderr_tail': _without_progress(reader.tail)[-3000:]}
@@ -183,21 +186,29 @@ def _without_progress(text: str) -> str:
 # --------------------------------------------------------------------------- analysis
 def fit(series: list[list[float]], warmup_s: float, total_s: float) -> dict:
     """RSS at the end of the warm-up and of stepping, and the least-squares growth per simulated hour, of one
-    process's samples [wall s, simulated s, RSS bytes]. Only samples while stepping count (after the warm-up,
-    before the last step: later ones are the shutdown)."""
-    pts = [(sim, rss) for _, sim, rss in series if warmup_s <= sim < total_s]
+    process's samples [wall s, simulated s, RSS bytes, RssAnon bytes] (RssAnon: its growth too, as
+    ``anon_growth_bytes_per_sim_hour``). Only samples while stepping count: after the warm-up, and before the
+    simulated time reached its last value (later ones are the shutdown, which frees memory: a realtime run's last
+    step is before ``total_s``, so the bound alone let the shutdown into the fit and pulled the slope below 0)."""
+    last = max((row[1] for row in series), default=0.0)
+    rows = [row for row in series if warmup_s <= row[1] < min(total_s, last)]
+    pts = [(row[1], row[2]) for row in rows]
     if len(pts) < 3 or pts[-1][0] <= pts[0][0]:
         return {'samples_fitted': len(pts), 'rss_warmup_end_bytes': None, 'rss_end_bytes': None,
-                'growth_bytes_per_sim_hour': None}
-    slope, _ = statistics.linear_regression([t for t, _ in pts], [float(r) for _, r in pts])
+                'growth_bytes_per_sim_hour': None, 'anon_growth_bytes_per_sim_hour': None}
+    times = [t for t, _ in pts]
+    slope, _ = statistics.linear_regression(times, [float(r) for _, r in pts])
+    anon = None
+    if all(len(row) > 3 for row in rows):          # (outputs before RssAnon was sampled have none)
+        anon = statistics.linear_regression(times, [float(row[3]) for row in rows])[0] * 3600.0
     return {'samples_fitted': len(pts), 'fitted_from_s': pts[0][0], 'fitted_to_s': pts[-1][0],
             'rss_warmup_end_bytes': pts[0][1], 'rss_end_bytes': pts[-1][1],
-            'growth_bytes_per_sim_hour': slope * 3600.0}
+            'growth_bytes_per_sim_hour': slope * 3600.0, 'anon_growth_bytes_per_sim_hour': anon}
 
 
 def sim_rate(series: list[list[float]], total_s: float) -> float | None:
     """Simulated seconds per wall second while stepping (first to last sample with 0 < simulated time < total)."""
-    pts = [(w, sim) for w, sim, _ in series if 0.0 < sim < total_s]
+    pts = [(row[0], row[1]) for row in series if 0.0 < row[1] < total_s]
     if len(pts) < 2 or pts[-1][0] <= pts[0][0]:
         return None
     return (pts[-1][1] - pts[0][1]) / (pts[-1][0] - pts[0][0])
@@ -232,7 +243,7 @@ def _labels(names: dict[int, str]) -> dict[int, str]:
 
 def print_table(results: list[dict], target_mb_per_h: float) -> None:
     print(f'{"mode":<9} {"process":<22} {"RSS warm-up end":>16} {"RSS end":>10} {"growth / sim h":>15} '
-          f'{"target":>8} {"":>4}')
+          f'{"target":>8} {"":>4} {"anon / sim h":>13}')
     for res in results:
         for label, row in res['processes'].items():
             g = row['growth_bytes_per_sim_hour']
@@ -240,9 +251,11 @@ def print_table(results: list[dict], target_mb_per_h: float) -> None:
                 print(f'{res["mode"]:<9} {label:<22} {"(too few samples)":>16}')
                 continue
             verdict = 'PASS' if row['passed'] else 'FAIL'
+            anon = row.get('anon_growth_bytes_per_sim_hour')
+            anon_txt = f'{anon / MB:>+8.2f} MB/h' if anon is not None else ''
             print(f'{res["mode"]:<9} {label:<22} {row["rss_warmup_end_bytes"] / MB:>13.1f} MB '
                   f'{row["rss_end_bytes"] / MB:>7.1f} MB {g / MB:>+11.2f} MB/h {"≤ " + str(target_mb_per_h):>8} '
-                  f'{verdict:>4}')
+                  f'{verdict:>4} {anon_txt}')
         rtf = res['sim_s_per_wall_s']
         rtf_txt = f'{rtf:.2f}' if rtf is not None else 'n/a'
         print(f'{res["mode"]:<9} ({res["duration_s"]:g} s simulated in {res["wall_s"]:.0f} s wall, '
