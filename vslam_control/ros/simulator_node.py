@@ -26,6 +26,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from vslam_control.contract import messages as m
 from vslam_control.contract.topics import COMMAND_TOPIC, SIMULATOR_STATUS, topics_for
 from vslam_control.method.controller import safe_hold_torque
+from vslam_control.ros.buffers import resident_zeros
 from vslam_control.ros.input_gate import digest
 from vslam_control.ros.pipeline_node import PipelineNode
 from vslam_control.ros.pipeline_outputs import run_slack
@@ -88,10 +89,11 @@ class SimulatorNode(PipelineNode):
         # per tick, for the percentiles of the final status: how late it fired, the age of the command it used
         n_ticks = self.n_steps if self.mode == 'realtime' else 0
         # The last TICK_HISTORY ticks only: a buffer as long as the run grew the resident memory by 16 bytes per
-        # tick (57 MB per simulated hour, measured by bench/soak.py) as its pages were first written.
+        # tick (57 MB per simulated hour, measured by bench/soak.py) as its pages were first written; the ring's
+        # pages are written now, so that filling it does not grow the process either (ros/buffers.py).
         n_ticks = min(n_ticks, TICK_HISTORY)
-        self.tick_late_s = np.zeros(n_ticks)
-        self.tick_age = np.zeros(n_ticks, dtype=np.int64)
+        self.tick_late_s = resident_zeros(n_ticks)
+        self.tick_age = resident_zeros(n_ticks, dtype=np.int64)
         self.ticks = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._steady = steady
