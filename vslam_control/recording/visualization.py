@@ -22,7 +22,7 @@ import math
 import struct
 from collections import deque
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -96,6 +96,30 @@ def tf_cdr(ns: int, items: Iterable[tuple[str, str, tuple[float, ...]]]) -> byte
             buf += b'\x00' * ((-(len(buf) - 4)) % 4)
             buf += _U32.pack(len(text))
             buf += text
+        buf += b'\x00' * ((-(len(buf) - 4)) % 8)
+        buf += _SEVEN.pack(*values)
+    return bytes(buf)
+
+
+def _cdr_string(buf: bytearray, text: str) -> None:
+    data = text.encode() + b'\x00'
+    buf += b'\x00' * ((-(len(buf) - 4)) % 4)
+    buf += _U32.pack(len(data))
+    buf += data
+
+
+def path_cdr(ns: int, frame: str, poses: Iterable[tuple[int, str, tuple[float, ...]]]) -> bytes:
+    """CDR nav_msgs/Path stamped ``ns`` in ``frame``; ``poses``: (stamp ns, frame_id, (x, y, z, qx, qy, qz, qw))."""
+    poses = list(poses)
+    buf = bytearray(b'\x00\x01\x00\x00')
+    buf += _STAMP.pack(*divmod(int(ns), NS))
+    _cdr_string(buf, frame)
+    buf += b'\x00' * ((-(len(buf) - 4)) % 4)
+    buf += _U32.pack(len(poses))
+    for stamp, pose_frame, values in poses:
+        buf += b'\x00' * ((-(len(buf) - 4)) % 4)
+        buf += _STAMP.pack(*divmod(int(stamp), NS))
+        _cdr_string(buf, pose_frame)
         buf += b'\x00' * ((-(len(buf) - 4)) % 8)
         buf += _SEVEN.pack(*values)
     return bytes(buf)
@@ -195,10 +219,6 @@ def _header(ns: int, frame: str):
     return typestore().types['std_msgs/msg/Header'](stamp=_time(ns), frame_id=frame)
 
 
-def _pose_stamped(ns: int, frame: str, values: tuple[float, ...]):
-    return typestore().types[POSE](header=_header(ns, frame), pose=_pose(values[:3], values[3:]))
-
-
 def _point(p):
     return typestore().types['geometry_msgs/msg/Point'](x=float(p[0]), y=float(p[1]), z=float(p[2]))
 
@@ -274,10 +294,47 @@ class _Seen:
         return True
 
 
-@dataclass
 class _PathState:
-    poses: dict[int, object] = field(default_factory=dict)    # stamp → rosbags PoseStamped (sorted when published)
-    last_raw: bytes | None = None                              # the last message received (the final pose)
+    """The last ``size`` poses of one path, as rows of preallocated arrays (stamp; x y z qx qy qz qw), sorted by
+    stamp only when the path is published. A rosbags PoseStamped per pose cost 880 bytes of Python objects, so the
+    recorder grew by 2.6 MB over the first thousand samples of the three paths (100 s at 10 Hz, several times that
+    in a loaded realtime run, where many samples are missing): +20 MB/h of vslam_run in a 300 s realtime soak.
+    These rows are written when made, so filling them grows nothing (issue 25, item 8)."""
+
+    def __init__(self, size: int):
+        self.size = int(size)
+        self.stamps = np.full(self.size, -1, dtype=np.int64)
+        self.values = np.empty((self.size, 7))
+        self.values.fill(0.0)
+        self.frames: list[str] = [''] * self.size
+        self.count = 0
+        self.last_raw: bytes | None = None             # the last message received (the final pose)
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __contains__(self, ns: int) -> bool:
+        return bool((self.stamps[:self.count] == ns).any())     # (a few µs, once per path sample)
+
+    def add(self, ns: int, frame: str, values: tuple[float, ...]) -> None:
+        """Keep the pose of stamp ``ns``; when full, the one with the oldest stamp goes (this one, if it is older
+        than every pose kept)."""
+        if self.count < self.size:
+            row = self.count
+            self.count += 1
+        else:
+            row = int(np.argmin(self.stamps))
+            if self.stamps[row] > ns:
+                return
+        if row and frame == self.frames[row - 1]:
+            frame = self.frames[row - 1]               # one str for the run's one frame, not one per pose
+        self.stamps[row] = ns
+        self.values[row] = values
+        self.frames[row] = frame
+
+    def sorted_poses(self) -> list[tuple[int, str, tuple[float, ...]]]:
+        order = np.argsort(self.stamps[:self.count], kind='stable')
+        return [(int(self.stamps[i]), self.frames[i], tuple(self.values[i].tolist())) for i in order]
 
 
 class DerivedTopics:
@@ -292,7 +349,7 @@ class DerivedTopics:
         path_every = max(1, int(round(1e9 / config.path_rate_hz / self.step_ns)))
         self.path_ns = path_every * self.step_ns
         self.publish_ns = max(1, int(round(config.path_publish_s * 1e9 / self.path_ns))) * self.path_ns
-        self.paths = {topic: _PathState() for topic in PATH_TOPICS}
+        self.paths = {topic: _PathState(config.path_max_poses) for topic in PATH_TOPICS}
         self._pending: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {}     # errors: stamp → poses
         self._last_map: tuple[int, bytes] | None = None          # the last /vslam/map received
         self._map_seen = _Seen()
@@ -397,7 +454,7 @@ class DerivedTopics:
         state = self.paths[topic]
         state.last_raw = raw                             # (feed() has done it already)
         tf_due = topic in TF_FRAMES and self._tf_due(topic, ns)
-        path_due = ns % self.path_ns == 0 and ns not in state.poses
+        path_due = ns % self.path_ns == 0 and ns not in state
         if not (tf_due or path_due):
             return []
         _, frame, values = pose_from_cdr(raw)
@@ -414,16 +471,12 @@ class DerivedTopics:
         return out
 
     def _add_pose(self, state: _PathState, ns: int, frame: str, values: tuple[float, ...]) -> None:
-        state.poses[ns] = _pose_stamped(ns, frame, values)
-        if len(state.poses) > self.config.path_max_poses:
-            del state.poses[min(state.poses)]
+        state.add(ns, frame, values)
 
     def _path(self, topic: str) -> Output:
-        poses = self.paths[topic].poses
-        stamps = sorted(poses)
-        path = typestore().types['nav_msgs/msg/Path'](header=_header(stamps[-1], self.scene.base_frame),
-                                                      poses=[poses[ns] for ns in stamps])
-        return self._out(PATH_TOPICS[topic], path, 'nav_msgs/msg/Path')
+        poses = self.paths[topic].sorted_poses()
+        self.counts[PATH_TOPICS[topic]] += 1
+        return PATH_TOPICS[topic], path_cdr(poses[-1][0], self.scene.base_frame, poses)
 
     def _errors(self, topic: str, ns: int, rotation: np.ndarray, position: np.ndarray) -> list[Output]:
         """/evaluation/errors once the true, desired and estimated poses of a path sample are all in."""
@@ -484,11 +537,11 @@ class DerivedTopics:
                 try:
                     ns, frame, values = pose_from_cdr(state.last_raw)
                     quaternion_to_rotation(*values[3:])
-                    if ns not in state.poses:
+                    if ns not in state:
                         self._add_pose(state, ns, frame, values)
                 except Exception:       # noqa: BLE001 - as in feed()
                     pass
-            if state.poses:
+            if len(state):
                 out.append(self._path(topic))
         if self._last_map is not None and self._map_seen.add(self._last_map[0]):
             try:
