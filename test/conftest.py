@@ -96,6 +96,18 @@ def ros_domain():
         yield domain
 
 
+@pytest.fixture
+def context(ros_domain):
+    """An rclpy context on the test's own domain, for nodes made in the test's process."""
+    import rclpy
+    from rclpy.context import Context
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_domain)
+    yield ctx
+    rclpy.shutdown(context=ctx)
+
+
 def ros_env(domain: int, **extra) -> dict:
     """The environment of a node a test starts: its domain, discovery on localhost only."""
     return dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', **extra)

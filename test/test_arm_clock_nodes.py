@@ -24,17 +24,6 @@ Q0 = np.array([0.0, -0.9, 1.2, 0.0, -0.3, 0.0])
 NAMES = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']
 
 
-@pytest.fixture
-def context(ros_domain):
-    import rclpy
-    from rclpy.context import Context
-
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=ros_domain)
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
 def _active(cls, ctx, *params):
     from rclpy.lifecycle import TransitionCallbackReturn as R
 

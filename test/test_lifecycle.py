@@ -40,17 +40,6 @@ def _state(node):
     return node._state_machine.current_state[1]
 
 
-@pytest.fixture
-def context(ros_domain):
-    import rclpy
-    from rclpy.context import Context
-
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=ros_domain)
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
 def _make(name, ctx, *params):
     return _node_class(name)(context=ctx, cli_args=['--ros-args', '--params-file', PARAMS, '-p', 'autostart:=false',
                                                     '-p', 'use_sim_time:=false', *params])
