@@ -33,6 +33,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / 'config' / 'rehearsal.yaml'
 WARMUP_S = 1.0
+BEGIN, END = '<!-- rehearsal: begin -->', '<!-- rehearsal: end -->'
+DOC = ROOT / 'docs' / 'benchmarks.md'
+LABELS = {'separate_500hz': 'rehearsal, 500 Hz, separate processes', 'lockstep_500hz': 'the same in lockstep '
+          '(camera 31.25 Hz)', 'composed_1khz': 'rehearsal, 1 kHz, composed', 'camera_640x480_15hz': 'rendered '
+          'camera 640×480 at 15 Hz, detector', 'offset_ignored': 'camera offset ignored (camera_time_offset_s 0)',
+          'busy3': 'rehearsal with 3 busy processes'}
 #: drop reasons that would mean the time base failed (the issue's "no off_grid, future or stale")
 TIME_DROPS = ('off_grid', 'future', 'stale')
 
@@ -136,11 +142,42 @@ def camera_sets() -> tuple[str, ...]:
             'controller_node.hold_release_potential=1.0e-3')
 
 
+def page_section(res: dict, duration: float) -> str:
+    """The docs/benchmarks.md section of one run of this script."""
+    lines = [BEGIN, '## The rehearsal of a real arm (issue 25)', '',
+             f'`python bench/rehearsal.py` ({duration:g} s per run, the paper square from 8 to 18 s) on this machine: '
+             '`vslam_run --config config/rehearsal.yaml --mode realtime` (a ros2_control arm on the system clock, '
+             '500 Hz updates with 100 µs jitter and 1 % 2 ms late, forward_command, its own joint list, no /clock, no '
+             '/ee_twist; a 30 Hz camera stamping 40 ms after the exposure on its own clock) and its variants. '
+             'Time drops: off_grid, future and stale drops of the observer and the controller after a 1 s warm-up. '
+             'Estimate age: p99 over the controller statuses. Update lateness: p99 of how late the simulated arm '
+             'ran its updates.', '',
+             '| run | tracking RMS / max [mm] | estimate error at the end [mm] | time drops | safe-mode entries | '
+             'estimate age p99 [ms] | update lateness p99 [ms] | frames compensated / not |',
+             '|---|---|---|---|---|---|---|---|']
+    for name, r in res['runs'].items():
+        if 'tracking_rms_m' not in r:
+            lines.append(f"| {LABELS.get(name, name)} | failed: {r.get('error', '')} | | | | | | |")
+            continue
+        lines.append(
+            f"| {LABELS.get(name, name)} | {1e3 * r['tracking_rms_m']:.3f} / {1e3 * r['tracking_max_m']:.2f} | "
+            f"{1e3 * r['estimate_final_error_m']:.4f} | {r['time_drops_after_warmup']} | {r['safe_mode_entries']} | "
+            f"{1e3 * r['estimate_age_p99_s']:.1f} | {r['update_late_p99_ms']:.2f} | "
+            f"{r['late_frames_compensated']} / {r['late_frames_uncompensated']} |")
+        if r.get('error'):
+            lines.append(f"|  | vslam_run: {r['error']} | | | | | | |")
+    if 'realtime_over_lockstep_rms' in res:
+        lines += ['', f"Realtime over lockstep tracking RMS: {res['realtime_over_lockstep_rms']:.2f} (target ≤ 2)."]
+    lines += ['', f"Load average before the runs: {res.get('load_before', '?')}.", END]
+    return '\n'.join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--duration', type=float, default=20.0, help='simulated seconds per run (the square: 8-18 s)')
     ap.add_argument('--quick', action='store_true', help='only the separate 500 Hz rehearsal and its lockstep twin')
     ap.add_argument('--only', nargs='*', default=None, help='run only these (names above)')
+    ap.add_argument('--doc', action='store_true', help='rewrite the rehearsal section of docs/benchmarks.md')
     args = ap.parse_args()
     plans = {
         'separate_500hz': {},
@@ -153,6 +190,8 @@ def main() -> int:
     names = list(plans) if not args.quick else ['separate_500hz', 'lockstep_500hz']
     if args.only:
         names = [n for n in names if n in args.only]
+    import os
+    load_before = ', '.join(f'{x:.2f}' for x in os.getloadavg())
     results = {}
     for name in names:
         r = results[name] = run(name, args.duration, **plans[name])
@@ -168,7 +207,13 @@ def main() -> int:
         a, b = results['separate_500hz'], results['lockstep_500hz']
         if 'tracking_rms_m' in a and 'tracking_rms_m' in b:
             summary['realtime_over_lockstep_rms'] = a['tracking_rms_m'] / max(b['tracking_rms_m'], 1e-12)
-    print(json.dumps({'runs': results, **summary}))
+    out = {'runs': results, **summary, 'load_before': load_before}
+    if args.doc:
+        sys.path.insert(0, str(ROOT / 'bench'))
+        from study_scaling import write_doc
+        write_doc(DOC, page_section(out, args.duration), BEGIN, END)
+        (ROOT / 'bench' / 'rehearsal.json').write_text(json.dumps(out, indent=2, default=str) + '\n')
+    print(json.dumps(out, default=str))
     return 0
 
 

@@ -351,11 +351,12 @@ def page_section(r: dict) -> str:
     return '\n'.join(lines)
 
 
-def write_doc(doc: Path, section: str) -> None:
+def write_doc(doc: Path, section: str, begin: str = BEGIN, end: str = END) -> None:
+    """``section`` (which starts with ``begin`` and ends with ``end``) in place of the page's, or appended."""
     text = doc.read_text() if doc.is_file() else ''
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + section + rest.split(END, 1)[1]
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        text = head + section + rest.split(end, 1)[1]
     else:
         text = text.rstrip('\n') + '\n\n' + section + '\n'
     doc.write_text(text)
