@@ -27,11 +27,13 @@ import offline_floor  # noqa: E402
 import study_scaling  # noqa: E402
 
 
-def _realtime(duration: float, composed: bool = True, rate_hz: float = 1000.0, tracking: bool = True) -> dict:
+def _realtime(duration: float, composed: bool = True, rate_hz: float = 1000.0, tracking: bool = True,
+              sets: tuple[str, ...] = ()) -> dict:
     """One ``vslam_run --mode realtime`` at ``rate_hz`` (camera at a tenth of it, as the default 1000/100 Hz): deadline
     misses, command age and tick lateness percentiles (the final /simulator/status), CPU per process
     (vslam_run_report.json) and, with ``tracking``, the replay's tracking metrics of the bag. A run whose recorder lost
-    messages (an overloaded machine) still gives its numbers, with vslam_run's error line."""
+    messages (an overloaded machine) still gives its numbers, with vslam_run's error line. ``sets``: more
+    ``--set`` overrides (e.g. the realtime scheduling of bench/realtime_scheduling.py)."""
     import json
     import subprocess
     import tempfile
@@ -48,7 +50,7 @@ def _realtime(duration: float, composed: bool = True, rate_hz: float = 1000.0, t
                                          '--set', f'/**.camera_rate_hz={rate_hz / 10:g}']
     proc = subprocess.run([sys.executable, '-m', 'vslam_control.cli.run', '--mode', 'realtime', '--duration',
                            str(duration), '--bag', str(bag), '--no-metrics', *(['--composed'] if composed else []),
-                           *rate], capture_output=True, text=True)
+                           *rate, *[a for s in sets for a in ('--set', s)]], capture_output=True, text=True)
     if not (bag / 'vslam_run_report.json').is_file():
         raise RuntimeError(f'vslam_run failed: {proc.stderr.strip().splitlines()[-1:]}')
     last = None

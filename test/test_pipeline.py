@@ -245,6 +245,23 @@ def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
     assert len(log.t) >= len(js) - 1
 
 
+def test_realtime_scheduling_is_applied_once_per_node_process(tmp_path):
+    """``realtime_priority``, ``realtime_lock_memory``, ``realtime_gc``: each node process of a realtime run says
+    once what it got (here, as root: SCHED_FIFO 50, locked memory, the collector idle-only), and the run is whole."""
+    bag = tmp_path / 'rt_sched'
+    proc = vslam_run('--mode', 'realtime', '--duration', '1.0', '--bag', str(bag), '--no-metrics',
+                     '--set', 'realtime_priority=50', '--set', 'realtime_lock_memory=true', '--set', 'realtime_gc=idle')
+    assert proc.returncode == 0, proc.stderr
+    logs = {p.stem: p.read_text() for p in (bag / 'logs').glob('*.log')}
+    nodes = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node')
+    for node in nodes:
+        summary = [line for line in logs[node].splitlines() if 'realtime: ' in line and ', gc ' in line]
+        assert len(summary) == 1, (node, summary)
+        # a machine that refuses SCHED_FIFO or mlockall says so in one warning line and runs on without it
+        refused = 'realtime: SCHED_FIFO priority 50 refused' in logs[node] or 'mlockall refused' in logs[node]
+        assert 'SCHED_FIFO 50, memory locked, gc idle' in summary[0] or refused, summary[0]
+
+
 def test_bad_configuration_exits_2_before_anything_starts(tmp_path):
     bag = tmp_path / 'never'
     proc = vslam_run('--set', 'observer.k_o=-1', '--bag', str(bag))

@@ -15,12 +15,13 @@ What they share:
   :mod:`.spinning` (main() of one node or composed nodes, the spin loop), :mod:`.local_bus` (the in-process hand-off
   of composed nodes, counted publishers), :mod:`.input_gate` (frame, stamp, step window and source checks; drops
   counted per reason), :mod:`.step_clock` (the control-step grid), :mod:`.intrusion` (who may publish),
-  :mod:`.lifecycle_manager` (bringing managed nodes up, as nav2_lifecycle_manager does).
+  :mod:`.lifecycle_manager` (bringing managed nodes up, as nav2_lifecycle_manager does), :mod:`.realtime_process`
+  (SCHED_FIFO, locked memory, the garbage collector out of the cycle, CPU affinity: as controller_manager runs).
 
 The attacker node of the intrusion tests is not here: it is ``rehearsal/outsider.py``.
 """
 
 __all__ = ['camera_node', 'composed', 'controller_node', 'frame_sensor', 'input_gate', 'intrusion', 'landmark_node',
            'lifecycle_manager', 'local_bus', 'marker_detector_node', 'observer_node', 'parameters', 'pipeline_inputs',
-           'pipeline_lifecycle', 'pipeline_node', 'pipeline_outputs', 'pipeline_parameters', 'qos', 'recorder',
-           'simulator_node', 'spinning', 'step_clock', 'viz_node']
+           'pipeline_lifecycle', 'pipeline_node', 'pipeline_outputs', 'pipeline_parameters', 'qos', 'realtime_process',
+           'recorder', 'simulator_node', 'spinning', 'step_clock', 'viz_node']

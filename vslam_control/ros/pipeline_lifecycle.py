@@ -6,6 +6,8 @@ from __future__ import annotations
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 
 from vslam_control.errors import ConfigError
+from vslam_control.ros.realtime_process import apply, settings_of
+from vslam_control.scenario.schema import SHARED
 
 _KERNELS_WARM: list[float] = []
 
@@ -83,8 +85,13 @@ class PipelineLifecycle:
                 self._make_subscription(*spec)
         self.active = True
         self.activate()
-        if self.bus is not None and getattr(self, 'mode', '') == 'realtime':
-            self.bus.share_clock(self)
+        if getattr(self, 'mode', '') == 'realtime':
+            if self.bus is not None:
+                self.bus.share_clock(self)
+            settings = settings_of(self.scn.sections[SHARED])
+            if settings.any:
+                logger = self.get_logger()
+                self.realtime_process = apply(settings, logger.warning, logger.info)
         return super().on_activate(state)
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:

@@ -16,6 +16,7 @@ from vslam_control.ros.local_bus import LocalBus
 from vslam_control.ros.parameters import INIT_ARGS
 from vslam_control.ros.pipeline_node import PipelineNode
 from vslam_control.ros.pipeline_outputs import SLACK, run_slack
+from vslam_control.ros.realtime_process import collect_when_idle
 
 
 def run_node(name: str, make: Callable[[], Node], args: list[str] | None = None) -> int:
@@ -108,6 +109,7 @@ def spin(executor, context=None, stop: list | None = None, bus: LocalBus | None 
             run_slack(1)
             executor.spin_once(timeout_sec=0.0)
         else:
+            collect_when_idle()          # realtime_gc idle: the young garbage, now that nothing waits
             executor.spin_once(timeout_sec=0.1)
 
 

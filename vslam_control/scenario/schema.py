@@ -126,6 +126,16 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('duplicate_publisher_grace_s', 'float', 5.0, 'a second publisher endpoint with the expected node name '
            '(a restarted node whose old endpoint has not yet timed out) is tolerated this long [s]',
            min=0.0, max=600.0),
+        # Realtime processes run as ros2_control's controller_manager runs its loop (ros/realtime_process.py);
+        # applied at a realtime node's activation, once per process; what the system refuses is one warning line.
+        _p('realtime_priority', 'int', 0, 'realtime mode: SCHED_FIFO priority of each node process (1-99, '
+           'controller_manager uses 50; 0: the normal scheduler)', min=0, max=99),
+        _p('realtime_lock_memory', 'bool', False, 'realtime mode: lock the process memory (mlockall), no page '
+           'faults inside a cycle'),
+        _p('realtime_gc', 'str', 'python', "realtime mode: python: CPython's automatic garbage collection; idle: "
+           'frozen after start-up and collected only when the spin loop is idle, never inside a step',
+           choices=('python', 'idle')),
+        _p('cpu_affinity', 'int[]', [], 'realtime mode: the CPUs each node process may run on (empty: any)'),
     ),
     'simulator_node': (
         _p('q0', 'float[]', [0.0, -0.9, 1.2, 0.0, -0.3, 0.0], 'initial joint positions [rad]'),
