@@ -1,6 +1,7 @@
 """The composed realtime loop at 1 kHz with and without the realtime scheduling of issue 25 (item 6): SCHED_FIFO
-priority 50, memory locked, the garbage collector out of the cycle (``/**.realtime_priority``,
-``realtime_lock_memory``, ``realtime_gc``); optionally with busy processes (``while true`` loops) beside it.
+priority 50 (the process's DDS threads 49, the recorder 48), memory locked, the garbage collector out of the cycle
+(``/**.realtime_priority``, ``realtime_lock_memory``, ``realtime_gc``); optionally with busy processes
+(``while true`` loops) beside it. A run whose recorder lost messages says so (vslam_run's error line).
 
     python bench/realtime_scheduling.py [--pairs 3] [--duration 20] [--busy 0]
 
@@ -12,15 +13,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from run_all import _realtime  # noqa: E402  (the bench folder is not a package)
-
-SCHEDULED = ('realtime_priority=50', 'realtime_lock_memory=true', 'realtime_gc=idle')
+from run_all import SCHEDULED, _realtime  # noqa: E402  (the bench folder is not a package)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,8 +42,11 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         for p in busy:
             p.kill()
-    out = {'busy_processes': args.busy, 'duration_s': args.duration, 'pairs': args.pairs}
+    out = {'busy_processes': args.busy, 'duration_s': args.duration, 'pairs': args.pairs,
+           'load_average_1min_at_end': os.getloadavg()[0]}
     for label, rs in runs.items():
+        out[f'{label}_miss_fractions'] = [round(r['deadline_miss_fraction'], 4) for r in rs]
+        out[f'{label}_runs_with_lost_messages'] = sum(1 for r in rs if 'missing' in r['error'])
         out[f'{label}_miss_fraction'] = statistics.median(r['deadline_miss_fraction'] for r in rs)
         out[f'{label}_tick_late_p99_ms'] = statistics.median(r['tick_late_p99_ms'] for r in rs)
         out[f'{label}_tracking_rms_m'] = statistics.median(r.get('tracking_rms_m', float('nan')) for r in rs)

@@ -26,6 +26,10 @@ import observer_cost  # noqa: E402
 import offline_floor  # noqa: E402
 import study_scaling  # noqa: E402
 
+#: the realtime scheduling of issue 25 (item 6) as ros2_control's controller_manager runs its loop: SCHED_FIFO 50
+#: (the process's DDS threads 49, the recorder 48), memory locked, the collector frozen and run only when idle
+SCHEDULED = ('realtime_priority=50', 'realtime_lock_memory=true', 'realtime_gc=idle')
+
 
 def _realtime(duration: float, composed: bool = True, rate_hz: float = 1000.0, tracking: bool = True,
               sets: tuple[str, ...] = ()) -> dict:
@@ -94,6 +98,7 @@ TARGETS = {   # issue 6's and issue 16's "done when", for the page
     'lockstep_composed_ratio_vs_ring': ('≥ 0.5', lambda v: v >= 0.5),
     'lockstep_processes_ratio_vs_ring': ('≥ 0.7', lambda v: v >= 0.7),
     'realtime_deadline_miss_fraction': ('< 0.01', lambda v: v < 0.01),
+    'realtime_scheduled_deadline_miss_fraction': ('< 0.01', lambda v: v < 0.01),
     'realtime_max_rate_hz': ('1000', lambda v: v >= 1000),
     'realtime_command_age_p99_steps': ('≤ 1', lambda v: v <= 1),
     'realtime_tracking_rms_m': ('≤ 0.001', lambda v: v <= 0.001),
@@ -257,6 +262,9 @@ def main() -> int:
     rt = _realtime(rt_dur)
     res['realtime'] = rt
     res['realtime_separate'] = _realtime(rt_dur, composed=False)
+    res['realtime_scheduled'] = rs = _realtime(rt_dur, sets=SCHEDULED)
+    print(f"realtime composed, scheduled (FIFO 50, memory locked, gc idle): miss fraction "
+          f"{rs['deadline_miss_fraction']:.4f} (unscheduled {rt['deadline_miss_fraction']:.4f}) {rs['error']}")
     print(f"realtime composed: {rt['deadline_misses']} deadline misses in {rt['steps']} periods, command age p50/p99 "
           f"{rt['command_age_p50_steps']:g}/{rt['command_age_p99_steps']:g} steps, tracking RMS "
           f"{rt.get('tracking_rms_m', float('nan')):.3g} m, CPU {rt['cpu_fraction_per_process']}")
@@ -287,6 +295,7 @@ def main() -> int:
         'lockstep_composed_ratio_vs_ring': pipe['composed']['ratio_vs_ring'],
         'lockstep_processes_ratio_vs_ring': pipe['separate']['ratio_vs_ring'],
         'realtime_deadline_miss_fraction': rt['deadline_miss_fraction'],
+        'realtime_scheduled_deadline_miss_fraction': rs['deadline_miss_fraction'],
         'realtime_max_rate_hz': max([hz for hz, r in sweep.items() if r['deadline_miss_fraction'] < 0.01], default=0),
         'realtime_command_age_p99_steps': rt['command_age_p99_steps'],
         'realtime_tracking_rms_m': sp.get('tracking_rms_m', float('nan')),

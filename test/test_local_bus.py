@@ -132,3 +132,51 @@ def test_realtime_reporting_is_put_off_in_order_and_lockstep_reporting_is_not():
     assert ran == ['lockstep'] and len(SLACK) == 3
     assert run_slack(1) == 1 and ran == ['lockstep', 0]
     assert run_slack() == 2 and ran == ['lockstep', 0, 1, 2] and not SLACK
+
+
+class _Msg:
+    """A message object (the bus keys deliveries by identity)."""
+
+    def __init__(self, k):
+        self.k = k
+
+
+def test_a_bounded_backlog_keeps_only_the_newest_unread_messages():
+    """Realtime (contract.topics.REALTIME_BACKLOG_S): a subscriber with ``keep`` = 2 behind five messages runs the
+    newest two, in order, and the three it skipped are counted and no longer in flight; an unbounded subscriber of
+    the same topic still gets all five."""
+    bus = LocalBus(ALL_FOUR)
+    bounded, every = [], []
+
+    def on_bounded(msg):
+        bounded.append(msg.k)
+
+    bus.subscribe('/joint_states', on_bounded, keep=2)
+    bus.subscribe('/joint_states', lambda msg: every.append(msg.k))
+    msgs = [_Msg(k) for k in range(5)]
+    for msg in msgs:
+        bus.deliver('/joint_states', msg)
+    assert bus.skipped[on_bounded] == 3
+    assert all(bus.in_flight[id(msg)] == 1 for msg in msgs[:3]) and all(bus.in_flight[id(msg)] == 2 for msg in msgs[3:])
+    while bus.pending:
+        bus.run(LocalBus.BATCH)
+    assert bounded == [3, 4] and every == [0, 1, 2, 3, 4] and not bus.in_flight
+    # keeping up, nothing is skipped: each message runs before the next comes
+    for k in range(5, 9):
+        bus.deliver('/joint_states', _Msg(k))
+        bus.run(LocalBus.BATCH)
+    assert bounded == [3, 4, 5, 6, 7, 8] and bus.skipped[on_bounded] == 3 and not bus.in_flight
+
+
+def test_an_unsubscribed_bounded_callback_gets_nothing_of_its_queue():
+    bus = LocalBus(ALL_FOUR)
+    got = []
+
+    def on_pose(msg):
+        got.append(msg.k)
+
+    bus.subscribe('/vslam/pose', on_pose, keep=1)
+    bus.deliver('/vslam/pose', _Msg(0))
+    bus.unsubscribe('/vslam/pose', on_pose)
+    bus.run(LocalBus.BATCH)
+    assert got == [] and not bus.in_flight and not bus.pending

@@ -245,21 +245,47 @@ def test_realtime_mode_runs_and_reports_deadlines(tmp_path):
     assert len(log.t) >= len(js) - 1
 
 
-def test_realtime_scheduling_is_applied_once_per_node_process(tmp_path):
+@pytest.mark.parametrize('composed', [False, True], ids=['separate', 'composed'])
+def test_realtime_scheduling_is_applied_once_per_node_process(tmp_path, composed):
     """``realtime_priority``, ``realtime_lock_memory``, ``realtime_gc``: each node process of a realtime run says
-    once what it got (here, as root: SCHED_FIFO 50, locked memory, the collector idle-only), and the run is whole."""
+    once what it got (here, as root: SCHED_FIFO 50 for every thread, locked memory, the collector idle-only), the
+    recorder runs at FIFO just below, no message is lost, every process exits 0 (the teardown runs after leaving
+    the realtime part), and the nodes report how late they act on their inputs."""
+    from rosbags.highlevel import AnyReader
+
+    from vslam_control.contract.messages import status_values
+    from vslam_control.contract.topics import CONTROLLER_STATUS
+    from vslam_control.ros import realtime_process as rp
+
     bag = tmp_path / 'rt_sched'
     proc = vslam_run('--mode', 'realtime', '--duration', '1.0', '--bag', str(bag), '--no-metrics',
+                     *(['--composed'] if composed else []),
                      '--set', 'realtime_priority=50', '--set', 'realtime_lock_memory=true', '--set', 'realtime_gc=idle')
     assert proc.returncode == 0, proc.stderr
     logs = {p.stem: p.read_text() for p in (bag / 'logs').glob('*.log')}
-    nodes = ('simulator_node', 'landmark_node', 'observer_node', 'controller_node')
-    for node in nodes:
-        summary = [line for line in logs[node].splitlines() if 'realtime: ' in line and ', gc ' in line]
-        assert len(summary) == 1, (node, summary)
+    processes = ('composed',) if composed else ('simulator_node', 'landmark_node', 'observer_node', 'controller_node')
+    for name in processes:
+        summary = [line for line in logs[name].splitlines() if 'realtime: ' in line and ', gc ' in line]
+        assert len(summary) == 1, (name, summary)
         # a machine that refuses SCHED_FIFO or mlockall says so in one warning line and runs on without it
-        refused = 'realtime: SCHED_FIFO priority 50 refused' in logs[node] or 'mlockall refused' in logs[node]
-        assert 'SCHED_FIFO 50, memory locked, gc idle' in summary[0] or refused, summary[0]
+        refused = 'realtime: SCHED_FIFO priority 50 refused' in logs[name] or 'mlockall refused' in logs[name]
+        assert ('SCHED_FIFO 50 (' in summary[0] and ', memory locked, gc idle' in summary[0]) or refused, summary[0]
+        assert 'malloc' not in logs[name] and 'Abort' not in logs[name], logs[name][-2000:]
+    report = json.loads((bag / 'vslam_run_report.json').read_text())
+    assert report['lost'] == {}
+    assert report['recorder_policy'] in (f'SCHED_FIFO {50 - rp.RECORDER_BELOW}', 'normal')
+    late = {}
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic in ('/controller/status', '/vslam/status')]
+        for c, _, raw in reader.messages(connections=conns):
+            name = CONTROLLER_STATUS if c.topic == '/controller/status' else OBSERVER_STATUS
+            vals = status_values(reader.deserialize(raw, c.msgtype), name)
+            if vals is not None and 'input_late_p99_ms' in vals:
+                late[c.topic] = vals
+    for topic in ('/controller/status', '/vslam/status'):
+        vals = late[topic]
+        p50, p99, top = (float(vals[f'input_late_{q}_ms']) for q in ('p50', 'p99', 'max'))
+        assert 0 <= p50 <= p99 <= top and vals['input_late_worst'].startswith('/'), vals
 
 
 def test_bad_configuration_exits_2_before_anything_starts(tmp_path):

@@ -88,6 +88,7 @@ class PipelineRun:
         self._keep_params()
         self.executor = EventsExecutor()
         self.executor.add_node(self.recorder)
+        self._schedule_recorder()
         cmds = self._commands()
         log_dir = self.bag / 'logs'              # each node's log beside the data: what it said is part of the run
         log_dir.mkdir()
@@ -103,6 +104,16 @@ class PipelineRun:
             print(self.isolation_note, file=sys.stderr)
         print(f'vslam_run: {self.scn.name}, {args.mode}{", composed" if args.composed else ""}, '
               f'ROS_DOMAIN_ID={self.domain}{where}{self.isolation}, recording to {self.bag}', file=sys.stderr)
+
+    def _schedule_recorder(self) -> None:
+        """Realtime with ``/**.realtime_priority``: this process (the recorder, every DDS thread it has by now) at
+        SCHED_FIFO just below the nodes (ros/realtime_process.py), reset on fork, so the nodes start normal and
+        raise themselves at activate. Normal scheduling beside FIFO node processes lost messages under load."""
+        from vslam_control.ros.realtime_process import apply_recorder
+
+        priority = int(self.scn.value(SHARED, 'realtime_priority'))
+        if self.args.mode == 'realtime' and priority:
+            self.recorder_policy = apply_recorder(priority, lambda line: print(f'vslam_run: {line}', file=sys.stderr))
 
     def _recorder(self):
         """The recorder of the bag (ros/recorder.py); it hands /diagnostics to the intrusion monitor."""
@@ -247,6 +258,8 @@ class PipelineRun:
         """The nodes stopped (recording what they publish on their way out), then the recorder and rclpy."""
         import rclpy
 
+        from vslam_control.ros.realtime_process import leave as leave_realtime
+
         # Also after a start that failed half-way: whatever was started is stopped, nothing is left running.
         have = {name: getattr(self, name, None) is not None for name in ('progress', 'sup', 'lifecycle', 'executor',
                                                                           'recorder')}
@@ -258,6 +271,7 @@ class PipelineRun:
             self.lifecycle.close()
         if have['recorder'] and have['executor']:
             _drain(self.executor, self.recorder)            # what the nodes published while shutting down
+        leave_realtime()                                    # (the recorder's FIFO: the teardown at the normal policy)
         if have['recorder']:
             self.recorder.close()
         if have['executor']:
@@ -296,6 +310,7 @@ class PipelineRun:
         counts = dict(recorder.counts)
         derived_counts = {k: v for k, v in recorder.derived_counts.items() if v}
         t = os.times()
+        extra_report['recorder_policy'] = getattr(self, 'recorder_policy', 'normal')
         extra_report['recorder_cpu'] = {'cpu_s': t.user + t.system, 'wall_s': time.monotonic() - self.t_start,
                                         'cpu_fraction': (t.user + t.system) / max(time.monotonic() - self.t_start,
                                                                                   1e-9)}

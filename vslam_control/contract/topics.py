@@ -5,6 +5,7 @@ Plain data (no rclpy), so the recorder, the replay and the tests read the same t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 
@@ -70,6 +71,33 @@ TOPICS: tuple[Topic, ...] = (
           Qos('reliable', 'transient_local', 100), "each node's health at 1 Hz of simulated time and on a change of "
           'condition (health.py); intrusions (ERROR, intrusion_kind) reported by any pipeline node'),
 )
+
+# Realtime inputs whose backlog is worthless (issue 25, item 6): a subscriber keeps at most this many seconds of the
+# topic's rate unread (KEEP_LAST depth ceil(s x rate), over DDS and on the composed bus alike; 0: the newest only), so
+# a node that fell behind acts on recent data instead of working through a 1000-deep queue in order. Lockstep reads
+# every message in order. The controller's joint states and the simulator's commands are read latest-only by their
+# nodes (latest_only); /diagnostics (intrusion reports) and what the recorder reads keep their full depth.
+REALTIME_BACKLOG_S = {
+    '/joint_states': 0.01,         # the observer's twist source: integrated over the stamps' intervals
+    '/ee_twist': 0.01,             # (a twist it skips is held over the longer interval)
+    '/ground_truth/ee_pose': 0.01,  # the frame sensors: a frame of a pose long gone is worthless
+    '/landmarks': 0.2,             # frames come up to ~150 ms late and are applied at their stamp
+    '/vslam/pose': 0.0,            # the controller uses the newest estimate
+    '/vslam/status': 0.05,
+}
+#: the topics of REALTIME_BACKLOG_S published at the camera rate (the others at the control rate)
+CAMERA_RATE_TOPICS = frozenset({'/landmarks', '/vslam/status'})
+
+
+def realtime_depth(topic: str, control_rate_hz: float, camera_rate_hz: float) -> int | None:
+    """The KEEP_LAST depth a realtime subscriber of ``topic`` uses (REALTIME_BACKLOG_S), None if the topic keeps
+    its table depth."""
+    seconds = REALTIME_BACKLOG_S.get(topic)
+    if seconds is None:
+        return None
+    rate = camera_rate_hz if topic in CAMERA_RATE_TOPICS else control_rate_hz
+    return max(1, math.ceil(seconds * rate - 1e-9))
+
 
 # The camera path (/**.sensor: camera): camera_node replaces landmark_node as the simulated sensor, and
 # marker_detector_node, the front end, publishes /landmarks from the images. Images are large (300 kB at

@@ -34,6 +34,10 @@ class LocalBus:
         self._callbacks: dict[str, list[Callable]] = {}
         self._queue: deque = deque()
         self.in_flight: dict[int, int] = {}      # id(message) → deliveries not yet run
+        #: callbacks with a bounded backlog (realtime, contract.topics.REALTIME_BACKLOG_S): callback → (keep, its
+        #: queued entries oldest first); an entry pushed out is marked dead and counted in ``skipped`` (per callback)
+        self._bounded: dict[Callable, tuple[int, deque]] = {}
+        self.skipped: dict[Callable, int] = {}
         self._clock_source = None                # the TimeSource of share_clock
 
     def carries(self, topic: str) -> bool:
@@ -59,11 +63,20 @@ class LocalBus:
         self._clock_source.attach_clock(node.get_clock())
         return True
 
-    def subscribe(self, topic: str, callback: Callable) -> None:
+    def subscribe(self, topic: str, callback: Callable, keep: int | None = None) -> None:
+        """``keep``: at most this many of the topic's messages wait for ``callback`` (older ones are skipped, as a
+        KEEP_LAST depth does over DDS); None: every message, in order."""
         self._callbacks.setdefault(topic, []).append(callback)
+        if keep is not None:
+            self._bounded[callback] = (max(1, int(keep)), deque())
+            self.skipped.setdefault(callback, 0)
 
     def unsubscribe(self, topic: str, callback: Callable) -> None:
         self._callbacks[topic] = [cb for cb in self._callbacks.get(topic, ()) if cb is not callback]
+        bounded = self._bounded.pop(callback, None)
+        if bounded is not None:
+            for entry in bounded[1]:             # its queued deliveries will not run
+                self._kill(entry)
 
     def local_subscribers(self, topic: str) -> int:
         return len(self._callbacks.get(topic, ()))
@@ -73,8 +86,32 @@ class LocalBus:
         if callbacks:
             key = id(msg)
             self.in_flight[key] = self.in_flight.get(key, 0) + len(callbacks)
+            bounded = self._bounded
             for cb in callbacks:
-                self._queue.append((cb, msg))
+                entry = [cb, msg]
+                if bounded:
+                    limit = bounded.get(cb)
+                    if limit is not None:
+                        keep, queued = limit
+                        queued.append(entry)
+                        if len(queued) > keep:
+                            self._kill(queued.popleft())
+                            self.skipped[cb] += 1
+                self._queue.append(entry)
+
+    def _kill(self, entry: list) -> None:
+        """A queued delivery that will not run (pushed out of a bounded backlog, or unsubscribed)."""
+        if entry[0] is None:
+            return
+        entry[0] = None
+        self._done(id(entry[1]))
+
+    def _done(self, key: int) -> None:
+        left = self.in_flight[key] - 1
+        if left:
+            self.in_flight[key] = left
+        else:
+            del self.in_flight[key]
 
     @property
     def pending(self) -> bool:
@@ -82,13 +119,20 @@ class LocalBus:
 
     def run(self, limit: int) -> int:
         """Call up to ``limit`` queued callbacks (in publish order); returns how many ran."""
-        queue, in_flight = self._queue, self.in_flight
+        queue, in_flight, bounded = self._queue, self.in_flight, self._bounded
         n = 0
         while queue and n < limit:
-            cb, msg = queue.popleft()
+            cb, msg = entry = queue.popleft()
+            if cb is None:                       # skipped (a newer message of a bounded backlog came)
+                continue
+            if bounded:
+                limit_cb = bounded.get(cb)
+                if limit_cb is not None:
+                    limit_cb[1].popleft()        # (its oldest queued entry is this one)
             try:
                 cb(msg)
             finally:
+                entry[0] = None
                 key = id(msg)
                 left = in_flight[key] - 1
                 if left:

@@ -8,8 +8,11 @@ from collections.abc import Callable
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile
 
 from vslam_control.contract import messages as m
+from vslam_control.contract.topics import realtime_depth
 from vslam_control.ros.intrusion import Intrusion
 from vslam_control.ros.qos import topic_qos
+from vslam_control.ros.realtime_process import Lateness
+from vslam_control.scenario.schema import SHARED
 
 
 class PipelineInputs:
@@ -27,17 +30,35 @@ class PipelineInputs:
             self._make_subscription(msg_type, topic, callback, latest_only)
 
     def _make_subscription(self, msg_type, topic: str, callback: Callable, latest_only: bool) -> None:
+        keep = self._realtime_keep(topic, latest_only)
+        if getattr(self, 'mode', '') == 'realtime':
+            if self.lateness is None:
+                self.lateness = Lateness()
+            callback = self.lateness.timed(topic, callback)
         if self.bus is not None and self.bus.carries(topic):
-            self.bus.subscribe(topic, callback)
+            self.bus.subscribe(topic, callback, keep)
             self._subs.append((topic, None, callback))
             return
         qos = topic_qos(topic)
-        if latest_only:
-            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=qos.reliability,
+        if keep is not None:
+            qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=keep, reliability=qos.reliability,
                              durability=DurabilityPolicy.VOLATILE)
         sub = self.create_subscription(msg_type, topic, callback, qos)
         self._subs.append((topic, sub, callback))
         self.watch(topic, sub)
+
+    #: realtime: the lateness of the inputs (realtime_process.Lateness), made with the first subscription
+    lateness: Lateness | None = None
+
+    def _realtime_keep(self, topic: str, latest_only: bool) -> int | None:
+        """The backlog a subscription keeps: 1 for ``latest_only``; in realtime the topic's bound
+        (contract.topics.REALTIME_BACKLOG_S); None (the table's depth, every message in order) otherwise."""
+        if latest_only:
+            return 1
+        if getattr(self, 'mode', '') != 'realtime':
+            return None
+        shared = self.scn.sections[SHARED]
+        return realtime_depth(topic, shared['control_rate_hz'], shared['camera_rate_hz'])
 
     def watch(self, topic: str, subscription) -> None:
         """Check the publishers of ``subscription`` (an input on the table's ``topic``) on every message."""
@@ -62,7 +83,12 @@ class PipelineInputs:
 
     def input_status(self) -> dict:
         """The input-hygiene fields of every node's status: drops by reason and intrusions."""
-        return {'dropped_messages': self.gate.total, 'drops': self.gate.summary(), 'intrusions': self.intrusions}
+        out = {'dropped_messages': self.gate.total, 'drops': self.gate.summary(), 'intrusions': self.intrusions}
+        if self.lateness is not None:            # realtime: how late the node acts on its inputs, and what it skipped
+            out.update(self.lateness.status())
+            if self.bus is not None:
+                out['backlog_skipped'] = sum(self.bus.skipped.get(cb, 0) for _, sub, cb in self._subs if sub is None)
+        return out
 
     def source_ok(self, topic: str) -> bool:
         """The per-message source check (one publisher on the subscription, or the lockstep step checks)."""

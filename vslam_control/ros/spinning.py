@@ -17,6 +17,7 @@ from vslam_control.ros.parameters import INIT_ARGS
 from vslam_control.ros.pipeline_node import PipelineNode
 from vslam_control.ros.pipeline_outputs import SLACK, run_slack
 from vslam_control.ros.realtime_process import collect_when_idle
+from vslam_control.ros.realtime_process import leave as leave_realtime
 
 
 def run_node(name: str, make: Callable[[], Node], args: list[str] | None = None) -> int:
@@ -76,6 +77,7 @@ def run_nodes(name: str, makers: list[Callable[..., Node]], args: list[str] | No
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
+            leave_realtime()             # the teardown at the normal policy, the collector on (realtime_process)
             run_slack()                  # reports put off by realtime nodes are published before the flush
             for node in nodes:
                 node.flush()             # every node, so that composed nodes also reach the recorder

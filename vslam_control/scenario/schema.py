@@ -128,8 +128,9 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            min=0.0, max=600.0),
         # Realtime processes run as ros2_control's controller_manager runs its loop (ros/realtime_process.py);
         # applied at a realtime node's activation, once per process; what the system refuses is one warning line.
-        _p('realtime_priority', 'int', 0, 'realtime mode: SCHED_FIFO priority of each node process (1-99, '
-           'controller_manager uses 50; 0: the normal scheduler)', min=0, max=99),
+        _p('realtime_priority', 'int', 0, 'realtime mode: SCHED_FIFO priority of the spin thread of each node '
+           'process (1-99, controller_manager uses 50; 0: the normal scheduler); its DDS threads run one below, '
+           "vslam_run's recorder two below; normal again before the teardown", min=0, max=99),
         _p('realtime_lock_memory', 'bool', False, 'realtime mode: lock the process memory (mlockall), no page '
            'faults inside a cycle'),
         _p('realtime_gc', 'str', 'python', "realtime mode: python: CPython's automatic garbage collection; idle: "
