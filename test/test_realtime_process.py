@@ -156,3 +156,14 @@ def test_lateness_follows_a_drifting_clock():
         now[0] = k * 10 ** 6 + (k // rp.Lateness.WINDOW) * 10 ** 6
         late.seen('/joint_states', k * 10 ** 6)
     assert late.status()['input_late_max_ms'] <= 1.0 + 1e-9
+
+
+def test_realtime_inputs_keep_a_bounded_backlog():
+    """contract.topics.REALTIME_BACKLOG_S as KEEP_LAST depths: seconds of the topic's own rate, at least one; topics
+    outside the table (the intrusion reports on /diagnostics) keep their depth."""
+    from vslam_control.contract.topics import realtime_depth
+
+    assert realtime_depth('/ee_twist', 1000.0, 100.0) == 10 and realtime_depth('/joint_states', 500.0, 30.0) == 5
+    assert realtime_depth('/landmarks', 1000.0, 100.0) == 20 and realtime_depth('/landmarks', 500.0, 15.0) == 3
+    assert realtime_depth('/vslam/pose', 1000.0, 100.0) == 1 and realtime_depth('/vslam/status', 1000.0, 10.0) == 1
+    assert realtime_depth('/diagnostics', 1000.0, 100.0) is None
