@@ -43,8 +43,7 @@ class FrameSensorNode(PipelineNode):
             self.clock_offset_ns = int(round(shared['camera_clock_offset_s'] * 1e9))
             self.next_exposure_ns: int | None = None
             self.poses_taken = 0
-        self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose,
-                       latest_only=self.realtime)
+        self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose)
 
     def needs_pose(self, k: int) -> bool:
         return self.steps.is_camera_step(k)

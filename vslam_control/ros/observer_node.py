@@ -82,10 +82,9 @@ class ObserverNode(PipelineNode):
         if self.twist_topic == '/joint_states':
             self.robot = build_robot(self.scn)
             self.joint_names = list(self.robot.joint_names)
-            self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_twist,
-                           latest_only=self.realtime)
+            self.subscribe(m.msg_class('JointState'), '/joint_states', self._on_twist)
         else:
-            self.subscribe(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist, latest_only=self.realtime)
+            self.subscribe(m.msg_class('TwistStamped'), '/ee_twist', self._on_twist)
         self.subscribe(m.msg_class('PointCloud2'), '/landmarks', self._on_landmarks)
         if self.realtime:
             self.twist_window = StampWindow(self.gate, self.twist_topic, self.wall)
