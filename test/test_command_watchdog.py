@@ -202,12 +202,7 @@ def _wait_for_an_applied_hold(probe, procs, robot, names, skip, n_arrays, timeou
         if prev is None or close(holds[prev], tau):     # maybe the simulator's own hold
             return None
         k = index_of[i]                             # the states received before i
-        hit = np.flatnonzero(np.abs(holds[:k] - tau).max(axis=1) <= 1e-9) if k else []
-        if len(hit):
-            st = sorted(index_of)
-            print('DBG found i', i, 'sources rows', hit, 'i-row', k, 'received', len(index_of), 'span steps',
-                  (st[-1] - st[0]) // dt_ns + 1, 'arrays', len(sent))
-        return tau if len(hit) else None
+        return tau if k and (np.abs(holds[:k] - tau).max(axis=1) <= 1e-9).any() else None
 
     t0 = time.monotonic()
     while True:
@@ -239,7 +234,8 @@ def _wait_for_an_applied_hold(probe, procs, robot, names, skip, n_arrays, timeou
         for p in (probe.proc, *procs):
             assert p.poll() is None, p.communicate()[1][-4000:]
         assert time.monotonic() - t0 < timeout, (
-            f'no applied hold within {timeout} s: {len(sent)} hold arrays, {len(index_of)} joint states received')
+            f'no applied hold within {timeout} s: {len(sent)} hold arrays, {len(index_of)} joint states received\n'
+            + ''.join(p.text()[-2000:] for p in procs))
         probe.spin()
 
 
@@ -281,6 +277,11 @@ def test_the_watchdogs_hold_reaches_the_simulator_after_the_controller_stops(pro
 
         a = np.array([900.0, -700.0, 500.0, -30.0, 20.0, -10.0])    # not a hold: far from gravity compensation
         probe.publish_until(ARRAY, m.make_float64_array(a), '/joint_states', applied(a))
+        # ... and until the watchdog is armed by it (it says 'watching'): a command sent before its subscription
+        # (latest-only, volatile) matched, or while its graph still lags the topic's writers, is not taken, and
+        # without a first command it never holds
+        probe.publish_until(ARRAY, m.make_float64_array(a), '/diagnostics', lambda d: any(
+            v.get('state') == 'watching' for _, v, _ in _levels(d, WATCHDOG)), every=0.05)
         # The probe is silent now: the watchdog answers the joint states with its hold arrays (the probe hears them)
         # and the simulator applies them.
         hold = _wait_for_an_applied_hold(probe, [watchdog], robot, names, a, len(probe.received[ARRAY]))
