@@ -87,7 +87,7 @@ class CommandWatchdogNode(PipelineNode):
             tau = self.watchdog.joint_state(t, q, dq)
             out = m.make_float64_array(tau[self.order], into=self.pub_cmd.message())
             self._own.append(bytes(out.data))
-            pass  # TEMP: never publishes
+            self.pub_cmd.publish(out)
             if was != HOLDING:
                 self.get_logger().warning(f'no command for {self.watchdog.silence_s(t):.3f} s: holding the arm with '
                                           'the safe torque (gravity compensation and damping)')
