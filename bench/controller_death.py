@@ -102,6 +102,8 @@ def one_run(args, fault: str, watchdog: bool, bag: Path) -> dict:
     cmd = [sys.executable, '-m', 'vslam_control.cli.run', '--config', args.config, '--mode', 'realtime',
            '--duration', str(args.duration), '--bag', str(bag), '--no-metrics', '--no-viz',
            '--stall-timeout', '600', '--set', '/**.command_interface=forward_command']
+    for extra in args.set:
+        cmd += ['--set', extra]
     if watchdog:
         cmd += ['--set', '/**.command_watchdog=true',
                 '--set', f'command_watchdog_node.command_timeout_s={args.timeout}']
@@ -148,6 +150,14 @@ def _hold_model(config: str):
 
 
 # --------------------------------------------------------------------------- the bag
+def _by_name(msg, names) -> tuple:
+    """(stamp, effort, position, velocity) of a joint state in the model's joint order, whatever its own order and
+    extra joints (the rehearsal's arm lists them as joint_state_broadcaster does)."""
+    index = [list(msg.name).index(n) for n in names]
+    return (_ns(msg), np.asarray(msg.effort, float)[index], np.asarray(msg.position, float)[index],
+            np.asarray(msg.velocity, float)[index])
+
+
 def _read(bag: Path) -> dict[str, list]:
     from vslam_control.recording.bag_reader import open_reader
 
@@ -187,8 +197,7 @@ def analyse(bag: Path, t_fault_ns: int, t_end_ns: int, robot, bandwidth: float) 
                     if logs[i] >= t_end_ns and logs[i] - logs[i - 1] >= 50_000_000), None)
     controller_after = [np.asarray(m.data, float) for log, m in d['/effort_controller/commands']
                         if back_ns is not None and log >= back_ns]
-    states = sorted(((_ns(m), np.asarray(m.effort, float), np.asarray(m.position, float),
-                      np.asarray(m.velocity, float)) for _, m in d['/joint_states']), key=lambda s: s[0])
+    states = sorted((_by_name(m, robot.joint_names) for _, m in d['/joint_states']), key=lambda s: s[0])
     t_last = states[-1][0]
     from vslam_control.method.controller import safe_hold_torque
 
@@ -264,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--timeout', type=float, default=0.1, help='command_watchdog_node.command_timeout_s')
     ap.add_argument('--duration', type=float, default=18.0, help='simulated seconds of each run')
     ap.add_argument('--repeats', type=int, default=1)
+    ap.add_argument('--set', action='append', default=[], metavar='NODE.PARAM=VALUE',
+                    help="vslam_run --set for every run (e.g. simulator_node.nan_efforts=false: the applied effort "
+                         "in the joint states is what tells the hold)")
     ap.add_argument('--keep', default=None, help='keep the bags in this directory')
     ap.add_argument('--json', default=None, help='also write the JSON object here')
     ap.add_argument('--analyse', default=None, metavar='DIR',

@@ -69,6 +69,7 @@ class CommandWatchdogNode(PipelineNode):
             return
         if not self.source_ok(self.topic):         # an intruder's array is no sign of a live controller
             return
+        self.gate.took(self.topic)
         if self.watchdog.command(time.monotonic()):
             self.get_logger().info('commands resumed: quiet again')
 
@@ -76,6 +77,7 @@ class CommandWatchdogNode(PipelineNode):
         topic = '/joint_states'
         if not self.source_ok(topic):
             return
+        self.gate.took(topic)
         t = time.monotonic()
         was = self.watchdog.state
         if self.watchdog.due(t):                   # (the state is parsed only when a hold is to be sent)

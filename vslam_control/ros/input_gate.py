@@ -39,6 +39,11 @@ class InputGate:
         #: called with (topic, step) when two different messages claim one step: an intrusion
         self.on_conflict: Callable[[str, int], None] = lambda topic, k: None
 
+    def took(self, topic: str) -> None:
+        """Count a message used without :meth:`accept` (inputs without a step or ledger: the forward_command
+        array, the watchdog's inputs), for the node's input watch (recording/health.InputWatch)."""
+        self.taken[topic] = self.taken.get(topic, 0) + 1
+
     @property
     def total(self) -> int:
         return sum(self.drops.values())
@@ -120,7 +125,7 @@ class InputGate:
         if k < lo:
             return self.drop(topic, 'stale', f'step {k} while waiting for step {lo}')
         ledger[k] = (digest, self.epoch(topic, False))
-        self.taken[topic] = self.taken.get(topic, 0) + 1
+        self.took(topic)
         if k > self.last_k:
             self.last_k = k
         if len(ledger) > self.LEDGER_STEPS:

@@ -238,7 +238,7 @@ class SimulatorNode(PipelineNode):
             return
         if self.mode == 'realtime':
             self.latest_command = (None, tau)
-            gate.taken[topic] = gate.taken.get(topic, 0) + 1
+            gate.took(topic)
             return
         k = self.sim.step_index
         if not gate.accept(topic, k, k, k, digest(tau)):
