@@ -219,9 +219,22 @@ def probe(ros_domain):
     ex.add_node(node)
     received: dict[str, list] = {t.name: [] for t in TOPICS + FORWARD_COMMAND_TOPICS}
     pubs = {}
+    from vslam_control.recording.health import INPUTS_WHAT
+
+    def keep(topic):
+        """The received messages of ``topic``; on a status topic without the nodes' input reports (InputWatch),
+        which the tests of a node's statuses do not expect (test_arm_clock_nodes checks those)."""
+        if not topic.endswith('/status'):
+            return received[topic].append
+
+        def append(msg):
+            if not all(st.name.endswith(' ' + INPUTS_WHAT) for st in msg.status):
+                received[topic].append(msg)
+        return append
+
     for t in TOPICS + FORWARD_COMMAND_TOPICS:          # both command interfaces' topics
         cls = m.msg_class(t.msgtype.rsplit('/', 1)[-1])
-        node.create_subscription(cls, t.name, received[t.name].append, topic_qos(t.name))
+        node.create_subscription(cls, t.name, keep(t.name), topic_qos(t.name))
         pubs[t.name] = node.create_publisher(cls, t.name, topic_qos(t.name))
 
     class Probe:

@@ -352,7 +352,8 @@ def test_controller_status_publishes_the_raw_counter(robot, monkeypatch):
         def message(self):
             return None
 
-    node = SimpleNamespace(controller=ctl, mode='lockstep', latest_pose_k=0, steps=StepClock(scn), _last_safe=False,
+    node = SimpleNamespace(controller=ctl, mode='lockstep', realtime=False, clock_jump=None, latest_pose_k=0,
+                           steps=StepClock(scn), _last_safe=False, origin_ns=0,
                            _last_safe_published=False, _last_holding=None, names=list(robot.joint_names),
                            base_frame='base_link', pub_cmd=Pub(), pub_des=Pub(), pub_status=Pub(),
                            command_order=None, command_interface='joint_state',

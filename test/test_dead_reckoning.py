@@ -50,8 +50,10 @@ class StatusNode:
 
     def __init__(self, scn, fusion):
         self.published = []
+        steps = StepClock(scn)
         self.node = SimpleNamespace(
-            fusion=fusion, observer=fusion.estimator, steps=StepClock(scn), t_last_measured=None, frames_done=0,
+            fusion=fusion, observer=fusion.estimator, steps=steps, t_last_measured=None, frames_done=0,
+            realtime=False, _seconds=lambda k: k * steps.dt, _stamp_ns=steps.ns,
             gate=SimpleNamespace(drop=lambda *a: True, total=0, summary=lambda: ''),
             input_status=lambda: {'dropped_messages': 0, 'drops': '', 'intrusions': 0},
             pub_status=SimpleNamespace(publish=self.published.append), report_health=lambda ns, values: None,

@@ -45,6 +45,7 @@ import numpy as np
 import pytest
 
 from vslam_control.contract.topics import DATA
+from vslam_control.scenario.schema import load_scenario
 
 NAMES = ['slew', 'lift', 'tilt', 'wrist_yaw', 'wrist_pitch', 'wrist_roll']
 Q0 = np.array([0.0, -0.9, 1.2, 0.0, -0.3, 0.0])
@@ -67,7 +68,6 @@ STAMP_REASONS = ('negative_stamp', 'off_grid', 'future', 'stale', 'duplicate')
 
 def _robot():
     from vslam_control.scenario.components import build_robot
-    from vslam_control.scenario.schema import load_scenario
     return build_robot(load_scenario('paper.yaml'))
 
 
@@ -109,6 +109,7 @@ class Gate:
         self.multi = 0                           # messages with more than one fault
         self.sent = 0
         self.took = False                        # the gate took the step of the last message sent
+        self.grid = True                         # stamps off the step grid are refused (realtime: no grid)
 
     def reason(self, topic, ns, window, frame_ok=True, content=None, key=None, read_after=False):
         """The counter a message lands in (None: accepted), in the node's order of checks. ``content``: the reason its
@@ -120,7 +121,7 @@ class Gate:
         if ns < 0:
             return 'negative_stamp'
         k, rest = divmod(ns, MS)
-        if rest:
+        if rest and self.grid:
             return 'off_grid'
         ledger = self.ledger.get(topic, {})
         if k > hi:
@@ -172,6 +173,8 @@ class Gate:
                 sub = int(rng.integers(0, MS)) if rng.random() < 0.3 else 0
                 return -int(rng.integers(1, 5000)) * MS - sub, 'stamp_negative'
             if r < 0.35:
+                if not self.grid:
+                    continue                         # realtime takes any stamp in its window: no grid to miss
                 return max(lo + int(rng.integers(-3, 4)), 0) * MS + int(rng.integers(1, MS)), 'stamp_off_grid'
             if r < 0.6:
                 if realtime:
@@ -635,34 +638,56 @@ def _cloud(m, rng, ns, corrupt):
 @pytest.mark.parametrize('idx', [12])
 def test_fuzzed_observer_drops_exactly_the_corrupt_inputs_and_keeps_a_finite_estimate(probe, idx):
     m = probe.m
-    probe.start('observer_node', '-p', 'observer_node:mode:=realtime')
+    # the realtime backlog bound (contract.topics.REALTIME_BACKLOG_S: 10 ms of twists, 200 ms of frames at the
+    # nominal rates) would let DDS discard part of the flood unseen; these rates make it deeper than the flood
+    probe.start('observer_node', '-p', 'observer_node:mode:=realtime', '-p', 'control_rate_hz:=20000.0',
+                '-p', 'camera_rate_hz:=10000.0')
     rng = np.random.default_rng(2)
     gate = Gate(probe)
     dt = 1.0 / 1000.0
     tw, lm = '/ee_twist', '/landmarks'
-    accepted = {tw: [], lm: []}
+    # realtime inputs are volatile (contract.topics.REALTIME_BACKLOG_S): a message sent before both sides matched is
+    # lost, so step 0 is sent until it is answered; its copies the node counted seed the model
+    first = {tw: m.make_twist_stamped(0, 'camera', np.zeros(6)),
+             lm: m.make_point_cloud(0, 'camera', np.array([100, 101, 102, 103]), (ANCHORS - P0) @ R0)}
+    probe.publish_until(tw, first[tw], '/vslam/pose', lambda x: _stamp(x) == 0)
+    answer = probe.publish_until(lm, first[lm], '/vslam/status',
+                                 lambda x: probe.m.status_values(x, 'vslam_observer') is not None)
+    gate.expected.update(_drops(probe.m.status_values(answer, 'vslam_observer')))
+    accepted = {tw: [0], lm: [0]}
+    for t in (tw, lm):
+        gate.ledger.setdefault(t, {})[0] = object()          # remembered by the node, never copied by the flood
     sent = {tw: {}, lm: {}}            # topic → step → (message, key) accepted for it (for copies)
     t_start = time.monotonic()
 
+    gate.grid = False                  # realtime: stamps on any clock, no step grid
+    # frames may come out of order: any stamp within the pose history before the newest is taken
+    history = int(round(load_scenario(PARAMS).value('observer_node', 'latency_horizon_s') / dt))
+
     def window(topic):
-        """realtime: after the last step accepted on the topic, up to the wall bound (never below last + NEAR)."""
-        last = accepted[topic][-1] // MS if accepted[topic] else -1
-        return last + 1, last + NEAR
+        """realtime: after the newest step accepted on the topic (frames: within the history before it), up to the
+        wall bound (never below last + NEAR)."""
+        last = max(accepted[topic]) // MS if accepted[topic] else -1
+        lo = last + 1 if topic == tw or last < 0 else last - history
+        return lo, last + NEAR
 
     def send(topic, corrupt_it):
         maker = _twist if topic == tw else _cloud
         lo, hi = window(topic)
+        if topic == lm and accepted[lm]:
+            lo = max(accepted[lm]) // MS + 1           # valid frames are new ones
         ns = (lo + int(rng.integers(0, 2))) * MS if accepted[topic] else 0
         msg, faults, frame_ok, content = maker(m, rng, ns, corrupt_it and rng.random() < 0.6)
         key = None if faults else object()
+        model_lo = window(topic)[0]
         if corrupt_it and (not faults or rng.random() < 0.3):
-            ns, fault = gate.bad_stamp(rng, topic, lo, hi, sent[topic], realtime=True)
+            ns, fault = gate.bad_stamp(rng, topic, model_lo, hi, sent[topic], realtime=True)
             faults.append(fault)
             if fault == 'stamp_remembered' and frame_ok and content is None:
                 msg, key = sent[topic][ns // MS]             # that step's message again
             else:
                 m.fill_stamp(msg.header.stamp, ns)
-        reason = gate.send(topic, msg, faults, [(lo, hi)], frame_ok, content, key)
+        reason = gate.send(topic, msg, faults, [(model_lo, hi)], frame_ok, content, key)
         if reason is None:
             assert not faults
             accepted[topic].append(ns)
@@ -674,12 +699,12 @@ def test_fuzzed_observer_drops_exactly_the_corrupt_inputs_and_keeps_a_finite_est
         """A valid twist and cloud, and their answers: a pose at the twist's stamp, a status for the frame."""
         send(tw, False)
         send(lm, False)
-        t, j = accepted[tw][-1], accepted[lm][-1] // MS
+        t, j = accepted[tw][-1], accepted[lm][-1] // MS     # (both just sent: the newest of each)
         status = ('/vslam/status', 'vslam_observer')
         _until(probe, lambda: _last_stamp(probe, '/vslam/pose') == t, f'/vslam/pose at {t}', gate, status)
-        _until(probe, lambda: probe.received['/vslam/status'] and m.parse_float(m.status_values(
-            probe.received['/vslam/status'][-1], 'vslam_observer')['frame_stamp_s']) == j * dt, f'status of frame {j}',
-            gate, status)
+        _until(probe, lambda: probe.received['/vslam/status'] and abs(m.parse_float(m.status_values(
+            probe.received['/vslam/status'][-1], 'vslam_observer')['frame_stamp_s']) - j * dt) < 1e-9,
+            f'status of frame {j}', gate, status)
 
     sync()                         # a valid start: the wall bound starts at the first message accepted
     while gate.sent < N_MESSAGES - 2:
@@ -697,9 +722,12 @@ def test_fuzzed_observer_drops_exactly_the_corrupt_inputs_and_keeps_a_finite_est
 
     drops = _drops(vals)
     rejected = drops.pop(f'{lm}:nonfinite_result', 0)         # accepted, then refused by the estimator
-    gate.check(drops, [f'{tw}:{f}' for f in ('nonfinite', 'implausible', 'wrong_frame') + STAMP_FAULTS]
-               + [f'{lm}:{f}' for f in CLOUD_MALFORMED + ('implausible', 'wrong_frame') + STAMP_FAULTS],
-               [f'{t}:{r}' for t in (tw, lm) for r in ('malformed', 'implausible', 'wrong_frame') + STAMP_REASONS])
+    # realtime: no step grid, so no off-grid stamp to send or count
+    faults = tuple(f for f in STAMP_FAULTS if f != 'stamp_off_grid')
+    reasons = tuple(r for r in STAMP_REASONS if r != 'off_grid')
+    gate.check(drops, [f'{tw}:{f}' for f in ('nonfinite', 'implausible', 'wrong_frame') + faults]
+               + [f'{lm}:{f}' for f in CLOUD_MALFORMED + ('implausible', 'wrong_frame') + faults],
+               [f'{t}:{r}' for t in (tw, lm) for r in ('malformed', 'implausible', 'wrong_frame') + reasons])
     assert vals['intrusions'] == '0'
     statuses = probe.received['/vslam/status']
     assert len(statuses) + rejected == len(accepted[lm])      # one status per frame used

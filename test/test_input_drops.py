@@ -411,8 +411,13 @@ def test_observer_node_counts_each_dropped_input(probe, idx, subtests):
     probe.start('observer_node', '-p', 'observer_node:mode:=realtime')
     dt = 1.0 / 1000.0
     tw, lm = '/ee_twist', '/landmarks'
+    # realtime inputs are volatile (contract.topics.REALTIME_BACKLOG_S): a message sent before both sides matched is
+    # lost, so step 0 is sent until it is answered (its copies are duplicates, before the counts the cases compare)
+    probe.publish_until(tw, m.make_twist_stamped(0, 'camera', ZERO), '/vslam/pose', lambda x: _stamp(x) == 0)
+    probe.publish_until(lm, m.make_point_cloud(0, 'camera', np.array([100, 101, 102, 103]), (ANCHORS - P0) @ R0),
+                        '/vslam/status', lambda x: m.status_values(x, 'vslam_observer') is not None)
     # realtime windows: a step after the last one accepted on the topic, up to the wall clock's bound (WallBound)
-    last = {tw: -1, lm: -1}            # the last step accepted on each topic
+    last = {tw: 0, lm: 0}              # the last step accepted on each topic
     skipped = {}
     status_vals = {}                   # the values of the last status counts() read
 
@@ -428,8 +433,9 @@ def test_observer_node_counts_each_dropped_input(probe, idx, subtests):
         probe.pubs[lm].publish(msg)
 
     def frame_status(j):
-        return probe.wait_for('/vslam/status', lambda x: m.parse_float(
-            m.status_values(x, 'vslam_observer')['frame_stamp_s']) == j * dt)
+        # (realtime: the stamp is in ns, j·1e-9 s need not print as j·dt does)
+        return probe.wait_for('/vslam/status', lambda x: abs(m.parse_float(
+            m.status_values(x, 'vslam_observer')['frame_stamp_s']) - j * dt) < 1e-9)
 
     def take(topic, k, **kw):
         """A valid message for step k on ``topic``, and its answer: a pose at the twist's stamp, a status for the
@@ -493,7 +499,7 @@ def test_observer_node_counts_each_dropped_input(probe, idx, subtests):
     cases.run('twist: the last one again: duplicate', f'{tw}:duplicate', lambda: twist(nt() - MS))
     cases.run('twist: the first one again: duplicate, not stale (remembered)', f'{tw}:duplicate', lambda: twist(0))
     cases.run('twist: a negative stamp', f'{tw}:negative_stamp', lambda: twist(-5 * MS))
-    cases.run('twist: half a step after the next one: off_grid', f'{tw}:off_grid', lambda: twist(nt() + MS // 2))
+    cases.run('twist: half a step before the next one: taken (realtime: no grid)', None, lambda: twist(nt() - MS // 2))
     cases.run('twist: far ahead of the wall clock: future, the next one still taken', f'{tw}:future',
               lambda: twist(nt() + FAR * MS))
     cases.run('twist: NaN, far ahead: future first', f'{tw}:future', lambda: twist(nt() + FAR * MS, z(2, np.nan)))
@@ -531,15 +537,16 @@ def test_observer_node_counts_each_dropped_input(probe, idx, subtests):
     cases.run('cloud: the last one again: duplicate', f'{lm}:duplicate', lambda: cloud(nc() - MS))
     cases.run('cloud: the first one again: duplicate, not stale (remembered)', f'{lm}:duplicate', lambda: cloud(0))
     cases.run('cloud: a negative stamp', f'{lm}:negative_stamp', lambda: cloud(-MS))
-    cases.run('cloud: 1 ns after the next step: off_grid', f'{lm}:off_grid', lambda: cloud(nc() + 1))
+    cases.run('cloud: 1 ns after the next step: taken (realtime: no grid)', None, lambda: cloud(nc() + 1))
     cases.run('cloud: far ahead of the wall clock: future, the next one still taken', f'{lm}:future',
               lambda: cloud(nc() + FAR * MS))
     cases.run('cloud: truncated, far ahead: future first', f'{lm}:future',
               lambda: cloud(nc() + FAR * MS, edit=truncate))
     cases.run('cloud: one step skipped: taken (realtime)', None, lambda: skip(lm))
-    cases.run('cloud: the skipped step: stale', f'{lm}:stale', lambda: cloud(skipped[lm] * MS))
-    cases.run('cloud: a point 20 km away for the skipped step: stale first', f'{lm}:stale',
-              lambda: cloud(skipped[lm] * MS, ids=ids, pts=off(2, 2, 2e4)))
+    # frames may come out of order: one older than the last, within the pose history, is applied at its stamp
+    cases.run('cloud: the skipped step: taken, out of order', None, lambda: cloud(skipped[lm] * MS))
+    cases.run('cloud: a point 20 km away for the skipped step: implausible (the content before the ledger)',
+              f'{lm}:implausible', lambda: cloud(skipped[lm] * MS, ids=ids, pts=off(2, 2, 2e4)))
     cases.run('cloud: truncated data for the last step: malformed (the content before the ledger)',
               f'{lm}:malformed', lambda: cloud(nc() - MS, edit=truncate))
     cases.run('cloud: empty, uint32 ids: used, not dropped', None,

@@ -4,6 +4,7 @@ No timing, no sleeps: resident memory is read from /proc/self/statm before and a
 
 from __future__ import annotations
 
+import mmap
 import os
 
 import numpy as np
@@ -29,13 +30,16 @@ def test_resident_zeros_is_resident_when_made_so_filling_it_does_not_grow_the_pr
         buf[::PAGE // buf.itemsize] = 1.0      # one write per page, as a ring filled tick by tick does
         return rss_bytes() - before
 
-    lazy = np.zeros(n)
-    assert growth_while_filling(lazy) > 0.9 * lazy.nbytes     # the control: the growth this fix removes
+    # The control: fresh zero pages (what np.zeros gets for a large buffer while glibc's mmap threshold is below it;
+    # after a large free glibc raises the threshold, and np.zeros may then get pages that are resident already, so
+    # the control maps its own)
+    region = mmap.mmap(-1, n * 8)
+    lazy = np.frombuffer(region, dtype=float)
+    assert growth_while_filling(lazy) > 0.9 * lazy.nbytes     # the growth this fix removes
     del lazy
-    before = rss_bytes()
+    region.close()
     ring = resident_zeros(n)
-    assert rss_bytes() - before > 0.9 * ring.nbytes            # resident at once ...
-    assert growth_while_filling(ring) < 0.02 * ring.nbytes     # ... so filling it costs nothing more
+    assert growth_while_filling(ring) < 0.02 * ring.nbytes     # resident when made: filling it costs nothing more
     assert not ring[1:PAGE // 8].any() and ring.dtype == float
     assert resident_zeros(3, dtype=np.int64).dtype == np.int64
 

@@ -243,7 +243,7 @@ class ObserverNode(PipelineNode):
 
     def _seconds(self, ticks: int) -> float:
         """A stamp or an interval in seconds: ns in realtime, control steps in lockstep."""
-        return ticks * 1e-9 if self.realtime else ticks * self.steps.dt
+        return ticks / 1e9 if self.realtime else ticks * self.steps.dt
 
     def _stamp_ns(self, k: int) -> int:
         return k if self.realtime else self.steps.ns(k)

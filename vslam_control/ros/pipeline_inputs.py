@@ -118,8 +118,11 @@ class PipelineInputs:
             self.get_logger().warning(report.message)
         self.pub_diagnostics.publish(m.make_status(ns, f'{self.get_name()}: {INPUTS_WHAT}', report.values,
                                                   level=report.level, message=report.message))
+        # On the status topic only an ERROR and the OK that ends it: its readers expect the node's own status, and a
+        # node that takes its inputs has nothing to add there.
+        shown, self._inputs_error_shown = getattr(self, '_inputs_error_shown', False), report.level >= 2
         pub = getattr(self, 'pub_status', None)
-        if pub is not None and self.STATUS_NAME:
+        if pub is not None and self.STATUS_NAME and (report.level >= 2 or shown):
             pub.publish(m.make_status(ns, inputs_status_name(self.STATUS_NAME), report.values, level=report.level,
                                       message=report.message))
 
