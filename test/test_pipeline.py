@@ -264,7 +264,9 @@ def test_realtime_scheduling_is_applied_once_per_node_process(tmp_path, composed
     from vslam_control.ros import realtime_process as rp
 
     bag = tmp_path / 'rt_sched'
-    proc = vslam_run('--mode', 'realtime', '--duration', '1.0', '--bag', str(bag), '--no-metrics',
+    # 2 s: the controller answers (and reports) only once the observer's first estimate is in, which took more
+    # than 1 s of a 1 s run once on a loaded CI machine (no controller status in the bag)
+    proc = vslam_run('--mode', 'realtime', '--duration', '2.0', '--bag', str(bag), '--no-metrics',
                      *(['--composed'] if composed else []),
                      '--set', 'realtime_priority=50', '--set', 'realtime_lock_memory=true', '--set', 'realtime_gc=idle')
     assert proc.returncode == 0, proc.stderr
@@ -289,6 +291,7 @@ def test_realtime_scheduling_is_applied_once_per_node_process(tmp_path, composed
             if vals is not None and 'input_late_p99_ms' in vals:
                 late[c.topic] = vals
     for topic in ('/controller/status', '/vslam/status'):
+        assert topic in late, (f'no {topic} with input lateness in the bag', {k: v[-1500:] for k, v in logs.items()})
         vals = late[topic]
         p50, p99, top = (float(vals[f'input_late_{q}_ms']) for q in ('p50', 'p99', 'max'))
         assert 0 <= p50 <= p99 <= top and vals['input_late_worst'].startswith('/'), vals
