@@ -25,6 +25,7 @@
   <depend>python3-yaml</depend>
   <depend>python3-opencv</depend>
   <!-- dask[distributed] (vslam_study on a Dask cluster) comes from PyPI: setup.py install_requires -->
+  <!-- mujoco (simulator_node.plant: mujoco) comes from PyPI: setup.py install_requires -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>ament_flake8</test_depend>

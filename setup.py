@@ -34,6 +34,7 @@ setup(
         'ros-jazzy-common-interfaces',
         'opencv-python-headless>=4.8',
         'dask[distributed]>=2024.1',      # vslam_study --scheduler: a study's runs on a Dask cluster
+        'mujoco>=3.2',                    # simulator_node.plant: mujoco (issue 26), an independent plant
     ],
     extras_require={
         'test': ['pytest>=7', 'pytest-xdist>=3', 'ruff>=0.4', 'example-robot-data', 'colcon-core', 'colcon-ros',

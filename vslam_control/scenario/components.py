@@ -22,6 +22,7 @@ from vslam_control.method.trajectory import SquareTrajectory
 from vslam_control.scenario.schema import SHARED, Scenario, xyz_rows
 from vslam_control.world.arm_clock import JointStateLayout, UpdateSchedule
 from vslam_control.world.latency import DelayedCorrection
+from vslam_control.world.mujoco_plant import MujocoArmSimulator
 from vslam_control.world.plant import ArmSimulator
 from vslam_control.world.sensors import (
     DirectionSensor,
@@ -120,15 +121,22 @@ def _joint_vector(robot: RobotModel, section: str, key: str, values: list, defau
     return np.asarray(values, dtype=float)
 
 
-def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator, TwistSensor]:
+def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator | MujocoArmSimulator, TwistSensor]:
+    """The plant of ``simulator_node.plant`` (Pinocchio's RK4 or MuJoCo, checked at load) and the velocity sensor."""
     v = scn.sections['simulator_node']
     q0 = _joint_vector(robot, 'simulator_node', 'q0', v['q0'])
     if np.any(q0 < robot.q_lower) or np.any(q0 > robot.q_upper):
         raise ConfigError('simulator_node.q0', f'outside the joint limits [{robot.q_lower}, {robot.q_upper}]')
     dq0 = _joint_vector(robot, 'simulator_node', 'dq0', v['dq0'], default=0.0)
     window = tuple(v['torque_fault_window']) if v['torque_fault_window'] else None
-    sim = ArmSimulator(robot, _friction(robot, 'simulator_node', v), q0, dq0, scn.control_dt,
-                       v['torque_limit_scale'], window)
+    friction = _friction(robot, 'simulator_node', v)
+    if v['plant'] == 'mujoco':
+        s = scn.sections[SHARED]
+        sim = MujocoArmSimulator(robot, friction, q0, dq0, scn.control_dt, v['torque_limit_scale'], window,
+                                 urdf_path=scn.resolve(s['robot_file']), integrator=v['mujoco_integrator'],
+                                 ee_frame=s['ee_frame'], camera_xyz=s['camera_xyz'], camera_rpy=s['camera_rpy'])
+    else:
+        sim = ArmSimulator(robot, friction, q0, dq0, scn.control_dt, v['torque_limit_scale'], window)
     sensor = TwistSensor(TwistSensorConfig(v['twist_noise_angular'], v['twist_noise_linear'],
                                            tuple(v['twist_bias_angular']), tuple(v['twist_bias_linear']), v['seed']))
     return sim, sensor

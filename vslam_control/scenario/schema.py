@@ -167,6 +167,10 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('twist_bias_linear', 'float[]', [0.0, 0.0, 0.0], 'constant bias of the measured linear velocity [m/s]',
            length=3),
         _p('seed', 'int', 1, 'seed of the velocity-sensor noise', min=0, max=2**31 - 1),
+        _p('plant', 'str', 'pinocchio', "the simulated arm: pinocchio (RK4 on the controller's own model) or mujoco "
+           "(MuJoCo's model of the same URDF, checked against Pinocchio's at load)", choices=('pinocchio', 'mujoco')),
+        _p('mujoco_integrator', 'str', 'implicitfast', "plant mujoco: MuJoCo's integrator",
+           choices=('implicitfast', 'RK4', 'Euler')),
         _p('torque_limit_scale', 'float', 1.0, 'fault injection: the actuators deliver at most this fraction of '
            'the URDF effort limits (the controller does not know)', min=0.0, max=1.0),
         _p('torque_fault_window', 'float[]', [], 'when torque_limit_scale applies [t0 t1] (empty: always) [s]',

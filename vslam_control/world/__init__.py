@@ -2,6 +2,9 @@
 
 - :mod:`.plant`: :class:`~.plant.ArmSimulator`, the arm's rigid-body dynamics with the true friction (RK4 on
   Pinocchio's ABA under a zero-order-hold torque), torque and joint limits, injected actuator faults.
+- :mod:`.mujoco_plant`: :class:`~.mujoco_plant.MujocoArmSimulator`, the same interface on MuJoCo's model of the
+  same URDF (an independent plant, ``simulator_node.plant: mujoco``; integrator implicitfast, RK4 or Euler),
+  checked against the Pinocchio model at load (M and the bias forces at random states).
 - :mod:`.sensors`: the landmark camera (range × bearing, field of view, occluder, dropouts), the direction sensor,
   the body-velocity sensor, the measurement delay.
 - :mod:`.arm_clock`: a ros2_control arm's update times (jitter, late updates) and joint-state layout (its own
@@ -10,8 +13,8 @@
 - :mod:`.offline_loop`: the closed loop in one process (``run_closed_loop``, ``ClosedLoop``), and the kernels'
   warm-up (``compile_kernels``).
 
-The models (plant, sensors, latency, arm_clock) import only the method, so that ``scenario/`` can build them; the
-offline loop sits above the scenario and runs what it builds (README, Layout).
+The models (plant, mujoco_plant, sensors, latency, arm_clock) import only the method, so that ``scenario/`` can
+build them; the offline loop sits above the scenario and runs what it builds (README, Layout).
 """
 
-__all__ = ['arm_clock', 'latency', 'offline_loop', 'plant', 'sensors']
+__all__ = ['arm_clock', 'latency', 'mujoco_plant', 'offline_loop', 'plant', 'sensors']
