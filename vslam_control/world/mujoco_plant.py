@@ -188,8 +188,10 @@ def check_against_pinocchio(robot: RobotModel, model: mujoco.MjModel, states: in
 
 def checked_model(robot: RobotModel, urdf_path: str | Path, dt: float, integrator: str = 'implicitfast',
                   viscous: np.ndarray | None = None, ee_frame: str = 'tool0', camera_xyz=(0.0, 0.0, 0.0),
-                  camera_rpy=(0.0, 0.0, 0.0), tolerance: float = CHECK_TOLERANCE) -> tuple[mujoco.MjModel, ModelCheck]:
-    """:func:`build_model`, then :func:`check_against_pinocchio`; beyond ``tolerance`` a one-line ConfigError."""
+                  camera_rpy=(0.0, 0.0, 0.0), tolerance: float | None = None) -> tuple[mujoco.MjModel, ModelCheck]:
+    """:func:`build_model`, then :func:`check_against_pinocchio`; beyond ``tolerance`` (default CHECK_TOLERANCE) a
+    one-line ConfigError."""
+    tolerance = CHECK_TOLERANCE if tolerance is None else tolerance
     model = build_model(robot, urdf_path, dt, integrator, viscous, ee_frame, camera_xyz, camera_rpy)
     check = check_against_pinocchio(robot, model)
     if not check.largest <= tolerance or not check.camera_m <= 1e-9:
