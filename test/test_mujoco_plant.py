@@ -93,3 +93,101 @@ def test_vslam_sim_exits_2_with_one_line_on_a_mismatch(tmp_path, monkeypatch, ca
     assert rc == 2
     assert len(err.splitlines()) == 1
     assert 'simulator_node.plant' in err
+
+
+# --------------------------------------------------------------------------- the nodes on MuJoCo
+def _simulator_statuses(bag: Path) -> list[dict]:
+    from rosbags.highlevel import AnyReader
+
+    from vslam_control.contract.messages import status_values
+    from vslam_control.contract.topics import SIMULATOR_STATUS
+
+    out = []
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == '/simulator/status']
+        for c, _, raw in reader.messages(connections=conns):
+            vals = status_values(reader.deserialize(raw, c.msgtype), SIMULATOR_STATUS)
+            if vals is not None:
+                out.append(vals)
+    return out
+
+
+@pytest.mark.alone
+def test_lockstep_nodes_on_mujoco_reproduce_the_offline_loop_on_mujoco(tmp_path):
+    """simulator_node on the MuJoCo plant, in separate processes: the lockstep pipeline equals the offline loop on
+    the same plant to 1e-9, every topic as on the Pinocchio plant, and the simulator says which plant it steps."""
+    from test_pipeline import assert_bag_complete, assert_matches_offline, vslam_run
+
+    overrides = ('simulator_node.plant=mujoco', 'simulator_node.mujoco_integrator=implicitfast',
+                 'controller_node.startup_hold=false')
+    bag = tmp_path / 'mujoco'
+    proc = vslam_run('--duration', '1.0', '--bag', str(bag), '--no-metrics',
+                     *[a for o in overrides for a in ('--set', o)])
+    assert proc.returncode == 0, proc.stderr
+    log, info = assert_matches_offline(bag, 1.0, overrides=overrides)
+    # the MuJoCo plant is not the Pinocchio one: the same run on Pinocchio's RK4 moves the arm elsewhere
+    pin = ClosedLoop(load_scenario(PAPER, ['simulator_node.duration_s=1.0', overrides[-1]])).run().log
+    assert float(np.max(np.abs(log.p_true - pin.p_true))) > 1e-6
+    assert_bag_complete(bag)
+    statuses = _simulator_statuses(bag)
+    assert statuses and all(s['plant'].startswith('mujoco implicitfast (load check: M ') for s in statuses)
+
+
+@pytest.mark.alone
+def test_realtime_nodes_on_mujoco_close_the_loop(tmp_path):
+    """realtime on the MuJoCo plant: the simulator steps MuJoCo on its timer, the controller answers the joint
+    states, nothing is lost, and the arm is held at its start (the start-up hold lasts past 2 s) by the
+    controller's computed torque against MuJoCo's gravity (14 kN m on the lift: without it the arm falls)."""
+    from test_pipeline import vslam_run
+
+    from vslam_control.recording.bag_replay import read_run_log
+
+    bag = tmp_path / 'rt_mujoco'
+    proc = vslam_run('--mode', 'realtime', '--duration', '2.0', '--bag', str(bag), '--no-metrics',
+                     '--set', 'simulator_node.plant=mujoco')
+    assert proc.returncode == 0, proc.stderr
+    report = __import__('json').loads((bag / 'vslam_run_report.json').read_text())
+    assert report['lost'] == {}
+    final = _simulator_statuses(bag)[-1]
+    assert final['plant'].startswith('mujoco implicitfast') and final['done'] == 'true', final
+    assert int(final['joint_limit_hits']) == 0 and int(final['velocity_clamps']) == 0, final
+    log, _ = read_run_log(bag)
+    assert len(log.t) > 100 and log.t[-1] > 1.5
+    assert float(np.max(np.linalg.norm(log.p_true - log.p_true[0], axis=1))) < 1e-3
+    assert float(np.min(np.abs(log.tau[:, 1]))) > 5e3
+
+
+def test_vslam_run_exits_2_with_one_line_on_a_mismatch_before_anything_starts(tmp_path, monkeypatch, capsys):
+    from vslam_control.cli import run as run_cli
+
+    monkeypatch.setattr(mujoco_plant, 'CHECK_TOLERANCE', 0.0)
+    bag = tmp_path / 'never'
+    rc = run_cli.main(['--config', PAPER, '--bag', str(bag), '--set', 'simulator_node.plant=mujoco'])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and 'simulator_node.plant' in err, err
+    assert "does not match Pinocchio's" in err
+    assert not bag.exists()
+
+
+def test_model_mismatches_go_into_mujocos_model_only_after_the_check():
+    """payload, dry friction and armature: the load check is of the nominal model (it passes), MuJoCo's model
+    then has them, and they are refused on the Pinocchio plant with a line naming the key."""
+    robot = RobotModel(URDF, 'tool0')
+    nominal = ClosedLoop(load_scenario(PAPER, ['simulator_node.plant=mujoco'])).sim
+    mm = ['simulator_node.plant=mujoco', 'simulator_node.mujoco_payload_fraction=0.25',
+          'simulator_node.mujoco_dry_friction=true', 'simulator_node.mujoco_armature=[10,10,10,0.1,0.1,0.1]']
+    sim = ClosedLoop(load_scenario(PAPER, mm)).sim
+    assert sim.check.largest <= CHECK_TOLERANCE
+    added = float(np.sum(sim.model.body_mass) - np.sum(nominal.model.body_mass))
+    assert added == pytest.approx(0.25 * mujoco_plant.last_link_mass(robot)) and added > 2.0
+    np.testing.assert_array_equal(sim.model.dof_frictionloss, robot.friction.coulomb)
+    np.testing.assert_array_equal(sim.model.dof_armature, [10, 10, 10, 0.1, 0.1, 0.1])
+    assert 'payload 0.25 of the last link, dry friction' in sim.description
+    # the mismatched plant is a different arm: its mass matrix is not Pinocchio's
+    assert mujoco_plant.check_against_pinocchio(robot, sim.model).largest > 1e-3
+    for key in ('mujoco_payload_fraction=0.1', 'mujoco_dry_friction=true'):
+        with pytest.raises(ConfigError) as info:
+            ClosedLoop(load_scenario(PAPER, [f'simulator_node.{key}']))
+        assert info.value.param == f"simulator_node.{key.split('=')[0]}"
+    with pytest.raises(ConfigError, match='mujoco_armature'):
+        ClosedLoop(load_scenario(PAPER, ['simulator_node.plant=mujoco', 'simulator_node.mujoco_armature=[1,2]']))

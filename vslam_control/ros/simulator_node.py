@@ -377,7 +377,8 @@ class SimulatorNode(PipelineNode):
             lag = (time.monotonic() - self._t0) - done_s
         # forward_command carries no stamp: the age of a command, and so stale commands, cannot be measured (NaN)
         unstamped = self.command_interface == 'forward_command' and self.mode == 'realtime'
-        vals = {'mode': self.mode, 'step': k, 'done': final, 'deadline_misses': self.deadline_misses,
+        vals = {'mode': self.mode, 'plant': self.sim.description, 'step': k, 'done': final,
+                'deadline_misses': self.deadline_misses,
                 'early_ticks': self.early_ticks,
                 'wall_lag_s': lag, 'command_interface': self.command_interface,
                 'command_age_max_steps': math.nan if unstamped else self.command_age_max,

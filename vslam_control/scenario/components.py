@@ -22,7 +22,7 @@ from vslam_control.method.trajectory import SquareTrajectory
 from vslam_control.scenario.schema import SHARED, Scenario, xyz_rows
 from vslam_control.world.arm_clock import JointStateLayout, UpdateSchedule
 from vslam_control.world.latency import DelayedCorrection
-from vslam_control.world.mujoco_plant import MujocoArmSimulator
+from vslam_control.world.mujoco_plant import ModelMismatch, MujocoArmSimulator
 from vslam_control.world.plant import ArmSimulator
 from vslam_control.world.sensors import (
     DirectionSensor,
@@ -130,12 +130,18 @@ def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator | Mu
     dq0 = _joint_vector(robot, 'simulator_node', 'dq0', v['dq0'], default=0.0)
     window = tuple(v['torque_fault_window']) if v['torque_fault_window'] else None
     friction = _friction(robot, 'simulator_node', v)
+    mismatch = ModelMismatch(v['mujoco_payload_fraction'], v['mujoco_dry_friction'], tuple(v['mujoco_armature']))
     if v['plant'] == 'mujoco':
         s = scn.sections[SHARED]
         sim = MujocoArmSimulator(robot, friction, q0, dq0, scn.control_dt, v['torque_limit_scale'], window,
                                  urdf_path=scn.resolve(s['robot_file']), integrator=v['mujoco_integrator'],
-                                 ee_frame=s['ee_frame'], camera_xyz=s['camera_xyz'], camera_rpy=s['camera_rpy'])
+                                 ee_frame=s['ee_frame'], camera_xyz=s['camera_xyz'], camera_rpy=s['camera_rpy'],
+                                 mismatch=mismatch)
     else:
+        if not mismatch.none:
+            key = next(k for k in ('mujoco_payload_fraction', 'mujoco_dry_friction', 'mujoco_armature') if v[k])
+            raise ConfigError(f'simulator_node.{key}', 'a model mismatch of the MuJoCo plant: set '
+                              'simulator_node.plant to mujoco')
         sim = ArmSimulator(robot, friction, q0, dq0, scn.control_dt, v['torque_limit_scale'], window)
     sensor = TwistSensor(TwistSensorConfig(v['twist_noise_angular'], v['twist_noise_linear'],
                                            tuple(v['twist_bias_angular']), tuple(v['twist_bias_linear']), v['seed']))

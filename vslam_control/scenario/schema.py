@@ -171,6 +171,13 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            "(MuJoCo's model of the same URDF, checked against Pinocchio's at load)", choices=('pinocchio', 'mujoco')),
         _p('mujoco_integrator', 'str', 'implicitfast', "plant mujoco: MuJoCo's integrator",
            choices=('implicitfast', 'RK4', 'Euler')),
+        # Model error (issue 26): what a real arm has and the controller's model does not, on the MuJoCo plant only.
+        _p('mujoco_payload_fraction', 'float', 0.0, 'plant mujoco: a payload on the flange, as a fraction of the '
+           'mass the last joint carries (the controller does not know)', min=0.0, max=10.0),
+        _p('mujoco_dry_friction', 'bool', False, "plant mujoco: the true Coulomb friction as MuJoCo's frictionloss "
+           "(dry friction with stiction) instead of the smooth tanh law the controller models"),
+        _p('mujoco_armature', 'float[]', [], 'plant mujoco: reflected rotor inertia per joint [kg m^2], added to '
+           "MuJoCo's model only (empty: none)"),
         _p('torque_limit_scale', 'float', 1.0, 'fault injection: the actuators deliver at most this fraction of '
            'the URDF effort limits (the controller does not know)', min=0.0, max=1.0),
         _p('torque_fault_window', 'float[]', [], 'when torque_limit_scale applies [t0 t1] (empty: always) [s]',

@@ -64,11 +64,36 @@ class ModelCheck:
         return max(self.mass_matrix, self.bias)
 
 
+@dataclass(frozen=True)
+class ModelMismatch:
+    """What a real arm has that the controller's model does not (issue 26, item 3), put into MuJoCo's model only,
+    after the load check has passed on the nominal model.
+
+    ``payload_fraction``: a point mass on the flange (the ``ee_frame`` origin) of this fraction of the mass the last
+    joint carries (its link and every fixed link after it: the camera mount); ``dry_friction``: the plant's Coulomb
+    friction as MuJoCo's ``frictionloss`` (a dry-friction constraint with stiction) instead of the smooth
+    ``tanh`` law the controller models; ``armature``: reflected rotor inertia per joint [kg m²]."""
+
+    payload_fraction: float = 0.0
+    dry_friction: bool = False
+    armature: tuple[float, ...] = ()
+
+    @property
+    def none(self) -> bool:
+        return self.payload_fraction == 0.0 and not self.dry_friction and not any(self.armature)
+
+
+def last_link_mass(robot: RobotModel) -> float:
+    """The mass the last joint moves (Pinocchio's reduced model merges the fixed links after it into its body)."""
+    return float(robot.model.inertias[robot.model.njoints - 1].mass)
+
+
 # --------------------------------------------------------------------------- the model
-def build_model(robot: RobotModel, urdf_path: str | Path, dt: float, integrator: str = 'implicitfast',
-                viscous: np.ndarray | None = None, ee_frame: str = 'tool0',
-                camera_xyz=(0.0, 0.0, 0.0), camera_rpy=(0.0, 0.0, 0.0)) -> mujoco.MjModel:
-    """MuJoCo's model of ``urdf_path``, reduced and ordered as ``robot`` (its Pinocchio model)."""
+def arm_spec(robot: RobotModel, urdf_path: str | Path, dt: float, integrator: str = 'implicitfast',
+             viscous: np.ndarray | None = None, ee_frame: str = 'tool0',
+             camera_xyz=(0.0, 0.0, 0.0), camera_rpy=(0.0, 0.0, 0.0)) -> mujoco.MjSpec:
+    """MuJoCo's specification of ``urdf_path`` as ``robot`` (its Pinocchio model) has it: imported by MuJoCo,
+    locked joints rigid, the camera site on ``ee_frame``, Pinocchio's gravity and armature, no contacts."""
     if integrator not in INTEGRATORS:
         raise ConfigError('simulator_node.mujoco_integrator',
                           f"unknown integrator '{integrator}' (one of: {', '.join(INTEGRATORS)})")
@@ -102,6 +127,34 @@ def build_model(robot: RobotModel, urdf_path: str | Path, dt: float, integrator:
         # MuJoCo 4: damping is [linear, higher-order terms]; only the linear (viscous) term is set
         joint.damping = np.array([float(damping[i]), 0.0, 0.0])
         joint.frictionloss, joint.armature = 0.0, float(armature[i])
+    return spec
+
+
+def apply_mismatch(spec: mujoco.MjSpec, robot: RobotModel, mismatch: ModelMismatch, coulomb: np.ndarray,
+                   ee_frame: str = 'tool0') -> None:
+    """Put ``mismatch`` into ``spec`` (ModelMismatch says what each part is)."""
+    if mismatch.payload_fraction > 0.0:
+        mass = mismatch.payload_fraction * last_link_mass(robot)
+        # a 5 cm sphere's inertia: a compact payload bolted to the flange
+        i = 0.4 * mass * 0.05 ** 2
+        spec.body(ee_frame).add_body(name='payload', mass=mass, inertia=[i, i, i], explicitinertial=True)
+    if mismatch.armature:
+        if len(mismatch.armature) != robot.nv:
+            raise ConfigError('simulator_node.mujoco_armature',
+                              f'needs {robot.nv} values, one per joint (got {len(mismatch.armature)})')
+        if min(mismatch.armature) < 0:
+            raise ConfigError('simulator_node.mujoco_armature', 'armature must be >= 0')
+    for i, name in enumerate(robot.joint_names):
+        joint = spec.joint(name)
+        if mismatch.dry_friction:
+            joint.frictionloss = float(coulomb[i])
+        if mismatch.armature:
+            joint.armature = float(joint.armature) + float(mismatch.armature[i])
+
+
+def compile_model(spec: mujoco.MjSpec, robot: RobotModel, urdf_path: str | Path) -> mujoco.MjModel:
+    """Compile ``spec`` and check that its joints are Pinocchio's, in Pinocchio's order."""
+    where = 'simulator_node.plant'
     if _CHAINED:                                  # the compiler runs passive forces on a model Python cannot see
         mujoco.set_mjcb_passive(None)
     try:
@@ -116,6 +169,14 @@ def build_model(robot: RobotModel, urdf_path: str | Path, dt: float, integrator:
         raise ConfigError(where, f"MuJoCo's joints {names} (nq={model.nq}) are not Pinocchio's "
                           f'{list(robot.joint_names)} (nq={robot.nq})')
     return model
+
+
+def build_model(robot: RobotModel, urdf_path: str | Path, dt: float, integrator: str = 'implicitfast',
+                viscous: np.ndarray | None = None, ee_frame: str = 'tool0',
+                camera_xyz=(0.0, 0.0, 0.0), camera_rpy=(0.0, 0.0, 0.0)) -> mujoco.MjModel:
+    """MuJoCo's model of ``urdf_path``, reduced and ordered as ``robot`` (its Pinocchio model)."""
+    return compile_model(arm_spec(robot, urdf_path, dt, integrator, viscous, ee_frame, camera_xyz, camera_rpy),
+                         robot, urdf_path)
 
 
 def _first(exc: BaseException) -> str:
@@ -188,17 +249,23 @@ def check_against_pinocchio(robot: RobotModel, model: mujoco.MjModel, states: in
 
 def checked_model(robot: RobotModel, urdf_path: str | Path, dt: float, integrator: str = 'implicitfast',
                   viscous: np.ndarray | None = None, ee_frame: str = 'tool0', camera_xyz=(0.0, 0.0, 0.0),
-                  camera_rpy=(0.0, 0.0, 0.0), tolerance: float | None = None) -> tuple[mujoco.MjModel, ModelCheck]:
-    """:func:`build_model`, then :func:`check_against_pinocchio`; beyond ``tolerance`` (default CHECK_TOLERANCE) a
-    one-line ConfigError."""
+                  camera_rpy=(0.0, 0.0, 0.0), tolerance: float | None = None, mismatch: ModelMismatch | None = None,
+                  coulomb: np.ndarray | None = None) -> tuple[mujoco.MjModel, ModelCheck]:
+    """:func:`arm_spec` compiled and checked by :func:`check_against_pinocchio` (beyond ``tolerance``, default
+    CHECK_TOLERANCE: a one-line ConfigError); then ``mismatch`` put in and compiled again. Returns the model to
+    integrate and the check of the nominal one: the check proves the import, the mismatch is deliberate."""
     tolerance = CHECK_TOLERANCE if tolerance is None else tolerance
-    model = build_model(robot, urdf_path, dt, integrator, viscous, ee_frame, camera_xyz, camera_rpy)
+    spec = arm_spec(robot, urdf_path, dt, integrator, viscous, ee_frame, camera_xyz, camera_rpy)
+    model = compile_model(spec, robot, urdf_path)
     check = check_against_pinocchio(robot, model)
     if not check.largest <= tolerance or not check.camera_m <= 1e-9:
         raise ConfigError('simulator_node.plant', f"MuJoCo's model of {urdf_path} does not match Pinocchio's: largest "
                           f'relative difference of M {check.mass_matrix:.3g}, of the bias forces {check.bias:.3g} '
                           f'(tolerance {tolerance:g}), camera {check.camera_m:.3g} m, over {check.states} random '
                           'states (a wrong URDF import would look like a controller failure)')
+    if mismatch is not None and not mismatch.none:
+        apply_mismatch(spec, robot, mismatch, robot.friction.coulomb if coulomb is None else coulomb, ee_frame)
+        model = compile_model(spec, robot, urdf_path)
     return model, check
 
 
@@ -211,6 +278,8 @@ def _passive(model, data) -> None:
     ref = _PLANTS.get(id(model))
     plant = ref() if ref is not None else None
     if plant is not None and plant.model is model:
+        if plant.mismatch.dry_friction:       # MuJoCo's frictionloss is the Coulomb friction instead
+            return
         f = plant.friction
         data.qfrc_passive -= f.coulomb * np.tanh(data.qvel / f.velocity_scale)
     elif _CHAINED and _CHAINED[0] is not None:
@@ -229,20 +298,23 @@ def _install_passive() -> None:
 class MujocoArmSimulator:
     """The arm integrated by MuJoCo (``integrator``: implicitfast, RK4 or Euler) under a zero-order-hold torque,
     with the interface of :class:`~.plant.ArmSimulator`: ``step(tau, dt=None)``, ``q``, ``dq``, ``step_index``,
-    ``t``, ``tau_applied``, ``torque_clamps``, ``velocity_clamps``, ``limit_hits``."""
+    ``t``, ``tau_applied``, ``torque_clamps``, ``velocity_clamps``, ``limit_hits``; ``mismatch``: what MuJoCo's
+    model has that the controller's does not (none by default)."""
 
     def __init__(self, robot: RobotModel, friction: Friction, q0: np.ndarray, dq0: np.ndarray, dt: float,
                  torque_limit_scale: float = 1.0, torque_fault_window: tuple[float, float] | None = None, *,
                  urdf_path: str | Path, integrator: str = 'implicitfast', ee_frame: str = 'tool0',
-                 camera_xyz=(0.0, 0.0, 0.0), camera_rpy=(0.0, 0.0, 0.0)):
+                 camera_xyz=(0.0, 0.0, 0.0), camera_rpy=(0.0, 0.0, 0.0), mismatch: ModelMismatch | None = None):
         self.robot = robot
+        self.mismatch = ModelMismatch() if mismatch is None else mismatch
         self.friction = friction
         self.torque_limit_scale = torque_limit_scale
         self.torque_fault_window = torque_fault_window
         self.integrator = integrator
         self.dt = float(dt)
         self.model, self.check = checked_model(robot, urdf_path, dt, integrator, friction.viscous, ee_frame,
-                                               camera_xyz, camera_rpy)
+                                               camera_xyz, camera_rpy, mismatch=self.mismatch,
+                                               coulomb=friction.coulomb)
         self.data = mujoco.MjData(self.model)
         self.q = np.array(q0, dtype=float)
         self.dq = np.array(dq0, dtype=float)
@@ -255,6 +327,19 @@ class MujocoArmSimulator:
         _PLANTS[id(self.model)] = weakref.ref(self)
         weakref.finalize(self, _PLANTS.pop, id(self.model), None)
         _install_passive()
+
+    @property
+    def description(self) -> str:
+        """What the simulator status says the plant is: integrator, the load check, the mismatch."""
+        c, mm = self.check, self.mismatch
+        text = f'mujoco {self.integrator} (load check: M {c.mass_matrix:.1e}, bias {c.bias:.1e})'
+        if mm.payload_fraction:
+            text += f', payload {mm.payload_fraction:g} of the last link'
+        if mm.dry_friction:
+            text += ', dry friction'
+        if any(mm.armature):
+            text += f', armature {list(mm.armature)}'
+        return text
 
     @property
     def t(self) -> float:

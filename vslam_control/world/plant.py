@@ -36,6 +36,11 @@ class ArmSimulator:
                                           kernels_arm.P_TAUS, kernels_arm.P_DQ2, kernels_arm.P_DQ3, kernels_arm.P_DQ4))
 
     @property
+    def description(self) -> str:
+        """What the simulator status says the plant is."""
+        return 'pinocchio RK4'
+
+    @property
     def t(self) -> float:
         return self.step_index * self.dt
 
