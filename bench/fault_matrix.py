@@ -2,7 +2,10 @@
 measured, then its intrusion rows: every attack of vslam_control.rehearsal.attacks.ATTACKS (an outside node
 publishing into the run).
 
-    python bench/fault_matrix.py [--only NAME ...]
+    python bench/fault_matrix.py [--only NAME ...] [--set KEY=VALUE ...]
+
+``--set`` applies to every fault row and its no-fault baseline (not to the intrusion rows):
+``--set simulator_node.plant=mujoco`` runs the fault matrix on the MuJoCo plant.
 
 The table goes to stdout. For every row the evidence that its fault happened
 (vslam_control.rehearsal.faults.fault_evidence: kill/restart events, dead-reckoning interval, torque clamps,
@@ -13,6 +16,7 @@ without its fault is no number for the table).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 from vslam_control.rehearsal.attacks import ATTACKS, format_attacks, run_attack
@@ -22,8 +26,12 @@ from vslam_control.rehearsal.faults import FAULTS, fault_evidence, format_matrix
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--only', nargs='*', default=None, help='fault or attack names to run (default: all)')
+    ap.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                    help='a scenario override for every fault row and baseline (e.g. simulator_node.plant=mujoco)')
     args = ap.parse_args()
-    faults = [f for f in FAULTS if args.only is None or f.name in args.only]
+    extra = tuple(args.set)
+    faults = [dataclasses.replace(f, overrides=(*f.overrides, *extra))
+              for f in FAULTS if args.only is None or f.name in args.only]
     attacks = [a for a in ATTACKS if args.only is None or a.name in args.only]
     rows = [(f, run_fault(f)) for f in faults]
     if rows:
@@ -39,6 +47,7 @@ def main() -> int:
     missing = 0
     for f, r in rows:
         plain = without_fault(f)
+        plain = dataclasses.replace(plain, overrides=extra, name=plain.name + ''.join(f'_{o}' for o in extra))
         base = None
         if injection(f).dropout_probability != injection(plain).dropout_probability:
             # landmarks per frame are judged against the same scenario without the fault

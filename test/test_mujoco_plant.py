@@ -191,3 +191,13 @@ def test_model_mismatches_go_into_mujocos_model_only_after_the_check():
         assert info.value.param == f"simulator_node.{key.split('=')[0]}"
     with pytest.raises(ConfigError, match='mujoco_armature'):
         ClosedLoop(load_scenario(PAPER, ['simulator_node.plant=mujoco', 'simulator_node.mujoco_armature=[1,2]']))
+
+
+def test_paper_mujoco_is_the_paper_scenario_on_the_mujoco_plant():
+    paper = load_scenario(PAPER).sections
+    on_mujoco = load_scenario(str(ROOT / 'config' / 'paper_mujoco.yaml')).sections
+    differ = {(s, k) for s in paper for k in paper[s] if paper[s][k] != on_mujoco[s][k]}
+    assert differ == {('simulator_node', 'plant'), ('simulator_node', 'mujoco_integrator')} or differ == {
+        ('simulator_node', 'plant')}, differ
+    assert on_mujoco['simulator_node']['plant'] == 'mujoco'
+    assert on_mujoco['simulator_node']['mujoco_integrator'] == 'implicitfast'
