@@ -10,8 +10,8 @@ lockstep, the real-time factor of both plants, the model-error table, and (``--c
   the last link), dry friction (the URDF's friction as MuJoCo's frictionloss), joint armature (10 % of M_ii at
   q0), the integrator choice, and all of them together; then the payload is swept to find where the tracking RMS
   leaves the 1 mm goal.
-- ``--camera``: bench/mujoco_camera.py (MuJoCo's rendered camera at 1280x960 against the package's renderer), its
-  last line folded in.
+- ``--camera``: bench/mujoco_camera.py (MuJoCo's rendered camera at 1280x960 against the package's renderer, about
+  4 min), its last line folded in; without it, its last record (bench/mujoco_camera.json) if there is one, so named.
 
 Prints every number; its last line is one JSON object of them. ``--json`` writes them, ``--doc`` rewrites the
 section of docs/benchmarks.md and docs/mujoco.md's table.
@@ -43,6 +43,7 @@ PAPER_MUJOCO = str(ROOT / 'config' / 'paper_mujoco.yaml')
 GOAL_M = 1e-3                 # the tracking goal of the issue: RMS over the square at most 1 mm
 ESTIMATE_SETTLED_M = 1e-3     # the estimate has converged once its position error stays below this
 BEGIN, END = '<!-- mujoco_plant: begin -->', '<!-- mujoco_plant: end -->'
+CAMERA_RECORD = ROOT / 'bench' / 'mujoco_camera.json'
 PAYLOAD_SWEEP = (0.0, 0.01, 0.02, 0.03, 0.05, 0.1, 0.25)
 
 
@@ -162,6 +163,10 @@ def measure(quick: bool, camera: bool) -> dict:
             raise SystemExit(f"bench/mujoco_camera.py failed: {(proc.stderr.strip().splitlines() or ['?'])[-1]}")
         print(proc.stdout.rstrip())
         res['camera'] = json.loads(proc.stdout.strip().splitlines()[-1])
+        res['camera_source'] = 'measured by this run (bench/mujoco_camera.py)'
+    elif CAMERA_RECORD.is_file():
+        res['camera'] = json.loads(CAMERA_RECORD.read_text())
+        res['camera_source'] = f"{CAMERA_RECORD.relative_to(ROOT)} of {res['camera'].get('date', '?')}"
     return res
 
 
@@ -200,7 +205,12 @@ def page_section(res: dict) -> str:
              f"{op['real_time_factor']:.1f} |"]
     cam = res.get('camera')
     if cam:
-        lines += [f"| through MuJoCo's rendered camera: {json.dumps(cam)[:300]} | |"]
+        for name, title in (('mujoco', "MuJoCo's rendered camera"), ('package', "the package's renderer")):
+            r = cam['runs'][name]
+            lines.append(f"| camera_mujoco.yaml ({cam['image']}, {cam['duration_s']:g} s) through {title}: tracking "
+                         f"RMS / max, render and detection per frame | {r['tracking_rms_mm']:.2f} / "
+                         f"{r['tracking_max_mm']:.2f} mm, {r['render_ms_per_frame']:.0f} ms, "
+                         f"{r['detect_ms_per_frame']:.0f} ms ({res['camera_source']}) |")
     lines += ['', 'The model-error table is in [docs/mujoco.md](mujoco.md).', END]
     return '\n'.join(lines)
 

@@ -40,6 +40,7 @@ import numpy as np
 from vslam_control.errors import ConfigError
 from vslam_control.method.lie import rpy_matrix
 from vslam_control.method.robot import Friction, RobotModel
+from vslam_control.world.plant import actuator_scale, torque_command
 
 #: the scenario's integrator names → MuJoCo's
 INTEGRATORS = {'implicitfast': mujoco.mjtIntegrator.mjINT_IMPLICITFAST, 'RK4': mujoco.mjtIntegrator.mjINT_RK4,
@@ -347,13 +348,8 @@ class MujocoArmSimulator:
 
     def step(self, tau: np.ndarray, dt: float | None = None) -> None:
         """Advance one period (``dt``: an interval of its own) with one ``mj_step`` under the saturated torque."""
-        tau = np.asarray(tau, dtype=float)
-        if tau.shape != self.dq.shape:
-            raise ValueError(f'a torque command needs {len(self.dq)} values, got shape {tau.shape}')
-        scale = 1.0
-        w = self.torque_fault_window
-        if self.torque_limit_scale < 1.0 and (w is None or w[0] <= self.t < w[1]):
-            scale = self.torque_limit_scale                    # injected actuator fault
+        tau = torque_command(tau, len(self.dq))
+        scale = actuator_scale(self.torque_limit_scale, self.torque_fault_window, self.t)
         tau = np.where(np.isfinite(tau), tau, 0.0)
         lim = self._tau_max * scale
         if np.any(np.abs(tau) > lim):

@@ -9,6 +9,22 @@ from vslam_control.method import kernels_arm
 from vslam_control.method.robot import Friction, RobotModel
 
 
+# --------------------------------------------------------------------------- shared by the plants
+def torque_command(tau, nv: int) -> np.ndarray:
+    """``tau`` as a float vector of ``nv`` values (a ValueError naming the shape otherwise)."""
+    tau = np.asarray(tau, dtype=float)
+    if tau.shape != (nv,):
+        raise ValueError(f'a torque command needs {nv} values, got shape {tau.shape}')
+    return tau
+
+
+def actuator_scale(torque_limit_scale: float, window: tuple[float, float] | None, t: float) -> float:
+    """The fraction of the effort limits the actuators deliver at time ``t`` (the injected actuator fault)."""
+    if torque_limit_scale < 1.0 and (window is None or window[0] <= t < window[1]):
+        return torque_limit_scale
+    return 1.0
+
+
 # --------------------------------------------------------------------------- the plant
 class ArmSimulator:
     """Rigid-body dynamics of the arm with true friction, integrated with RK4 under a zero-order-hold torque."""
@@ -51,13 +67,8 @@ class ArmSimulator:
         The four forward-dynamics evaluations are Pinocchio's ABA; everything between them (the stage points, the
         friction torque, the RK4 combination, the torque and joint limits) is in kernels_arm.plant_*.
         """
-        tau = np.asarray(tau, dtype=float)
-        if tau.shape != self.dq.shape:
-            raise ValueError(f'a torque command needs {len(self.dq)} values, got shape {tau.shape}')
-        scale = 1.0
-        w = self.torque_fault_window
-        if self.torque_limit_scale < 1.0 and (w is None or w[0] <= self.t < w[1]):
-            scale = self.torque_limit_scale                    # injected actuator fault
+        tau = torque_command(tau, len(self.dq))
+        scale = actuator_scale(self.torque_limit_scale, self.torque_fault_window, self.t)
         work, h, vs = self._work, self.dt if dt is None else float(dt), self.friction.velocity_scale
         q, dq, tau_row, q_s, tau_s, dq2, dq3, dq4 = self._rows
         aba = self.robot.aba
