@@ -46,6 +46,17 @@ class MarkerRenderer:
         self._mips: dict[tuple[int, int], np.ndarray] = {}
         self._canvas_K, self._canvas_size, self._maps = self._distortion_maps(cam)
 
+    @property
+    def canvas_K(self) -> np.ndarray:
+        """Intrinsics of the ideal (undistorted) canvas: K, its principal point moved by the distortion margin."""
+        return self._canvas_K.copy()
+
+    @property
+    def canvas_size(self) -> tuple[int, int]:
+        """(width, height) of the ideal canvas that ``finish`` distorts into the image (the image's own size
+        without distortion)."""
+        return self._canvas_size
+
     # ------------------------------------------------------------------ set-up
     @staticmethod
     def _distortion_maps(cam: CameraIntrinsics):

@@ -243,13 +243,25 @@ def build_intrinsics(scn: Scenario):
         raise ConfigError('camera_node.fx', str(exc)) from None
 
 
+def camera_renderer(scn: Scenario) -> str:
+    """``camera_node.renderer`` resolved: package or mujoco (auto: mujoco on the MuJoCo plant)."""
+    name = scn.value('camera_node', 'renderer')
+    if name == 'auto':
+        return 'mujoco' if scn.value('simulator_node', 'plant') == 'mujoco' else 'package'
+    return name
+
+
 def build_simulated_camera(scn: Scenario):
-    """The rendering camera (reads the true marker layout): camera_node and the offline loop."""
+    """The rendering camera (reads the true marker layout): camera_node and the offline loop. The images are drawn
+    by the package's renderer or by MuJoCo's (camera_renderer), behind the same interface."""
     from vslam_control.perception.render import MarkerRenderer, SimulatedCamera
 
     c = scn.sections['camera_node']
-    renderer = MarkerRenderer(build_marker_layout(scn), build_intrinsics(scn), c['background_level'],
-                              c['pixel_noise_std'], c['noise_seed'])
+    kind = MarkerRenderer
+    if camera_renderer(scn) == 'mujoco':
+        from vslam_control.world.mujoco_camera import MujocoMarkerRenderer as kind
+    renderer = kind(build_marker_layout(scn), build_intrinsics(scn), c['background_level'], c['pixel_noise_std'],
+                    c['noise_seed'])
     exposure_steps = int(round(c['exposure_s'] / scn.control_dt))
     return SimulatedCamera(renderer, scn.control_dt, exposure_steps, c['blur_samples'],
                            tuple(scn.value('landmark_node', 'occlusion_windows')))

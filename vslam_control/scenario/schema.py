@@ -231,6 +231,9 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            max=0.1),
         _p('blur_samples', 'int', 5, 'poses averaged over the exposure', min=1, max=50),
         _p('background_level', 'float', 110.0, 'grey level of the wall around the markers', min=0.0, max=255.0),
+        _p('renderer', 'str', 'auto', "who draws the images: package (perception/render.py), mujoco (MuJoCo's "
+           'offscreen renderer, world/mujoco_camera.py: needs MUJOCO_GL=egl or osmesa) or auto (mujoco on '
+           'simulator_node.plant mujoco, else package)', choices=('auto', 'package', 'mujoco')),
     ),
     'marker_detector_node': (
         _p('max_reprojection_px', 'float', 1.0, 'drop a marker whose pose reprojects worse than this [px]',
@@ -372,7 +375,9 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
 #: node's own section of the parameter file): the simulated camera renders the landmarks of the world, the
 #: detector is told which marker ids exist (not where they are).
 BORROWED: dict[str, dict[str, tuple[str, ...]]] = {
-    'camera_node': {'landmark_node': ('landmark_ids', 'landmark_positions', 'occlusion_windows')},
+    'camera_node': {'landmark_node': ('landmark_ids', 'landmark_positions', 'occlusion_windows'),
+                    # renderer auto follows the plant
+                    'simulator_node': ('plant',)},
     'marker_detector_node': {'landmark_node': ('landmark_ids',)},
     # the watchdog holds the arm with the controller's own safe torque
     'command_watchdog_node': {'controller_node': ('hold_bandwidth',)},
