@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 
 import cv2
 import mujoco
@@ -97,7 +98,14 @@ def build_scene(layout: MarkerLayout, canvas_K: np.ndarray, canvas_size: tuple[i
     cam.sensor_size = [float(w), float(h)]                  # one length unit per pixel
     cam.focal_length = [float(canvas_K[0, 0]), float(canvas_K[1, 1])]
     cam.principal_length = [(w - 1) / 2.0 - float(canvas_K[0, 2]), (h - 1) / 2.0 - float(canvas_K[1, 2])]
-    return spec.compile()
+    # MuJoCo's callbacks are global: the compiler evaluates the passive forces of a model Python cannot see, which
+    # a Python passive callback (the MuJoCo plant's Coulomb friction) cannot take; it is put back after.
+    passive = mujoco.get_mjcb_passive()
+    mujoco.set_mjcb_passive(None)
+    try:
+        return spec.compile()
+    finally:
+        mujoco.set_mjcb_passive(passive)
 
 
 class MujocoMarkerRenderer:
@@ -164,10 +172,17 @@ class MujocoMarkerRenderer:
 
 
 def _offscreen_renderer(model: mujoco.MjModel, width: int, height: int) -> mujoco.Renderer:
-    """MuJoCo's offscreen renderer, or a ConfigError of one line naming MUJOCO_GL where its context cannot start."""
+    """MuJoCo's offscreen renderer, or a ConfigError of one line naming MUJOCO_GL where its context cannot start.
+    What the backend warns while it fails (glfw: no DISPLAY) is the first reason given, not more lines."""
     gl = os.environ.get('MUJOCO_GL', '')
-    try:
-        return mujoco.Renderer(model, height, width)
-    except Exception as exc:                 # ImportError, RuntimeError, mujoco.FatalError, OpenGL's errors, ...
-        raise ConfigError(WHERE, f"MuJoCo's offscreen renderer cannot start (MUJOCO_GL={gl or '(unset)'}: "
-                          f'{type(exc).__name__}: {first_line(exc)}); set MUJOCO_GL=egl (Mesa EGL) or osmesa') from None
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter('always')
+        try:
+            renderer = mujoco.Renderer(model, height, width)
+        except Exception as exc:             # ImportError, RuntimeError, mujoco.FatalError, OpenGL's errors, ...
+            reasons = [first_line(w.message) for w in caught[:1]] + [f'{type(exc).__name__}: {first_line(exc)}']
+            raise ConfigError(WHERE, f"MuJoCo's offscreen renderer cannot start (MUJOCO_GL={gl or '(unset)'}: "
+                              f"{'; '.join(reasons)}); set MUJOCO_GL=egl (Mesa EGL) or osmesa") from None
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return renderer
