@@ -106,7 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     c = scn.sections['camera_node']
     res: dict = {'date': time.strftime('%Y-%m-%d'), 'config': 'config/camera_mujoco.yaml', 'quick': args.quick,
                  'duration_s': scn.value('simulator_node', 'duration_s'),
-                 'image': f"{c['image_width']}x{c['image_height']}", 'camera_rate_hz': scn.value('/**', 'camera_rate_hz'),
+                 'image': f"{c['image_width']}x{c['image_height']}",
+                 'camera_rate_hz': scn.value('/**', 'camera_rate_hz'),
                  'plant': scn.value('simulator_node', 'plant'), 'runs': {}}
     for renderer in ('mujoco', 'package'):
         r = run(renderer, overrides)
