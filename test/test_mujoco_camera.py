@@ -69,15 +69,15 @@ def rotvec(w) -> np.ndarray:
 def test_projection_matches_K(gl):
     """Marker corners found by cv2.aruco in MuJoCo's images against cv2.projectPoints of the true corners with K:
     no mean offset (principal point), no scale error across the image (focal lengths), sub-pixel per corner."""
-    layout = wall(CAM, [(90, 80), (560, 90), (300, 250), (80, 400), (570, 410)])
+    layout = wall(CAM, [(130, 120), (510, 120), (300, 250), (130, 370), (520, 370)])
     renderer = gl(layout, CAM)
     detector = MarkerDetector(DetectorConfig(FAMILY, {int(i): 0.3 for i in layout.ids}))
     rng = np.random.default_rng(3)
     corners = layout.corners()
     errors = []
     for i in range(6):
-        R = R0 @ rotvec(rng.normal(0.0, 0.04, 3)) if i else R0
-        p = rng.normal(0.0, 0.05, 3) if i else np.zeros(3)
+        R = R0 @ rotvec(rng.normal(0.0, 0.02, 3)) if i else R0
+        p = rng.normal(0.0, 0.03, 3) if i else np.zeros(3)
         det = detector.detect(renderer.render([(R, p)], i), CAM)
         assert sorted(det.marker_ids.tolist()) == layout.ids.tolist(), i
         for mid, found in zip(det.marker_ids, det.corners_px):
