@@ -201,3 +201,23 @@ def test_paper_mujoco_is_the_paper_scenario_on_the_mujoco_plant():
         ('simulator_node', 'plant')}, differ
     assert on_mujoco['simulator_node']['plant'] == 'mujoco'
     assert on_mujoco['simulator_node']['mujoco_integrator'] == 'implicitfast'
+
+
+def test_an_invalid_mujoco_gl_is_one_line_on_the_mujoco_plant_and_harmless_on_pinocchios(tmp_path):
+    """mujoco refuses to import when MUJOCO_GL names no backend it has: one line naming MUJOCO_GL and exit 2 on the
+    MuJoCo plant, nothing written; the Pinocchio plant never imports mujoco and runs."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, 'MUJOCO_GL': 'no-such-backend'}
+    for config, rc in (('paper_mujoco.yaml', 2), ('paper.yaml', 0)):
+        out = tmp_path / config
+        proc = subprocess.run([sys.executable, '-m', 'vslam_control.cli.sim', '--config', str(ROOT / 'config' / config),
+                               '--out', str(out), '--no-figures', '--quiet', '--set', 'simulator_node.duration_s=0.01'],
+                              capture_output=True, text=True, env=env, timeout=300, cwd=ROOT)
+        assert proc.returncode == rc, proc.stderr
+        if rc:
+            err = proc.stderr.strip()
+            assert len(err.splitlines()) == 1 and 'MUJOCO_GL' in err and 'simulator_node.plant' in err, err
+            assert not out.exists()

@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from vslam_control.contract.topics import topics_for
-from vslam_control.errors import ConfigError
+from vslam_control.errors import ConfigError, first_line
 from vslam_control.method.control_laws import TaskSpaceLaw
 from vslam_control.method.controller import ControllerConfig, TaskSpaceController
 from vslam_control.method.inekf import InekfConfig, InvariantEKF
@@ -22,7 +22,6 @@ from vslam_control.method.trajectory import SquareTrajectory
 from vslam_control.scenario.schema import SHARED, Scenario, xyz_rows
 from vslam_control.world.arm_clock import JointStateLayout, UpdateSchedule
 from vslam_control.world.latency import DelayedCorrection
-from vslam_control.world.mujoco_plant import ModelMismatch, MujocoArmSimulator
 from vslam_control.world.plant import ArmSimulator
 from vslam_control.world.sensors import (
     DirectionSensor,
@@ -121,7 +120,7 @@ def _joint_vector(robot: RobotModel, section: str, key: str, values: list, defau
     return np.asarray(values, dtype=float)
 
 
-def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator | MujocoArmSimulator, TwistSensor]:
+def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator, TwistSensor]:
     """The plant of ``simulator_node.plant`` (Pinocchio's RK4 or MuJoCo, checked at load) and the velocity sensor."""
     v = scn.sections['simulator_node']
     q0 = _joint_vector(robot, 'simulator_node', 'q0', v['q0'])
@@ -130,22 +129,39 @@ def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator | Mu
     dq0 = _joint_vector(robot, 'simulator_node', 'dq0', v['dq0'], default=0.0)
     window = tuple(v['torque_fault_window']) if v['torque_fault_window'] else None
     friction = _friction(robot, 'simulator_node', v)
-    mismatch = ModelMismatch(v['mujoco_payload_fraction'], v['mujoco_dry_friction'], tuple(v['mujoco_armature']))
+    mismatch_keys = ('mujoco_payload_fraction', 'mujoco_dry_friction', 'mujoco_armature')
     if v['plant'] == 'mujoco':
+        # imported here: mujoco loads its OpenGL backend (MUJOCO_GL) on import, which the Pinocchio plant never needs
+        mujoco_plant = import_mujoco('simulator_node.plant', 'vslam_control.world.mujoco_plant')
         s = scn.sections[SHARED]
-        sim = MujocoArmSimulator(robot, friction, q0, dq0, scn.control_dt, v['torque_limit_scale'], window,
-                                 urdf_path=scn.resolve(s['robot_file']), integrator=v['mujoco_integrator'],
-                                 ee_frame=s['ee_frame'], camera_xyz=s['camera_xyz'], camera_rpy=s['camera_rpy'],
-                                 mismatch=mismatch)
+        mismatch = mujoco_plant.ModelMismatch(v['mujoco_payload_fraction'], v['mujoco_dry_friction'],
+                                              tuple(v['mujoco_armature']))
+        sim = mujoco_plant.MujocoArmSimulator(
+            robot, friction, q0, dq0, scn.control_dt, v['torque_limit_scale'], window,
+            urdf_path=scn.resolve(s['robot_file']), integrator=v['mujoco_integrator'], ee_frame=s['ee_frame'],
+            camera_xyz=s['camera_xyz'], camera_rpy=s['camera_rpy'], mismatch=mismatch)
     else:
-        if not mismatch.none:
-            key = next(k for k in ('mujoco_payload_fraction', 'mujoco_dry_friction', 'mujoco_armature') if v[k])
+        if any(v[k] for k in mismatch_keys):
+            key = next(k for k in mismatch_keys if v[k])
             raise ConfigError(f'simulator_node.{key}', 'a model mismatch of the MuJoCo plant: set '
                               'simulator_node.plant to mujoco')
         sim = ArmSimulator(robot, friction, q0, dq0, scn.control_dt, v['torque_limit_scale'], window)
     sensor = TwistSensor(TwistSensorConfig(v['twist_noise_angular'], v['twist_noise_linear'],
                                            tuple(v['twist_bias_angular']), tuple(v['twist_bias_linear']), v['seed']))
     return sim, sensor
+
+
+def import_mujoco(param: str, module: str):
+    """``module`` (one of the MuJoCo modules of world/), or a one-line ConfigError naming ``param`` and MUJOCO_GL:
+    mujoco fails on import when MUJOCO_GL names a backend it does not have."""
+    import importlib
+    import os
+
+    try:
+        return importlib.import_module(module)
+    except Exception as exc:
+        raise ConfigError(param, f"mujoco cannot be imported (MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}: "
+                          f'{first_line(exc)}); set MUJOCO_GL=egl (Mesa EGL) or osmesa, or unset it') from None
 
 
 def build_arm_clock(scn: Scenario, robot: RobotModel) -> tuple[UpdateSchedule, JointStateLayout]:
@@ -249,13 +265,25 @@ def build_intrinsics(scn: Scenario):
         raise ConfigError('camera_node.fx', str(exc)) from None
 
 
+def camera_renderer(scn: Scenario) -> str:
+    """``camera_node.renderer`` resolved: package or mujoco (auto: mujoco on the MuJoCo plant)."""
+    name = scn.value('camera_node', 'renderer')
+    if name == 'auto':
+        return 'mujoco' if scn.value('simulator_node', 'plant') == 'mujoco' else 'package'
+    return name
+
+
 def build_simulated_camera(scn: Scenario):
-    """The rendering camera (reads the true marker layout): camera_node and the offline loop."""
+    """The rendering camera (reads the true marker layout): camera_node and the offline loop. The images are drawn
+    by the package's renderer or by MuJoCo's (camera_renderer), behind the same interface."""
     from vslam_control.perception.render import MarkerRenderer, SimulatedCamera
 
     c = scn.sections['camera_node']
-    renderer = MarkerRenderer(build_marker_layout(scn), build_intrinsics(scn), c['background_level'],
-                              c['pixel_noise_std'], c['noise_seed'])
+    kind = MarkerRenderer
+    if camera_renderer(scn) == 'mujoco':
+        kind = import_mujoco('camera_node.renderer', 'vslam_control.world.mujoco_camera').MujocoMarkerRenderer
+    renderer = kind(build_marker_layout(scn), build_intrinsics(scn), c['background_level'], c['pixel_noise_std'],
+                    c['noise_seed'])
     exposure_steps = int(round(c['exposure_s'] / scn.control_dt))
     return SimulatedCamera(renderer, scn.control_dt, exposure_steps, c['blur_samples'],
                            tuple(scn.value('landmark_node', 'occlusion_windows')))
