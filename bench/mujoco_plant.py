@@ -132,6 +132,9 @@ def measure(quick: bool, camera: bool) -> dict:
                  'last_link_mass_kg': last_link_mass(robot)}
     print(f"model check over {check.states} states: M {check.mass_matrix:.2e}, bias {check.bias:.2e} (relative), "
           f"camera {check.camera_m:.1e} m")
+    # warm-up: the first run of a process loads the compiled kernels and fills the caches; timed runs come after
+    for plant in ('mujoco', 'pinocchio'):
+        offline(PAPER_MUJOCO, ['simulator_node.duration_s=1.0', f'simulator_node.plant={plant}'])
     res['offline_mujoco'] = offline(PAPER_MUJOCO, duration)
     res['offline_pinocchio'] = offline(PAPER_MUJOCO, duration + ['simulator_node.plant=pinocchio'])
     for key in ('offline_mujoco', 'offline_pinocchio'):

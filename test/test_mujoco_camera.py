@@ -198,3 +198,32 @@ def test_unit_corners_order_is_the_planes_texture_order(gl):
     proj, _ = cv2.projectPoints(corners, cv2.Rodrigues(R0.T)[0], np.zeros(3), CAM.K, None)
     assert det.marker_ids.tolist() == [0]
     assert np.abs(det.corners_px[0] - proj.reshape(4, 2)).max() < 0.5
+
+
+@pytest.mark.alone
+def test_lockstep_nodes_through_mujocos_camera_reproduce_the_offline_loop(gl, tmp_path):
+    """vslam_run in lockstep (composed) on config/camera_mujoco.yaml: camera_node renders through MuJoCo's renderer
+    in its own process, and the run equals the offline loop through the same images to 1e-9 (640x480, 0.4 s)."""
+    import json
+
+    from test_pipeline import vslam_run
+
+    from vslam_control.recording.bag_replay import read_run_log
+    from vslam_control.world.offline_loop import run_closed_loop
+
+    overrides = [*VGA, 'simulator_node.duration_s=0.4']
+    bag = tmp_path / 'camera_mujoco'
+    proc = vslam_run('--config', CAMERA_MUJOCO, '--composed', '--bag', str(bag), '--no-metrics',
+                     *[a for o in overrides for a in ('--set', o)], timeout=900)
+    assert proc.returncode == 0, proc.stderr
+    log, info = read_run_log(bag)
+    off = run_closed_loop(load_scenario(CAMERA_MUJOCO, overrides)).log
+    assert len(log.t) == len(off.t) == 400
+    for f in ('p_true', 'R_true', 'p_hat', 'R_hat', 'p_des', 'R_des', 'tau'):
+        diff = float(np.max(np.abs(getattr(log, f) - getattr(off, f))))
+        assert diff <= 1e-9, f'{f} differs by {diff}'
+    assert info['message_counts']['/camera/image_raw'] == info['message_counts']['/landmarks'] == 20
+    # the estimate moved toward the truth through MuJoCo's images (it starts 0.86 m off)
+    err = np.linalg.norm(log.p_hat - log.p_true, axis=1)
+    assert err[-1] < 0.5 * err[0]
+    assert json.loads((bag / 'vslam_run_report.json').read_text())['lost'] == {}
