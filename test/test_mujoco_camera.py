@@ -202,8 +202,9 @@ def test_unit_corners_order_is_the_planes_texture_order(gl):
 
 @pytest.mark.alone
 def test_lockstep_nodes_through_mujocos_camera_reproduce_the_offline_loop(gl, tmp_path):
-    """vslam_run in lockstep (composed) on config/camera_mujoco.yaml: camera_node renders through MuJoCo's renderer
-    in its own process, and the run equals the offline loop through the same images to 1e-9 (640x480, 0.4 s)."""
+    """vslam_run in lockstep (separate processes) on config/camera_mujoco.yaml: camera_node renders through MuJoCo's
+    renderer in its own process (renderer auto, from the plant it borrows), and the run equals the offline loop
+    through the same images to 1e-9 (640x480, 0.4 s)."""
     import json
 
     from test_pipeline import vslam_run
@@ -211,9 +212,9 @@ def test_lockstep_nodes_through_mujocos_camera_reproduce_the_offline_loop(gl, tm
     from vslam_control.recording.bag_replay import read_run_log
     from vslam_control.world.offline_loop import run_closed_loop
 
-    overrides = [*VGA, 'simulator_node.duration_s=0.4']
+    overrides = [*VGA, 'simulator_node.duration_s=0.4', 'camera_node.renderer=auto']
     bag = tmp_path / 'camera_mujoco'
-    proc = vslam_run('--config', CAMERA_MUJOCO, '--composed', '--bag', str(bag), '--no-metrics',
+    proc = vslam_run('--config', CAMERA_MUJOCO, '--bag', str(bag), '--no-metrics',
                      *[a for o in overrides for a in ('--set', o)], timeout=900)
     assert proc.returncode == 0, proc.stderr
     log, info = read_run_log(bag)
