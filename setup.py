@@ -53,6 +53,7 @@ setup(
             'vslam_replay = vslam_control.cli.replay:main',
             'vslam_study = vslam_control.cli.study:main',
             'vslam_markers = vslam_control.cli.markers:main',
+            'vslam_calibrate = vslam_control.cli.calibrate:main',
             'simulator_node = vslam_control.ros.simulator_node:main',
             'landmark_node = vslam_control.ros.landmark_node:main',
             'camera_node = vslam_control.ros.camera_node:main',

@@ -12,7 +12,8 @@ from conftest import Proc, node_ready_line, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = ('simulator_node', 'landmark_node', 'camera_node', 'marker_detector_node', 'observer_node',
-               'controller_node', 'vslam_composed', 'vslam_viz', 'vslam_run', 'vslam_replay', 'vslam_sim', 'vslam_markers')
+               'controller_node', 'vslam_composed', 'vslam_viz', 'vslam_run', 'vslam_replay', 'vslam_sim', 'vslam_markers',
+               'vslam_calibrate')
 
 
 @pytest.fixture(scope='module')

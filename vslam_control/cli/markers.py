@@ -142,10 +142,10 @@ def validate(args: argparse.Namespace) -> Request:
     if family not in FAMILIES:
         raise ConfigError('--family', f"unknown marker family '{family}' (known: {', '.join(FAMILIES)})")
     ids = parse_ids(args.ids, family)
-    size_mm = _parse_float('--size-mm', args.size_mm)
+    size_mm = parse_float('--size-mm', args.size_mm)
     if not size_mm > 0.0:
         raise ConfigError('--size-mm', f'must be positive (got {args.size_mm})')
-    dpi = _parse_int('--dpi', args.dpi)
+    dpi = parse_int('--dpi', args.dpi)
     if not 0 < dpi <= MAX_DPI:
         raise ConfigError('--dpi', f'must be between 1 and {MAX_DPI} (got {dpi})')
     page = args.page.lower()
@@ -187,7 +187,7 @@ def parse_ids(text: str, family: str) -> tuple[int, ...]:
     return tuple(ids)
 
 
-def _parse_float(param: str, text: str) -> float:
+def parse_float(param: str, text: str) -> float:
     try:
         value = float(text)
     except ValueError:
@@ -197,7 +197,7 @@ def _parse_float(param: str, text: str) -> float:
     return value
 
 
-def _parse_int(param: str, text: str) -> int:
+def parse_int(param: str, text: str) -> int:
     try:
         return int(text)
     except ValueError:
