@@ -3,6 +3,7 @@
     vslam_markers --ids 0-19,100-103 --size-mm 300 --out markers.pdf --page a3
     vslam_markers --ids 7 --size-mm 200 --dpi 600 --out marker.png        # marker_7.png
     vslam_markers --ids 0-3 --size-mm 100 --out printed/                  # printed/marker_<family>_<id>.png
+    vslam_markers --board 6x8 --size-mm 40 --gap-mm 10 --out board.pdf   # a calibration board (vslam_calibrate)
 
 The size is the outer side of the black square, as in ``marker_size_m``; every marker also gets its white quiet
 zone of one cell, which the detector needs. PDF: vector drawing (exact at any printer resolution), as many markers
@@ -10,6 +11,12 @@ per page as fit inside 10 mm margins, a caption under each marker and a scale ba
 printer did not scale; ``--page fit`` gives one marker per page, the page sized to it. PNG: one file per id, the
 pattern scaled by a whole number of pixels per cell so that the black square has the size at ``--dpi``, which is
 written into the file. Print at 100 % ("actual size"), then measure the printed black square.
+
+``--board ROWSxCOLS``: one calibration board instead (calibration/board.py): rows x cols markers, black squares
+``--size-mm`` wide and ``--gap-mm`` apart, ids from ``--first-id`` (default 200) row by row. PDF: one page (the
+board centred on --page, or ``fit``), the caption (rows, cols, family, ids, sizes) under it and the scale bar. PNG:
+one image, markers placed at their pitch in pixels at ``--dpi`` (a whole number of pixels per cell; each position
+rounded to the nearest pixel).
 """
 
 from __future__ import annotations
@@ -92,8 +99,12 @@ class Layout:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--ids', required=True, metavar='LIST',
-                    help='comma-separated ids and inclusive ranges, e.g. 0-19,100-103')
+    ap.add_argument('--ids', metavar='LIST', help='comma-separated ids and inclusive ranges, e.g. 0-19,100-103')
+    ap.add_argument('--board', metavar='ROWSxCOLS', help='a calibration board of rows x cols markers instead of '
+                    '--ids (with --gap-mm, --first-id)')
+    ap.add_argument('--gap-mm', metavar='MM', help='--board: gap between neighbouring black squares [mm]')
+    ap.add_argument('--first-id', default='200', metavar='N', help='--board: id of the top-left marker, ids run '
+                    'row by row (default: %(default)s)')
     ap.add_argument('--size-mm', required=True, metavar='MM', help='side of the black square [mm]')
     ap.add_argument('--out', required=True,
                     help='FILE.pdf (all markers), FILE.png (FILE_<id>.png per id) or a directory '
@@ -113,6 +124,12 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if (args.ids is None) == (args.board is None):
+        raise ConfigError('--ids', 'give either --ids LIST (markers) or --board ROWSxCOLS (a calibration board)')
+    if args.board is not None:
+        return _run_board(args)
+    if args.gap_mm is not None:
+        raise ConfigError('--gap-mm', 'is an option of --board')
     req = validate(args)                  # everything is checked before anything is written
     if req.kind == 'pdf':
         layout = pdf_layout(req)
@@ -381,6 +398,128 @@ def write_pngs(req: Request, ppc: int, paths: list[Path]) -> None:
     for marker_id, path in zip(req.ids, paths):
         img = marker_pattern(req.family, marker_id, ppc)
         Image.fromarray(img).save(path, format='PNG', dpi=(req.dpi, req.dpi))
+
+
+# ---------------------------------------------------------------------------------------------- board
+
+def board_caption(board) -> str:
+    return (f'{board.rows} x {board.cols} board (rows x cols), {board.family} ids {board.first_id}-{board.ids[-1]} '
+            f'row by row - black square {fmt_mm(board.marker_m * 1e3)} mm, gap {fmt_mm(board.gap_m * 1e3)} mm')
+
+
+def _run_board(args: argparse.Namespace) -> int:
+    from vslam_control.calibration.board import MarkerBoard, parse_grid
+
+    if args.gap_mm is None:
+        raise ConfigError('--gap-mm', 'a board needs the gap between its black squares')
+    rows, cols = parse_grid(args.board)
+    size_mm, gap_mm = parse_float('--size-mm', args.size_mm), parse_float('--gap-mm', args.gap_mm)
+    if not size_mm > 0.0:
+        raise ConfigError('--size-mm', f'must be positive (got {args.size_mm})')
+    board = MarkerBoard(rows, cols, size_mm * 1e-3, gap_mm * 1e-3, parse_int('--first-id', args.first_id),
+                        args.family)
+    dpi = parse_int('--dpi', args.dpi)
+    if not 0 < dpi <= MAX_DPI:
+        raise ConfigError('--dpi', f'must be between 1 and {MAX_DPI} (got {dpi})')
+    page = args.page.lower()
+    if page not in PAGE_CHOICES:
+        raise ConfigError('--page', f"unknown page size '{args.page}' (known: {', '.join(PAGE_CHOICES)})")
+    out, kind = _output_kind(args.out)
+    if kind == 'dir':
+        raise ConfigError('--out', f"a board is one file: '{args.out}' must end in .pdf or .png")
+    req = Request(board.family, tuple(int(i) for i in board.ids), size_mm, dpi, page, out, kind)
+    if kind == 'pdf':
+        geometry = board_page(req, board)
+        _write_atomic([out], lambda tmps: write_board_pdf(req, board, geometry, tmps[0]))
+        print(f'wrote {out}: {board_caption(board)} ({page}, {geometry[0]:.0f} x {geometry[1]:.0f} mm page)')
+        return 0
+    ppc, actual_mm = png_scale(req)
+    image = board_image(board, ppc, dpi)
+    if max(image.shape) > MAX_PNG_SIDE_PX:
+        raise ConfigError('--dpi', f'the image would be {image.shape[1]} x {image.shape[0]} px (more than '
+                          f'{MAX_PNG_SIDE_PX}); lower --dpi or write a PDF')
+
+    def write(tmps: list[Path]) -> None:
+        from PIL import Image  # a dependency of matplotlib
+
+        Image.fromarray(image).save(tmps[0], format='PNG', dpi=(dpi, dpi))
+    _write_atomic([out], write)
+    print(f'wrote {out}: {board_caption(board)}, {image.shape[1]} x {image.shape[0]} px at {dpi} dpi (black square '
+          f'{actual_mm:.2f} mm)')
+    return 0
+
+
+def board_extent_mm(board) -> tuple[float, float, float]:
+    """(width, height) of the board with its outer quiet zone, and the cell [mm]."""
+    cell = board.marker_m * 1e3 / cells(board.family)
+    w, h = board.size_m
+    return w * 1e3 + 2 * cell, h * 1e3 + 2 * cell, cell
+
+
+def board_page(req: Request, board) -> tuple[float, float, float, float]:
+    """(page width, page height, scale bar length, left edge of the board) [mm]; ConfigError if it does not fit."""
+    bw, bh, _ = board_extent_mm(board)
+    text_w = text_width_mm(board_caption(board))
+    scale_w = [L for L in SCALE_LENGTHS_MM if L + SCALE_LABEL_GAP_MM + text_width_mm(scale_label(L))
+               <= max(bw, text_w) + 1e-9] or [SCALE_LENGTHS_MM[-1]]
+    need_w = max(bw, text_w, scale_w[0] + SCALE_LABEL_GAP_MM + text_width_mm(scale_label(scale_w[0])))
+    need_h = bh + CAPTION_GAP_MM + CAPTION_LINE_MM + STRIP_GAP_MM + SCALE_STRIP_MM
+    if req.page == 'fit':
+        page_w, page_h = need_w + 2 * MARGIN_MM, need_h + 2 * MARGIN_MM
+        if max(page_w, page_h) > MAX_PAGE_MM:
+            raise ConfigError('--size-mm', f'the board needs a {page_w:.0f} x {page_h:.0f} mm page, larger than a '
+                              f'PDF page can be ({MAX_PAGE_MM:.0f} mm)')
+    else:
+        page_w, page_h = PAGES_MM[req.page]
+        if need_w > page_w - 2 * MARGIN_MM + 1e-9 or need_h > page_h - 2 * MARGIN_MM + 1e-9:
+            raise ConfigError('--size-mm', f'the board ({bw:.1f} x {bh:.1f} mm with its quiet zone, caption and '
+                              f'scale bar) does not fit on {req.page}; use --page fit or a larger page')
+    avail_w = page_w - 2 * MARGIN_MM
+    scale = next(L for L in SCALE_LENGTHS_MM + (SCALE_LENGTHS_MM[-1],)
+                 if L + SCALE_LABEL_GAP_MM + text_width_mm(scale_label(L)) <= avail_w + 1e-9)
+    return page_w, page_h, scale, MARGIN_MM + (avail_w - bw) / 2
+
+
+def write_board_pdf(req: Request, board, geometry, path: Path) -> None:
+    """The board on one page: its black cells (vector), the caption under it, the scale bar."""
+    from matplotlib.backends.backend_pdf import PdfPages
+    from matplotlib.figure import Figure
+
+    page_w, page_h, scale, x0 = geometry
+    bw, bh, cell = board_extent_mm(board)
+    pitch = board.pitch_m * 1e3
+    fig = Figure(figsize=(page_w / MM_PER_INCH, page_h / MM_PER_INCH), facecolor='white')
+    ax = fig.add_axes((0.0, 0.0, 1.0, 1.0))
+    ax.set_xlim(0.0, page_w)
+    ax.set_ylim(0.0, page_h)
+    ax.set_axis_off()
+    top = page_h - MARGIN_MM
+    for k, marker_id in enumerate(board.ids):
+        r, c = divmod(k, board.cols)
+        _fill(ax, black_cells_path(board.family, int(marker_id), x0 + cell + c * pitch, top - cell - r * pitch,
+                                   cell))
+    ax.text(page_w / 2, top - bh - CAPTION_GAP_MM, board_caption(board), ha='center', va='top', fontsize=CAPTION_PT)
+    _scale_bar(ax, MARGIN_MM, MARGIN_MM, scale)
+    with PdfPages(path, metadata={'Title': board_caption(board), 'Creator': PROG}) as pdf:
+        pdf.savefig(fig)
+
+
+def board_image(board, ppc: int, dpi: int):
+    """The board as a uint8 image at ``dpi``: each black square ``ppc`` pixels per cell, at its pitch."""
+    import numpy as np
+
+    n = cells(board.family)
+    px_per_mm = dpi / MM_PER_INCH
+    pitch = board.pitch_m * 1e3 * px_per_mm
+    side = ppc * n
+    w = round((board.cols - 1) * pitch) + side + 2 * ppc
+    h = round((board.rows - 1) * pitch) + side + 2 * ppc
+    img = np.full((h, w), 255, dtype=np.uint8)
+    for k, marker_id in enumerate(board.ids):
+        r, c = divmod(k, board.cols)
+        x, y = ppc + round(c * pitch), ppc + round(r * pitch)
+        img[y:y + side, x:x + side] = marker_pattern(board.family, int(marker_id), ppc, quiet_zone=False)
+    return img
 
 
 # ---------------------------------------------------------------------------------------------- output
