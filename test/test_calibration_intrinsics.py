@@ -130,17 +130,27 @@ def test_poor_views_are_rejected_with_their_reason(package_views):
     assert_recovered(res)
 
 
-def test_a_view_with_wrong_corners_is_rejected_as_an_outlier(package_views):
-    views, rejected, size = ci.find_views(named(package_views), BOARD)
-    shifted = views[3]
-    bad = ci.View(shifted.name, shifted.ids, shifted.corners + np.where(shifted.ids[:, None, None] % 2, 1.5, 0.0),
-                  shifted.image)
-    res = ci.calibrate_intrinsics(named(package_views), BOARD, refine=False)
-    limit = max(ci.OUTLIER_FACTOR * np.median(list(res.view_rms_px.values())), ci.MIN_OUTLIER_PX)
-    assert limit < 1.0
-    # the same calibration with one view's corners moved 1.5 px on every other marker
-    o = ci._calibrate(BOARD, views[:3] + [bad] + views[4:], size, 'plumb_bob')
-    assert o[4][3] > limit
+def test_a_view_of_another_board_is_rejected_as_an_outlier(package_views):
+    """A view of a board with the same ids but a 3 % larger pitch: its corners fit no pose of the board."""
+    other = MarkerBoard(6, 8, 0.04, 0.0115)
+    pose = board_poses(BOARD, CAM, 3, seed=1)[2]
+    odd = MarkerRenderer(other.layout(), CAM, pixel_noise_std=2.0).render([pose], 0)
+    res = ci.calibrate_intrinsics(named(package_views[:12]) + [('other', odd, '')], BOARD)
+    why = {r.name: r.reason for r in res.rejected}
+    assert re.match(r'reprojection RMS [0-9.]+ px, over [0-9.]+ px \(3x the median view\)', why['other']), why
+    assert 'other' not in res.used
+    assert_recovered(res)
+
+
+def test_the_board_geometry_is_opencvs_and_the_rendered_layouts():
+    """The corners the calibration uses are OpenCV's GridBoard's, and the layout both renderers draw puts the
+    same corners at the board's pose."""
+    np.testing.assert_allclose(BOARD.object_corners(), np.array(BOARD.cv_board().getObjPoints()), atol=1e-7)
+    np.testing.assert_array_equal(BOARD.cv_board().getIds().ravel(), np.arange(200, 248))
+    R, p = cv2.Rodrigues(np.array([0.3, -0.2, 0.5]))[0], np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(BOARD.layout(R, p).corners(), BOARD.object_corners() @ R.T + p, atol=1e-12)
+    assert BOARD.object_corners()[1, 0, 0] == pytest.approx(0.05) and BOARD.object_corners()[8, 0, 1] == \
+        pytest.approx(0.05)
 
 
 # --------------------------------------------------------------------------- files
