@@ -78,7 +78,7 @@ def test_known_intrinsics_from_the_package_renderer(package_result):
     assert res.model == 'plumb_bob' and len(res.D) == 5
     assert len(res.used) >= 12 and len(res.used) + len(res.rejected) == N_VIEWS
     assert res.coverage >= 0.8
-    assert res.corners == sum(4 * 1 for _ in range(res.corners // 4))
+    assert res.corners % 4 == 0 and res.corners >= 4 * ci.MIN_MARKERS * len(res.used)
 
 
 def test_known_intrinsics_from_mujocos_renderer(gl):
