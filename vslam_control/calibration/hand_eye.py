@@ -283,10 +283,11 @@ def estimate_mount(data: MountData, anchors: AnchorModel, fk: Callable, told_xyz
     lam = 1e-3
     r = prob.residual(state, flange)
     iterations = 0
-    for iterations in range(1, MAX_ITERATIONS + 1):
+    for _ in range(MAX_ITERATIONS):
+        iterations += 1
         J = prob.jacobian(state, flange, r)
         A, g = J.T @ J, J.T @ r
-        improved = False
+        improved = step_small = False
         for _ in range(20):
             dx = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
             trial = prob.moved(state, dx, prob.estimated, prob.time_offset)
@@ -343,7 +344,8 @@ def estimate_mount(data: MountData, anchors: AnchorModel, fk: Callable, told_xyz
         camera_xyz=tm, camera_rpy=np.array(pin_rpy(Rm)), rotation=Rm, anchor_ids=anchors.ids.copy(),
         anchor_positions=C, anchors_estimated=estimated, time_offset_s=float(delta),
         time_offset_estimated=estimate_time_offset, sigma_xyz_mm=sd[3:6] * 1e3, sigma_rot_deg=np.degrees(sd[:3]),
-        sigma_anchor_mm=sigma_anchor, sigma_time_offset_ms=float(sd[-1] * 1e3) if estimate_time_offset else float('nan'),
+        sigma_anchor_mm=sigma_anchor,
+        sigma_time_offset_ms=float(sd[-1] * 1e3) if estimate_time_offset else float('nan'),
         rms_px=rms, images_used=n_images, corners_used=m // 2, condition=cond, spread_deg=spread,
         corner_speed_px_s=speed, iterations=iterations, seed=seed)
 

@@ -58,3 +58,68 @@ def simulate(fk, cam, anchors: AnchorModel, truth: Truth, joint_t: np.ndarray, j
             obs_corners.append(cam.ideal_pixels(uv))
     return MountData(joint_t, joint_q, image_t, np.asarray(obs_image, dtype=np.int64),
                      np.asarray(obs_marker, dtype=np.int64), np.asarray(obs_corners).reshape(-1, 4, 2), cam.K)
+
+
+def write_bag(path, told_scn, true_scn, truth: Truth, joint_t: np.ndarray, joint_q: np.ndarray,
+              camera_rate_hz: float, joint_names: list[str], with_joint_states: bool = True) -> int:
+    """A rosbag2 bag as ``vslam_run`` leaves it for ``vslam_calibrate mount``: /joint_states (q of every joint
+    state), /camera/image_raw (mono8 rendered by the package's renderer from ``true_scn``'s marker layout at the
+    true mount and the world at t − δ, with its pixel noise and distortion), /camera/camera_info and params.yaml
+    (the told scenario, with the node-only ``mode`` keys a run writes). Returns the number of images."""
+    from pathlib import Path
+
+    import yaml
+
+    from vslam_control.calibration.hand_eye import flange_fk, interpolate_q
+    from vslam_control.contract import topics as tp
+    from vslam_control.perception.render import MarkerRenderer
+    from vslam_control.recording.bag_writer import BagWriter, typestore
+    from vslam_control.scenario.components import build_intrinsics, build_marker_layout
+
+    ts = typestore()
+    T = ts.types
+    c = true_scn.sections['camera_node']
+    cam = build_intrinsics(true_scn)
+    renderer = MarkerRenderer(build_marker_layout(true_scn), cam, c['background_level'], c['pixel_noise_std'],
+                              c['noise_seed'])
+    fk = flange_fk(told_scn)
+    delta = truth.time_offset_s
+    image_t = np.arange(joint_t[0] + max(delta, 0.0), joint_t[-1] + min(delta, 0.0) + 1e-12, 1.0 / camera_rate_hz)
+    Rf, pf = fk(interpolate_q(joint_t, joint_q, image_t - delta))
+    Rm = lie.rpy_matrix(truth.camera_rpy)
+
+    def header(t: float, frame: str):
+        sec, nsec = divmod(int(round(t * 1e9)), 1_000_000_000)
+        return T['std_msgs/msg/Header'](stamp=T['builtin_interfaces/msg/Time'](sec=sec, nanosec=nsec), frame_id=frame)
+
+    topics = [tp.BY_NAME[n] for n in ('/joint_states', '/camera/image_raw', '/camera/camera_info')
+              if with_joint_states or n != '/joint_states']
+    path = Path(path)
+    with BagWriter(path, topics, {'scenario': told_scn.name, 'mode': 'lockstep'}) as bag:
+        if with_joint_states:
+            for t, q in zip(joint_t, joint_q):
+                msg = T['sensor_msgs/msg/JointState'](header=header(t, ''), name=list(joint_names),
+                                                      position=np.asarray(q, dtype=float),
+                                                      velocity=np.zeros(len(q)), effort=np.zeros(0))
+                bag.write('/joint_states', int(round(t * 1e9)),
+                          ts.serialize_cdr(msg, 'sensor_msgs/msg/JointState'))
+        for k, t in enumerate(image_t):
+            img = renderer.render([(Rf[k] @ Rm, pf[k] + Rf[k] @ np.asarray(truth.camera_xyz))], k)
+            ns = int(round(t * 1e9))
+            msg = T['sensor_msgs/msg/Image'](header=header(t, 'camera'), height=img.shape[0], width=img.shape[1],
+                                             encoding='mono8', is_bigendian=0, step=img.shape[1],
+                                             data=img.reshape(-1))
+            bag.write('/camera/image_raw', ns, ts.serialize_cdr(msg, 'sensor_msgs/msg/Image'))
+            info = T['sensor_msgs/msg/CameraInfo'](
+                header=header(t, 'camera'), height=cam.height, width=cam.width, distortion_model='plumb_bob',
+                d=np.asarray(cam.D, dtype=float), k=cam.K.reshape(-1), r=np.eye(3).reshape(-1),
+                p=np.hstack((cam.K, np.zeros((3, 1)))).reshape(-1), binning_x=0, binning_y=0,
+                roi=T['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0, width=0,
+                                                          do_rectify=False))
+            bag.write('/camera/camera_info', ns, ts.serialize_cdr(info, 'sensor_msgs/msg/CameraInfo'))
+    params = told_scn.to_ros_params()
+    for section, body in params.items():
+        if section != '/**':
+            body['ros__parameters']['mode'] = 'lockstep'
+    (path / 'params.yaml').write_text(yaml.safe_dump(params, sort_keys=False))
+    return len(image_t)

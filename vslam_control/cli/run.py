@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help='samples per second of the derived paths, map markers and /evaluation/errors (default 10)')
     ap.add_argument('--no-viz', action='store_true',
                     help='record the pipeline topics only: no derived robot description, TF, markers or paths')
+    ap.add_argument('--overlay', dest='overlays', action='append', default=[], metavar='FILE',
+                    help='a parameter file applied over the scenario, key by key (repeatable, in order; '
+                         'e.g. the calibration_overlay.yaml of vslam_calibrate mount)')
     ap.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
                     help='override a parameter (repeatable), as for vslam_sim')
     ap.add_argument('--stall-timeout', type=float, default=60.0,
@@ -90,7 +93,7 @@ def _run(args, isolation: str = '', isolation_note: str | None = None) -> int:
         raise ConfigError('--tf-every', f'must be a positive integer (got {args.tf_every})')
     if not args.path_rate > 0:
         raise ConfigError('--path-rate', f'must be > 0 (got {args.path_rate})')
-    scn = load_scenario(args.config, overrides)
+    scn = load_scenario(args.config, overrides, args.overlays)
     ClosedLoop(scn)                                      # validate every section before anything starts
     if args.mode == 'lockstep':
         _ = scn.camera_every                             # the step grid (ConfigError if the rates do not divide)

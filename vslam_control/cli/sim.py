@@ -15,6 +15,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--config', default='paper.yaml',
                     help='scenario parameter file (default: the package config/paper.yaml)')
     ap.add_argument('--out', default='out/sim', help='output folder for metrics.json, log.npz and figures')
+    ap.add_argument('--overlay', dest='overlays', action='append', default=[], metavar='FILE',
+                    help='a parameter file applied over the scenario, key by key (repeatable, in order; '
+                         'e.g. the calibration_overlay.yaml of vslam_calibrate mount)')
     ap.add_argument('--set', dest='overrides', action='append', default=[], metavar='SECTION.KEY=VALUE',
                     help='override a parameter, e.g. observer.k_o=3 or controller_node.variant=paper (repeatable)')
     ap.add_argument('--no-figures', action='store_true', help='skip the figures')
@@ -28,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     def body() -> int:
         from vslam_control.world.offline_loop import ClosedLoop
 
-        scn = load_scenario(args.config, args.overrides)
+        scn = load_scenario(args.config, args.overrides, args.overlays)
         loop = ClosedLoop(scn)            # validates everything before any output is written
         out = prepare_out_dir('vslam_sim', args.out)
         duration = scn.value('simulator_node', 'duration_s')

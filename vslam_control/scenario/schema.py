@@ -566,22 +566,49 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section, key, value
 
 
-def load_scenario(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
-    """Parse and validate a scenario file (default: the package's paper.yaml) with ``--set`` overrides."""
-    path = resolve_data_file(path or 'paper.yaml')
-    if not path.is_file():
-        raise ConfigError('--config', f'no such scenario file: {path}')
+def _read_yaml(path: Path, param: str, what: str):
     try:
         raw = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' at line {mark.line + 1}' if mark else ''
-        raise ConfigError('--config', f'{path}: invalid YAML{where}') from exc
+        raise ConfigError(param, f'{path}: invalid YAML{where}') from exc
     except OSError as exc:
-        raise ConfigError('--config', f'{path}: {exc.strerror}') from exc
+        raise ConfigError(param, f'{path}: {exc.strerror}') from exc
     if raw is None:       # yaml.safe_load of an empty or all-comments file; running on the defaults would hide it
-        raise ConfigError('--config', f'{path}: the file is empty (or only comments): a scenario needs at least '
+        raise ConfigError(param, f'{path}: the file is empty (or only comments): {what} needs at least '
                           'one node section')
+    return raw
+
+
+def load_scenario(path: str | Path | None = None, overrides: list[str] | tuple[str, ...] = (),
+                  overlays: list[str | Path] | tuple[str | Path, ...] = ()) -> Scenario:
+    """Parse and validate a scenario file (default: the package's paper.yaml) with ``--set`` overrides.
+
+    ``overlays``: parameter files whose keys replace the scenario's, section by section, in order, before the
+    overrides (a calibration's output, e.g. vslam_calibrate mount's calibration_overlay.yaml), as a node's second
+    ``--params-file`` does."""
+    path = resolve_data_file(path or 'paper.yaml')
+    if not path.is_file():
+        raise ConfigError('--config', f'no such scenario file: {path}')
+    raw = _read_yaml(path, '--config', 'a scenario')
+    for name in overlays:
+        extra_path = Path(name).expanduser()
+        if not extra_path.is_file():
+            raise ConfigError('--overlay', f'no such parameter file: {extra_path}')
+        extra = _read_yaml(extra_path, '--overlay', 'an overlay')
+        if not isinstance(raw, dict) or not isinstance(extra, dict):
+            raise ConfigError('--overlay', f'{extra_path}: a parameter file must be a mapping of node sections')
+        for section, body in extra.items():
+            params = body.get('ros__parameters') if isinstance(body, dict) and set(body) == {'ros__parameters'} \
+                else None
+            if not isinstance(params, dict):
+                raise ConfigError('--overlay', f'{extra_path}: section {section!r} must hold exactly one '
+                                  'ros__parameters mapping')
+            base = raw.setdefault(section, {'ros__parameters': {}})
+            if not isinstance(base, dict):
+                raise ConfigError(str(section), 'a section must hold exactly one ros__parameters mapping')
+            base['ros__parameters'] = {**(base.get('ros__parameters') or {}), **params}
     return build_scenario(raw, path.stem, path, overrides)
 
 
