@@ -48,6 +48,8 @@ MIN_SPREAD_DEG = 10.0           # anchors free: the second-largest spread of the
 MIN_CORNER_SPEED_PX_S = 10.0    # time offset: RMS speed of the anchor corners in the images
 MAX_CONDITION = 1e6             # of the column-normalised Jacobian
 MAX_RMS_PX = 3.0                # a fit worse than this: the told intrinsics, sizes or anchors do not fit the images
+#: 1σ beyond these: the motion does not determine the unknown (the issue's accuracy goals: 1 mm, 0.1°, 2 mm, 2 ms)
+MAX_SIGMA = {'mm': 1.0, 'deg': 0.1, 'anchor_mm': 2.0, 'ms': 2.0}
 MAX_OFFSET_S = 0.1              # the time offset is searched within ± this of its seed
 FD_ROT, FD_POS, FD_TIME = 1e-6, 1e-6, 2e-3      # central-difference steps [rad, m, s]
 MAX_ITERATIONS = 50
@@ -311,8 +313,9 @@ def estimate_mount(data: MountData, anchors: AnchorModel, fk: Callable, told_xyz
     m, n = r.size, prob.n
     rms = float(np.sqrt(np.mean(r ** 2)) * np.sqrt(2.0))      # per corner (both coordinates)
     if rms > MAX_RMS_PX:
+        hint = '' if estimate_time_offset else ", or the camera's clock is offset (try --time-offset)"
         raise ConfigError('bag', f'the reprojection RMS is {rms:.1f} px after the fit: the told intrinsics, marker '
-                          'sizes or anchor layout do not fit the images')
+                          f'sizes or anchor layout do not fit the images{hint}')
     speed = float('nan')
     if estimate_time_offset:
         speed = float(np.sqrt(np.mean(J[:, -1] ** 2) * 2.0))
@@ -337,6 +340,16 @@ def estimate_mount(data: MountData, anchors: AnchorModel, fk: Callable, told_xyz
     s2 = float(r @ r) / max(m - n, 1)
     cov = s2 * np.linalg.inv(J.T @ J)
     sd = np.sqrt(np.diag(cov))
+    limits = ([np.radians(MAX_SIGMA['deg'])] * 3 + [MAX_SIGMA['mm'] * 1e-3] * 3
+              + [MAX_SIGMA['anchor_mm'] * 1e-3] * (3 * len(prob.estimated))
+              + ([MAX_SIGMA['ms'] * 1e-3] if estimate_time_offset else []))
+    ratio = sd / np.asarray(limits)
+    if np.max(ratio) > 1.0:
+        k = int(np.argmax(ratio))
+        unit, scale = ('deg', np.degrees(1.0)) if k < 3 else ('ms', 1e3) if names[k] == 'time offset' else ('mm', 1e3)
+        raise ConfigError('bag', f'the motion does not determine {names[k]} (1σ {sd[k] * scale:.3g} {unit}, at most '
+                          f'{limits[k] * scale:g}; condition number {cond:.3g}): move the camera through well-spread '
+                          'rotations about at least two axes in front of the anchors, or record longer')
     Rm, tm, C, delta = state
     sigma_anchor = np.full((len(anchors.ids), 3), np.nan)
     sigma_anchor[prob.estimated] = sd[6:6 + 3 * len(prob.estimated)].reshape(-1, 3) * 1e3
