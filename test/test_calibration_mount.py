@@ -14,7 +14,7 @@ from vslam_control.calibration import mount_simulated as ms
 from vslam_control.cli import calibrate_mount
 from vslam_control.errors import ConfigError
 from vslam_control.method import lie
-from vslam_control.scenario.components import build_intrinsics
+from vslam_control.scenario.components import build_intrinsics, build_robot
 from vslam_control.scenario.schema import SHARED, load_scenario
 
 CONFIG = 'config/camera.yaml'
@@ -25,11 +25,13 @@ MOUNT_OFF_M = np.array([0.003, -0.003, 0.0025])       # 4.9 mm
 MOUNT_OFF_RAD = np.radians([0.6, -0.5, 0.6])          # 0.99°
 ANCHOR_OFF_M = np.array([0.006, -0.006, 0.005])       # 9.9 mm, anchor 101
 DELTA_S = 0.040
+#: the told mount: the camera 6 cm off the flange (a zero translation would hide a mistake in composing it)
+TOLD = ['camera_xyz=[0.03, -0.02, 0.05]']
 
 
 @pytest.fixture(scope='module')
 def world():
-    scn = load_scenario(CONFIG)
+    scn = load_scenario(CONFIG, TOLD)
     s = scn.sections[SHARED]
     told_xyz, told_rpy = np.array(s['camera_xyz']), np.array(s['camera_rpy'])
     anchors = he.anchor_model(scn)
@@ -39,14 +41,32 @@ def world():
     return scn, he.flange_fk(scn), anchors, build_intrinsics(scn), told_xyz, told_rpy, truth
 
 
+def true_camera(truth):
+    """The camera poses of the true world, from the robot model built with the true mount (not through the
+    estimator's flange_fk, so that a mistake there is not hidden by the same mistake in the simulated world)."""
+    robot = build_robot(load_scenario(CONFIG, [f'camera_xyz={fmt(truth.camera_xyz)}',
+                                               f'camera_rpy={fmt(truth.camera_rpy)}']))
+
+    def poses(q):
+        out = [robot.camera_pose(qk) for qk in q]
+        return np.array([r for r, _ in out]), np.array([p for _, p in out])
+    return poses
+
+
+def fmt(v):
+    return '[' + ','.join(repr(float(x)) for x in np.ravel(v)) + ']'
+
+
 def pin_rpy_off(told_rpy):
     return he.pin_rpy(lie.exp_so3(MOUNT_OFF_RAD) @ lie.rpy_matrix(told_rpy))
 
 
 def recording(world, amplitudes, truth=None, duration=2.0, rate=25.0, fk=None):
     scn, fk0, anchors, cam, *_ , true = world
+    truth = truth or true
     jt, jq = ms.wrist_motion(scn.value('simulator_node', 'q0'), amplitudes, PERIODS, duration, 1000.0)
-    return ms.simulate(fk or fk0, cam, anchors, truth or true, jt, jq, rate, noise_px=0.15, seed=3)
+    camera = None if fk is not None else true_camera(truth)
+    return ms.simulate(fk or fk0, cam, anchors, truth, jt, jq, rate, noise_px=0.15, seed=3, camera_fk=camera)
 
 
 def errors(est, truth):
@@ -122,7 +142,7 @@ def test_overlay_loads_into_the_scenario(world, tmp_path):
     est = he.estimate_mount(recording(world, WRIST, rate=12.5), anchors, fk, told_xyz, told_rpy,
                             estimate_anchors=True, estimate_time_offset=True)
     path = mb.write_overlay(tmp_path, est, 'test')
-    scn = load_scenario(CONFIG, overlays=[path])
+    scn = load_scenario(CONFIG, overlays=[path])     # (a --set would beat the overlay)
     s = scn.sections[SHARED]
     assert np.allclose(s['camera_xyz'], est.camera_xyz, atol=1e-8)
     assert np.allclose(lie.rpy_matrix(s['camera_rpy']), est.rotation, atol=1e-8)
@@ -137,9 +157,7 @@ def test_overlay_loads_into_the_scenario(world, tmp_path):
 def calib_bag(world, tmp_path_factory):
     """A rendered calibration bag: 2 s, 20 Hz images of the true world (mount, anchor 101, 40 ms offset)."""
     scn, fk, _, _, _, _, truth = world
-    def fmt(v):
-        return '[' + ','.join(repr(float(x)) for x in np.ravel(v)) + ']'
-    true_scn = load_scenario(CONFIG, [f'camera_xyz={fmt(truth.camera_xyz)}', f'camera_rpy={fmt(truth.camera_rpy)}',
+    true_scn = load_scenario(CONFIG, [*TOLD, f'camera_xyz={fmt(truth.camera_xyz)}', f'camera_rpy={fmt(truth.camera_rpy)}',
                                       f'anchor_positions={fmt(truth.anchor_positions)}'])
     jt, jq = ms.wrist_motion(scn.value('simulator_node', 'q0'), WRIST, PERIODS, 2.0, 1000.0)
     bag = tmp_path_factory.mktemp('bags') / 'calib'

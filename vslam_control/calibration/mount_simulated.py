@@ -30,16 +30,22 @@ def wrist_motion(q0, amplitudes, periods_s, duration_s: float, rate_hz: float) -
 
 
 def simulate(fk, cam, anchors: AnchorModel, truth: Truth, joint_t: np.ndarray, joint_q: np.ndarray,
-             camera_rate_hz: float, noise_px: float, seed: int = 0, border_px: float = 2.0) -> MountData:
-    """The anchor corners of every frame (stamp t_i on the camera's clock, the world at t_i − δ) as MountData."""
+             camera_rate_hz: float, noise_px: float, seed: int = 0, border_px: float = 2.0,
+             camera_fk=None) -> MountData:
+    """The anchor corners of every frame (stamp t_i on the camera's clock, the world at t_i − δ) as MountData.
+    The camera is ``fk`` (the flange) times the true mount, or ``camera_fk(q)`` (the camera poses of a robot model
+    built with the true mount) when given."""
     rng = np.random.default_rng(seed)
     delta = truth.time_offset_s
     image_t = np.arange(joint_t[0] + max(delta, 0.0), joint_t[-1] + min(delta, 0.0) + 1e-12, 1.0 / camera_rate_hz)
     from vslam_control.calibration.hand_eye import interpolate_q
 
-    Rf, pf = fk(interpolate_q(joint_t, joint_q, image_t - delta))
-    Rm = lie.rpy_matrix(truth.camera_rpy)
-    Rc, pc = Rf @ Rm, pf + Rf @ np.asarray(truth.camera_xyz)
+    q = interpolate_q(joint_t, joint_q, image_t - delta)
+    if camera_fk is not None:
+        Rc, pc = camera_fk(q)
+    else:
+        Rf, pf = fk(q)
+        Rc, pc = Rf @ lie.rpy_matrix(truth.camera_rpy), pf + Rf @ np.asarray(truth.camera_xyz)
     C = np.asarray(truth.anchor_positions, dtype=float)
     corners = C[:, None, :] + np.einsum('nij,ncj->nci', anchors.rotations(C),
                                         UNIT_CORNERS[None] * anchors.sizes[:, None, None])
@@ -65,16 +71,17 @@ def write_bag(path, told_scn, true_scn, truth: Truth, joint_t: np.ndarray, joint
     """A rosbag2 bag as ``vslam_run`` leaves it for ``vslam_calibrate mount``: /joint_states (q of every joint
     state), /camera/image_raw (mono8 rendered by the package's renderer from ``true_scn``'s marker layout at the
     true mount and the world at t − δ, with its pixel noise and distortion), /camera/camera_info and params.yaml
-    (the told scenario, with the node-only ``mode`` keys a run writes). Returns the number of images."""
+    (the told scenario, with the node-only ``mode`` keys a run writes). ``truth`` gives δ; the mount and the anchors
+    are ``true_scn``'s. Returns the number of images."""
     from pathlib import Path
 
     import yaml
 
-    from vslam_control.calibration.hand_eye import flange_fk, interpolate_q
+    from vslam_control.calibration.hand_eye import interpolate_q
     from vslam_control.contract import topics as tp
     from vslam_control.perception.render import MarkerRenderer
     from vslam_control.recording.bag_writer import BagWriter, typestore
-    from vslam_control.scenario.components import build_intrinsics, build_marker_layout
+    from vslam_control.scenario.components import build_intrinsics, build_marker_layout, build_robot
 
     ts = typestore()
     T = ts.types
@@ -82,11 +89,10 @@ def write_bag(path, told_scn, true_scn, truth: Truth, joint_t: np.ndarray, joint
     cam = build_intrinsics(true_scn)
     renderer = MarkerRenderer(build_marker_layout(true_scn), cam, c['background_level'], c['pixel_noise_std'],
                               c['noise_seed'])
-    fk = flange_fk(told_scn)
+    robot = build_robot(true_scn)            # the world's camera: the robot model built with the true mount
     delta = truth.time_offset_s
     image_t = np.arange(joint_t[0] + max(delta, 0.0), joint_t[-1] + min(delta, 0.0) + 1e-12, 1.0 / camera_rate_hz)
-    Rf, pf = fk(interpolate_q(joint_t, joint_q, image_t - delta))
-    Rm = lie.rpy_matrix(truth.camera_rpy)
+    camera = [robot.camera_pose(q) for q in interpolate_q(joint_t, joint_q, image_t - delta)]
 
     def header(t: float, frame: str):
         sec, nsec = divmod(int(round(t * 1e9)), 1_000_000_000)
@@ -104,7 +110,7 @@ def write_bag(path, told_scn, true_scn, truth: Truth, joint_t: np.ndarray, joint
                 bag.write('/joint_states', int(round(t * 1e9)),
                           ts.serialize_cdr(msg, 'sensor_msgs/msg/JointState'))
         for k, t in enumerate(image_t):
-            img = renderer.render([(Rf[k] @ Rm, pf[k] + Rf[k] @ np.asarray(truth.camera_xyz))], k)
+            img = renderer.render([camera[k]], k)
             ns = int(round(t * 1e9))
             msg = T['sensor_msgs/msg/Image'](header=header(t, 'camera'), height=img.shape[0], width=img.shape[1],
                                              encoding='mono8', is_bigendian=0, step=img.shape[1],
