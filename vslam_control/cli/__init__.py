@@ -10,10 +10,12 @@ turns a :class:`~vslam_control.errors.ConfigError` into one line on stderr and e
 - :mod:`.replay` (``vslam_replay``): metrics and figures of a recorded bag.
 - :mod:`.study` (``vslam_study``): the Monte-Carlo study, locally or on a Dask cluster.
 - :mod:`.markers` (``vslam_markers``): printable markers at their true size.
+- :mod:`.calibrate_mount` (``vslam_calibrate mount``): the camera mount, the anchors and the time offset from a
+  recorded calibration motion, written as a params overlay.
 - :mod:`.common`: the error convention and the output folder every tool shares.
 
 The nodes' own entry points (``simulator_node``, ...) are in ``ros/``.
 """
 
-__all__ = ['common', 'dds', 'intrusion_monitor', 'isolate', 'markers', 'netns', 'node_options', 'pipeline_run',
-           'replay', 'run', 'run_report', 'sim', 'study', 'supervisor']
+__all__ = ['calibrate_mount', 'common', 'dds', 'intrusion_monitor', 'isolate', 'markers', 'netns', 'node_options',
+           'pipeline_run', 'replay', 'run', 'run_report', 'sim', 'study', 'supervisor']
