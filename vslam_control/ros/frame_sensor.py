@@ -19,15 +19,17 @@ class FrameSensorNode(PipelineNode):
     frames whose delivery time has come are published with their own stamp (:meth:`publish_frame`).
 
     lockstep: frames on camera steps, delivered at the step sensors.MeasurementDelay says (injected latency, in
-    order), stamped t_k. realtime: the poses' stamps are the arm's clock, whatever their spacing; a frame is taken
-    at the first pose at or after each camera period (any camera rate), stamped on the camera's own clock (the
-    pose's stamp plus ``camera_clock_offset_s``) and published once a pose stamped its latency later has come.
-    The subclass sees ``k``: the step (lockstep) or the number of the pose (realtime: its exposure and noise seeds).
+    order), stamped t_k; with ``camera_clock_offset_s`` (a whole number m of steps) the frame stamped t_k shows the
+    pose of step k − m (sensors.CameraClockDelay, as the offline loop). realtime: the poses' stamps are the arm's
+    clock, whatever their spacing; a frame is taken at the first pose at or after each camera period (any camera
+    rate), stamped on the camera's own clock (the pose's stamp plus ``camera_clock_offset_s``) and published once a
+    pose stamped its latency later has come. The subclass sees ``k``: the step (lockstep) or the number of the pose (realtime: its exposure and noise seeds).
     """
 
     def start_frames(self) -> None:
         """Call at the end of the subclass's setup (needs ``self.scn``)."""
         from vslam_control.scenario.components import build_measurement_delay
+        from vslam_control.world.sensors import CameraClockDelay
 
         self.steps = StepClock(self.scn)
         shared = self.scn.sections[SHARED]
@@ -43,6 +45,8 @@ class FrameSensorNode(PipelineNode):
             self.clock_offset_ns = int(round(shared['camera_clock_offset_s'] * 1e9))
             self.next_exposure_ns: int | None = None
             self.poses_taken = 0
+        else:
+            self.clock_delay = CameraClockDelay(self.scn.camera_offset_steps)
         self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose)
 
     def needs_pose(self, k: int) -> bool:
@@ -87,10 +91,13 @@ class FrameSensorNode(PipelineNode):
         if pose is None or not gate.accept(topic, k, lo, hi, digest(*pose)):
             return
         self.last_k = k
+        clock = self.clock_delay
+        clock.push(k, *pose)
         if self.needs_pose(k):
-            self.observe(k, *pose)
+            shown = clock.pose(k)           # the camera's clock: the pose camera_clock_offset_s earlier
+            self.observe(k, *shown)
             if self.steps.is_camera_step(k):
-                self.in_flight.append((k, self.delay.arrival(k), self.take_frame(k, *pose)))
+                self.in_flight.append((k, self.delay.arrival(k), self.take_frame(k, *shown)))
         while self.in_flight and self.in_flight[0][1] <= k:
             j, _, frame = self.in_flight.popleft()
             self.publish_frame(self.steps.ns(j), frame)

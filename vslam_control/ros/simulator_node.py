@@ -52,7 +52,10 @@ class SimulatorNode(PipelineNode):
         self.declare_parameter('expected_recorders', 0)
         self.declare_parameter('start_timeout_s', 60.0)
         self.declare_parameter('exit_when_done', True)
-        self.robot = build_robot(self.scn)
+        # the simulated world's model: its camera frame at the true mount (simulator_node.true_camera_xyz/rpy), so
+        # /ground_truth/ee_pose and /ee_twist are the true camera's; the dynamics are the told model's (the mount
+        # is a frame, not a body)
+        self.robot = build_robot(self.scn, world=True)
         self.sim, self.twist_sensor = build_simulator(self.scn, self.robot)
         shared = self.scn.sections['/**']
         self.base_frame, self.camera_frame = shared['base_frame'], shared['camera_frame']

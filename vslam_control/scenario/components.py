@@ -18,7 +18,7 @@ from vslam_control.method.law_config import law_config_for
 from vslam_control.method.lie import rpy_matrix
 from vslam_control.method.observer import ObserverConfig, VslamObserver
 from vslam_control.method.robot import Friction, RobotModel
-from vslam_control.method.trajectory import SquareTrajectory
+from vslam_control.method.trajectory import CalibrationTrajectory, SquareTrajectory
 from vslam_control.scenario.schema import SHARED, Scenario, xyz_rows
 from vslam_control.world.arm_clock import JointStateLayout, UpdateSchedule
 from vslam_control.world.latency import DelayedCorrection
@@ -47,19 +47,31 @@ def pipeline_topics(scn: Scenario, mode: str):
 
 
 # --------------------------------------------------------------------------- builders (shared with the nodes)
-def build_robot(scn: Scenario) -> RobotModel:
-    """The robot model of the scenario, with ``/**.joints`` checked against it (command_joints)."""
+def build_robot(scn: Scenario, world: bool = False) -> RobotModel:
+    """The robot model of the scenario, with ``/**.joints`` checked against it (command_joints). ``world``: the
+    simulated world's, its camera frame at the true mount (simulator_node.true_camera_xyz/rpy); otherwise the told
+    mount (/**.camera_xyz/rpy), what the observer and the controller know. The mount is a frame, not a body: the
+    dynamics of the two are the same."""
     s = scn.sections[SHARED]
     path = scn.resolve(s['robot_file'])
+    xyz, rpy = scn.true_mount if world else (s['camera_xyz'], s['camera_rpy'])
+    where = 'simulator_node.true_camera_rpy' if world and scn.mount_error else f'{SHARED}.camera_rpy'
     try:
-        robot = RobotModel(path, s['ee_frame'], s['camera_xyz'], s['camera_rpy'], s['camera_frame'],
+        robot = RobotModel(path, s['ee_frame'], xyz, rpy, s['camera_frame'],
                            velocity_scale=scn.value('simulator_node', 'friction_velocity_scale'),
                            locked_joints=s['locked_joints'], locked_positions=s['locked_positions'],
                            base_frame=s['base_frame'])
     except ConfigError as exc:
-        raise ConfigError(f'{SHARED}.{exc.param}', exc.message) from None
+        param = where if exc.param in ('camera_xyz', 'camera_rpy') else f'{SHARED}.{exc.param}'
+        raise ConfigError(param, exc.message) from None
     command_joints(scn, robot)
     return robot
+
+
+def build_world_robot(scn: Scenario, told: RobotModel) -> RobotModel:
+    """The simulated world's robot model (build_robot with ``world``): ``told`` itself when the true mount is the
+    told one (the very same object, so nothing changes), else a model with the camera frame at the true mount."""
+    return build_robot(scn, world=True) if scn.mount_error else told
 
 
 def command_joints(scn: Scenario, robot: RobotModel) -> list[str]:
@@ -121,7 +133,8 @@ def _joint_vector(robot: RobotModel, section: str, key: str, values: list, defau
 
 
 def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator, TwistSensor]:
-    """The plant of ``simulator_node.plant`` (Pinocchio's RK4 or MuJoCo, checked at load) and the velocity sensor."""
+    """The plant of ``simulator_node.plant`` (Pinocchio's RK4 or MuJoCo, checked at load) and the velocity sensor.
+    ``robot``: the simulated world's (build_world_robot): MuJoCo's camera site is put at the true mount."""
     v = scn.sections['simulator_node']
     q0 = _joint_vector(robot, 'simulator_node', 'q0', v['q0'])
     if np.any(q0 < robot.q_lower) or np.any(q0 > robot.q_upper):
@@ -139,7 +152,7 @@ def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator, Twi
         sim = mujoco_plant.MujocoArmSimulator(
             robot, friction, q0, dq0, scn.control_dt, v['torque_limit_scale'], window,
             urdf_path=scn.resolve(s['robot_file']), integrator=v['mujoco_integrator'], ee_frame=s['ee_frame'],
-            camera_xyz=s['camera_xyz'], camera_rpy=s['camera_rpy'], mismatch=mismatch)
+            camera_xyz=scn.true_mount[0], camera_rpy=scn.true_mount[1], mismatch=mismatch)
     else:
         if any(v[k] for k in mismatch_keys):
             key = next(k for k in mismatch_keys if v[k])
@@ -184,7 +197,7 @@ def build_landmark_sensor(scn: Scenario):
     v = scn.sections['landmark_node']
     s = scn.sections[SHARED]
     ids = np.r_[np.asarray(v['landmark_ids'], dtype=np.int64), np.asarray(s['anchor_ids'], dtype=np.int64)]
-    pos = np.vstack((world_landmarks(scn), xyz_rows(s['anchor_positions'])))
+    pos = np.vstack((world_landmarks(scn), world_anchors(scn)))
     if np.linalg.norm(v['occluder_direction']) == 0:
         raise ConfigError('landmark_node.occluder_direction', 'must be a non-zero vector')
     cfg = LandmarkSensorConfig(
@@ -206,10 +219,17 @@ def world_landmarks(scn: Scenario) -> np.ndarray:
     return xyz_rows(v['landmark_positions'])
 
 
+def world_anchors(scn: Scenario) -> np.ndarray:
+    """The simulated world's anchor positions (n,3): landmark_node.true_anchor_positions, or the told ones."""
+    v, s = scn.sections['landmark_node'], scn.sections[SHARED]
+    return xyz_rows(v['true_anchor_positions'] or s['anchor_positions'])
+
+
 # --------------------------------------------------------------------------- the camera path (perception/)
-def build_marker_layout(scn: Scenario):
+def build_marker_layout(scn: Scenario, world: bool = False):
     """Every map landmark and anchor as a square marker: centre = its position, facing marker_facing_point
-    (or along marker_normals); map landmarks first, then anchors."""
+    (or along marker_normals); map landmarks first, then anchors. ``world``: the anchors where the simulated
+    world has them (true_anchor_positions: what the camera renders), else where the observer is told they are."""
     from vslam_control.perception.markers import MarkerLayout, family_size
 
     s, v = scn.sections[SHARED], scn.sections['landmark_node']
@@ -219,7 +239,7 @@ def build_marker_layout(scn: Scenario):
     if bad:
         raise ConfigError('landmark_node.landmark_ids', f"ids {bad} are not in {s['marker_family']} "
                           f'(0..{n_family - 1}): every landmark is a marker on the camera path')
-    centres = np.vstack((world_landmarks(scn), xyz_rows(s['anchor_positions'])))
+    centres = np.vstack((world_landmarks(scn), world_anchors(scn) if world else xyz_rows(s['anchor_positions'])))
     sizes = np.r_[np.full(len(v['landmark_ids']), s['marker_size_m']),
                   np.full(len(s['anchor_ids']), s['anchor_marker_size_m'])]
     normals = xyz_rows(s['marker_normals']) if s['marker_normals'] else None
@@ -282,8 +302,8 @@ def build_simulated_camera(scn: Scenario):
     kind = MarkerRenderer
     if camera_renderer(scn) == 'mujoco':
         kind = import_mujoco('camera_node.renderer', 'vslam_control.world.mujoco_camera').MujocoMarkerRenderer
-    renderer = kind(build_marker_layout(scn), build_intrinsics(scn), c['background_level'], c['pixel_noise_std'],
-                    c['noise_seed'])
+    renderer = kind(build_marker_layout(scn, world=True), build_intrinsics(scn), c['background_level'],
+                    c['pixel_noise_std'], c['noise_seed'])
     exposure_steps = int(round(c['exposure_s'] / scn.control_dt))
     return SimulatedCamera(renderer, scn.control_dt, exposure_steps, c['blur_samples'],
                            tuple(scn.value('landmark_node', 'occlusion_windows')))
@@ -406,6 +426,16 @@ def build_nominal_friction(scn: Scenario, robot: RobotModel) -> Friction:
     return _friction(robot, 'controller_node', scn.sections['controller_node'])
 
 
+def build_trajectory(scn: Scenario, r0: np.ndarray, p0: np.ndarray):
+    """The reference of ``controller_node.trajectory`` from the pose (r0, p0): the square or the calibration motion."""
+    v = scn.sections['controller_node']
+    if v['trajectory'] == 'calibration':
+        return CalibrationTrajectory(r0, p0, v['calibration_poses'], math.radians(v['calibration_rotation_deg']),
+                                     v['calibration_translation_m'], v['calibration_start_s'],
+                                     v['calibration_move_s'], v['calibration_dwell_s'])
+    return SquareTrajectory(r0, p0, v['square_side_m'], v['square_axes'], v['square_start_s'], v['side_duration_s'])
+
+
 def build_controller(scn: Scenario, robot: RobotModel, q_start: np.ndarray) -> TaskSpaceController:
     """The controller; the reference starts at the camera pose of ``q_start`` unless reference_xyz/rpy are set."""
     v = scn.sections['controller_node']
@@ -415,8 +445,7 @@ def build_controller(scn: Scenario, robot: RobotModel, q_start: np.ndarray) -> T
         p0 = np.asarray(v['reference_xyz'], dtype=float)
     if v['reference_rpy']:
         r0 = rpy_matrix(v['reference_rpy'])
-    traj = SquareTrajectory(r0, p0, v['square_side_m'], v['square_axes'], v['square_start_s'],
-                            v['side_duration_s'])
+    traj = build_trajectory(scn, r0, p0)
     cfg = ControllerConfig(law=law.cfg, dls_threshold=v['dls_threshold'], dls_lambda_max=v['dls_lambda_max'],
                            startup_hold=v['startup_hold'], hold_release_potential=v['hold_release_potential'],
                            hold_max_s=v['hold_max_s'], hold_bandwidth=v['hold_bandwidth'],

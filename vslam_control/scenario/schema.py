@@ -93,9 +93,13 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('latency_jitter_s', 'float', 0.0, 'fault injection: extra latency, uniform in [0, jitter], per frame; '
            'frames stay in order [s]', min=0.0, max=0.5),
         _p('latency_seed', 'int', 3, 'seed of the latency jitter', min=0, max=2**31 - 1),
-        _p('camera_clock_offset_s', 'float', 0.0, "realtime rehearsal: the simulated camera stamps its frames on its "
-           "own clock, this far ahead of the arm's (observer_node.camera_time_offset_s is what the observer is told) "
-           '[s]', min=-4e9, max=4e9),
+        # The simulated world's camera clock (issue 27): one meaning in every mode, the frame stamped t shows the world
+        # at the arm's time t minus this. realtime: the camera stamps each exposure this far ahead; lockstep and
+        # offline: the frame of step k shows the pose of step k − offset/dt (Scenario.camera_offset_steps).
+        _p('camera_clock_offset_s', 'float', 0.0, "the simulated camera's true clock minus the arm's: the frame it "
+           "stamps t shows the world at the arm's time t minus this (observer_node.camera_time_offset_s is what the "
+           'observer is told). realtime: any value; lockstep and offline: a whole number of control steps >= 0 (the '
+           'arm before t = 0 is at its start pose) [s]', min=-4e9, max=4e9),
         # The camera path (issue 11): shared because the simulated camera, the detector and the observer (anchor
         # corners) all need the markers' family, sizes and layout rule.
         _p('sensor', 'str', 'ideal', 'ideal: landmark_node measures the true points; camera: camera_node renders '
@@ -198,6 +202,13 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('shuffle_joints', 'bool', False, '/joint_states lists the joints in a seeded order of its own, not the '
            "model's"),
         _p('nan_efforts', 'bool', False, '/joint_states has NaN effort for every joint (no effort state interface)'),
+        # The simulated world's truth where it differs from what the nodes are told (issue 27, the calibration
+        # rehearsal): the plant, /ground_truth/ee_pose, /ee_twist and the camera's images follow these; the observer
+        # and the controller keep /**.camera_xyz and camera_rpy.
+        _p('true_camera_xyz', 'float[]', [], "the simulated world's true camera mount translation in ee_frame (empty: "
+           '/**.camera_xyz, the told one) [m]', length=(0, 3)),
+        _p('true_camera_rpy', 'float[]', [], "the simulated world's true camera mount rotation in ee_frame, URDF rpy "
+           '(empty: /**.camera_rpy, the told one) [rad]', length=(0, 3)),
         _p('publish_ee_twist', 'bool', True, 'publish the velocity sensor on /ee_twist (a real arm has none: set '
            'twist_source joint_states)'),
     ),
@@ -205,6 +216,9 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('landmark_ids', 'int[]', [], 'ids of the map landmarks (unknown to the observer)'),
         _p('landmark_positions', 'float[]', [], 'true base-frame map landmark positions, x y z per landmark [m]',
            multiple_of=3),
+        _p('true_anchor_positions', 'float[]', [], "the simulated world's true base-frame anchor positions, x y z per "
+           'anchor, as many as /**.anchor_positions (empty: those, the calibrated ones the observer is told); the '
+           'ideal sensor measures them and the camera renders their markers there [m]', multiple_of=3),
         _p('fov_deg', 'float', 90.0, 'full cone angle of the camera field of view about its +z axis [deg]',
            min=1.0, max=360.0),
         _p('min_range_m', 'float', 0.1, 'closest measurable landmark [m]', min=0.0, max=1e3),
@@ -374,6 +388,23 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('square_start_s', 'float', 8.0, 'time the square starts [s]', min=0.0, max=1e6),
         _p('side_duration_s', 'float', 2.5, 'time per side; quintic time law, zero velocity at corners [s]',
            min=1e-3, max=1e6),
+        # The calibration motion (issue 27): what vslam_calibrate's recordings are made of (config/calibration.yaml).
+        _p('trajectory', 'str', 'square', "the reference: square (the paper's task, square_* keys) or calibration "
+           '(the camera turned about well-spread axes at its start position, a pose held after each move, '
+           'calibration_* keys; method/trajectory.py CalibrationTrajectory)', choices=('square', 'calibration')),
+        _p('calibration_poses', 'int', 12, 'trajectory calibration: poses visited before the return to the start '
+           '(each camera axis both ways first, then the two- and three-axis diagonals)', min=1, max=26),
+        _p('calibration_rotation_deg', 'float', 15.0, 'trajectory calibration: rotation of each pose from the '
+           'start [deg]', min=0.0, max=60.0),
+        _p('calibration_translation_m', 'float', 0.03, 'trajectory calibration: shift of each pose from the start '
+           'in the start camera frame (sideways, vertical, along the optical axis, in turn) [m]', min=0.0,
+           max=1.0),
+        _p('calibration_start_s', 'float', 8.0, 'trajectory calibration: time the motion starts [s]', min=0.0,
+           max=1e6),
+        _p('calibration_move_s', 'float', 2.0, 'trajectory calibration: time of each move; quintic time law, at '
+           'rest at both ends [s]', min=1e-3, max=1e6),
+        _p('calibration_dwell_s', 'float', 1.0, 'trajectory calibration: time each pose is held [s]', min=0.0,
+           max=1e6),
     ),
 }
 
@@ -382,7 +413,8 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
 #: node's own section of the parameter file): the simulated camera renders the landmarks of the world, the
 #: detector is told which marker ids exist (not where they are).
 BORROWED: dict[str, dict[str, tuple[str, ...]]] = {
-    'camera_node': {'landmark_node': ('landmark_ids', 'landmark_positions', 'occlusion_windows'),
+    'camera_node': {'landmark_node': ('landmark_ids', 'landmark_positions', 'occlusion_windows',
+                                      'true_anchor_positions'),
                     # renderer auto follows the plant
                     'simulator_node': ('plant',)},
     'marker_detector_node': {'landmark_node': ('landmark_ids',)},
@@ -510,6 +542,30 @@ class Scenario:
         s = self.sections[SHARED]
         return max(1, int(round(s['control_rate_hz'] / s['camera_rate_hz'])))
 
+    @property
+    def camera_offset_steps(self) -> int:
+        """/**.camera_clock_offset_s in control steps: the lockstep and offline camera's frame of step k shows the
+        pose of step k minus this (ConfigError unless it is a whole number of steps >= 0)."""
+        offset = self.sections[SHARED]['camera_clock_offset_s']
+        steps = offset / self.control_dt
+        if offset < 0 or abs(steps - round(steps)) > 1e-6:
+            raise ConfigError(f'{SHARED}.camera_clock_offset_s',
+                              f'{offset:g} s must be a whole number of control steps ({self.control_dt:g} s) >= 0 in '
+                              'lockstep and offline runs (a frame cannot show the future; realtime takes any value)')
+        return int(round(steps))
+
+    @property
+    def true_mount(self) -> tuple[list[float], list[float]]:
+        """The simulated world's camera mount (xyz, rpy): simulator_node.true_camera_xyz/rpy, or the told one."""
+        s, v = self.sections[SHARED], self.sections['simulator_node']
+        return (list(v['true_camera_xyz'] or s['camera_xyz']), list(v['true_camera_rpy'] or s['camera_rpy']))
+
+    @property
+    def mount_error(self) -> bool:
+        """Whether the simulated world's camera mount differs from the told one."""
+        s = self.sections[SHARED]
+        return self.true_mount != (list(s['camera_xyz']), list(s['camera_rpy']))
+
     def resolve(self, relative: str) -> Path:
         return resolve_data_file(relative, self.path.parent if self.path else None)
 
@@ -613,6 +669,10 @@ def _cross_checks(scn: Scenario) -> None:
         raise ConfigError(f'{SHARED}.anchor_positions',
                           f"needs 3 values per anchor id ({len(shared['anchor_ids'])} ids)")
     lm = scn.sections['landmark_node']
+    if lm['true_anchor_positions'] and len(lm['true_anchor_positions']) != len(shared['anchor_positions']):
+        raise ConfigError('landmark_node.true_anchor_positions',
+                          f"needs as many values as /**.anchor_positions ({len(shared['anchor_positions'])}; got "
+                          f"{len(lm['true_anchor_positions'])})")
     # Empty positions with ids: a node that knows which markers exist, not where (marker_detector_node).
     if lm['landmark_positions'] and len(lm['landmark_positions']) != 3 * len(lm['landmark_ids']):
         raise ConfigError('landmark_node.landmark_positions',

@@ -30,8 +30,10 @@ from vslam_control.scenario.components import (
     build_observer,
     build_robot,
     build_simulator,
+    build_world_robot,
 )
 from vslam_control.scenario.schema import SHARED, Scenario
+from vslam_control.world.sensors import CameraClockDelay
 
 
 # --------------------------------------------------------------------------- the offline loop
@@ -47,11 +49,13 @@ class ClosedLoop:
 
     def __init__(self, scn: Scenario):
         self.scn = scn
-        self.robot = build_robot(scn)
-        self.sim, self.twist_sensor = build_simulator(scn, self.robot)
+        self.robot = build_robot(scn)                        # the told model: the controller's
+        self.world_robot = build_world_robot(scn, self.robot)  # the simulated world's (the true camera mount)
+        self.sim, self.twist_sensor = build_simulator(scn, self.world_robot)
         self.camera = build_landmark_sensor(scn)
+        self.clock_delay = CameraClockDelay(scn.camera_offset_steps)   # the camera's true clock offset
         self.directions = build_direction_sensor(scn)
-        self.observer = build_observer(scn, self.robot.camera_pose(self.sim.q))
+        self.observer = build_observer(scn, self.world_robot.camera_pose(self.sim.q))
         self.fusion = build_delayed_correction(scn, self.observer)
         self.delay = build_measurement_delay(scn)
         self.controller = build_controller(scn, self.robot, self.sim.q)
@@ -100,17 +104,23 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
     # /**.twist_source joint_states: the observer's twist is J(q)q̇ of the encoders' q, q̇ (what observer_node
     # computes from /joint_states), not the velocity sensor's reading
     twist_from_joints = scn.value(SHARED, 'twist_source') == 'joint_states'
+    world_robot = loop.world_robot
+    clock = loop.clock_delay
     fusion.start(0)
     wall0 = time.perf_counter()
     for k in range(n):
         t = k * dt
-        kin = robot.kinematics(sim.q, sim.dq)
-        z_meas = kin.z if twist_from_joints else twist_sensor.measure(kin.z)
+        kin = robot.kinematics(sim.q, sim.dq)          # the controller's (told mount)
+        # the simulated world's camera (what simulator_node publishes as the truth and its velocity sensor reads)
+        r_w, p_w, z_w = (kin.R, kin.p, kin.z) if world_robot is robot else world_robot.camera_state(sim.q, sim.dq)
+        z_meas = kin.z if twist_from_joints else twist_sensor.measure(z_w)
+        clock.push(k, r_w, p_w)
+        r_c, p_c = clock.pose(k)                        # what the frame stamped k shows (the camera's clock)
         if every_pose:
-            cam.observe(k, kin.R, kin.p)
+            cam.observe(k, r_c, p_c)
         if k % every == 0:
-            ids, pts = cam.measure(kin.R, kin.p, t)
-            dirs = loop.directions.measure(kin.R) if loop.directions is not None else None
+            ids, pts = cam.measure(r_c, p_c, t)
+            dirs = loop.directions.measure(r_c) if loop.directions is not None else None
             in_flight.append((delay.arrival(k), (k, ids, pts, dirs)))
         if in_flight and in_flight[0][0] <= k:
             due = []
@@ -127,7 +137,7 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         out = controller.step(t, sim.q, sim.dq, rh, ph, dt, kin)
         if out.jumped:
             ctl_jumps.append(t)
-        p_true[k], r_true[k] = kin.p, kin.R
+        p_true[k], r_true[k] = p_w, r_w
         p_des[k], r_des[k] = out.reference_p, out.reference_R
         p_hat[k], r_hat[k] = ph, rh
         tau_log[k], q_log[k] = out.tau, sim.q

@@ -7,6 +7,7 @@ nodes (which build the same objects) draw the same noise in the same order.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -172,3 +173,28 @@ class MeasurementDelay:
         if not self.active:
             return [k] if k % self.every == 0 else []
         return [j for j in self._recent_frames(k) if self.arrival(j) == k]
+
+
+class CameraClockDelay:
+    """The simulated camera's clock ``steps`` control steps ahead of the arm's (/**.camera_clock_offset_s in
+    lockstep and offline runs): the frame stamped at step k shows the world of step k − steps.
+
+    ``push(k, R, p)`` the true pose of every step, in order; ``pose(k)`` is the one ``steps`` earlier (before the
+    first pushed: the first, the arm at rest at its start pose before t = 0). With ``steps`` 0 the pose pushed is the
+    pose returned, unchanged. The offline loop and the frame-sensor nodes (ros/frame_sensor.py) hold one each.
+    """
+
+    def __init__(self, steps: int):
+        self.steps = int(steps)
+        self._poses: deque = deque(maxlen=self.steps + 1)
+
+    def push(self, k: int, R: np.ndarray, p: np.ndarray) -> None:
+        self._poses.append((int(k), R, p))
+
+    def pose(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The pose of step k − steps (the oldest kept if that is before the first pushed)."""
+        want = k - self.steps
+        for j, R, p in self._poses:
+            if j >= want:
+                return R, p
+        raise ValueError(f'no pose pushed for step {want}')
