@@ -23,7 +23,8 @@ class FrameSensorNode(PipelineNode):
     pose of step k − m (sensors.CameraClockDelay, as the offline loop). realtime: the poses' stamps are the arm's
     clock, whatever their spacing; a frame is taken at the first pose at or after each camera period (any camera
     rate), stamped on the camera's own clock (the pose's stamp plus ``camera_clock_offset_s``) and published once a
-    pose stamped its latency later has come. The subclass sees ``k``: the step (lockstep) or the number of the pose (realtime: its exposure and noise seeds).
+    pose stamped its latency later has come. The subclass sees ``k``: the step (lockstep) or the number of the pose
+    (realtime: its exposure and noise seeds).
     """
 
     def start_frames(self) -> None:
