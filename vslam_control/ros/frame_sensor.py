@@ -29,7 +29,7 @@ class FrameSensorNode(PipelineNode):
 
     def start_frames(self) -> None:
         """Call at the end of the subclass's setup (needs ``self.scn``)."""
-        from vslam_control.scenario.components import build_measurement_delay
+        from vslam_control.scenario.components import build_measurement_delay, camera_offset_steps
         from vslam_control.world.sensors import CameraClockDelay
 
         self.steps = StepClock(self.scn)
@@ -47,7 +47,7 @@ class FrameSensorNode(PipelineNode):
             self.next_exposure_ns: int | None = None
             self.poses_taken = 0
         else:
-            self.clock_delay = CameraClockDelay(self.scn.camera_offset_steps)
+            self.clock_delay = CameraClockDelay(camera_offset_steps(self.scn))
         self.subscribe(m.msg_class('PoseStamped'), '/ground_truth/ee_pose', self._on_pose)
 
     def needs_pose(self, k: int) -> bool:

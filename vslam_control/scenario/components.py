@@ -46,6 +46,31 @@ def pipeline_topics(scn: Scenario, mode: str):
                       command_watchdog_on(scn, mode))
 
 
+# --------------------------------------------------------------------------- the simulated world's truth
+def camera_offset_steps(scn: Scenario) -> int:
+    """/**.camera_clock_offset_s in control steps: the lockstep and offline camera's frame of step k shows the
+    pose of step k minus this (ConfigError unless it is a whole number of steps >= 0)."""
+    offset = scn.sections[SHARED]['camera_clock_offset_s']
+    steps = offset / scn.control_dt
+    if offset < 0 or abs(steps - round(steps)) > 1e-6:
+        raise ConfigError(f'{SHARED}.camera_clock_offset_s',
+                          f'{offset:g} s must be a whole number of control steps ({scn.control_dt:g} s) >= 0 in '
+                          'lockstep and offline runs (a frame cannot show the future; realtime takes any value)')
+    return int(round(steps))
+
+
+def true_mount(scn: Scenario) -> tuple[list[float], list[float]]:
+    """The simulated world's camera mount (xyz, rpy): simulator_node.true_camera_xyz/rpy, or the told one."""
+    s, v = scn.sections[SHARED], scn.sections['simulator_node']
+    return (list(v['true_camera_xyz'] or s['camera_xyz']), list(v['true_camera_rpy'] or s['camera_rpy']))
+
+
+def mount_error(scn: Scenario) -> bool:
+    """Whether the simulated world's camera mount differs from the told one."""
+    s = scn.sections[SHARED]
+    return true_mount(scn) != (list(s['camera_xyz']), list(s['camera_rpy']))
+
+
 # --------------------------------------------------------------------------- builders (shared with the nodes)
 def build_robot(scn: Scenario, world: bool = False) -> RobotModel:
     """The robot model of the scenario, with ``/**.joints`` checked against it (command_joints). ``world``: the
@@ -54,8 +79,8 @@ def build_robot(scn: Scenario, world: bool = False) -> RobotModel:
     dynamics of the two are the same."""
     s = scn.sections[SHARED]
     path = scn.resolve(s['robot_file'])
-    xyz, rpy = scn.true_mount if world else (s['camera_xyz'], s['camera_rpy'])
-    where = 'simulator_node.true_camera_rpy' if world and scn.mount_error else f'{SHARED}.camera_rpy'
+    xyz, rpy = true_mount(scn) if world else (s['camera_xyz'], s['camera_rpy'])
+    where = 'simulator_node.true_camera_rpy' if world and mount_error(scn) else f'{SHARED}.camera_rpy'
     try:
         robot = RobotModel(path, s['ee_frame'], xyz, rpy, s['camera_frame'],
                            velocity_scale=scn.value('simulator_node', 'friction_velocity_scale'),
@@ -71,7 +96,7 @@ def build_robot(scn: Scenario, world: bool = False) -> RobotModel:
 def build_world_robot(scn: Scenario, told: RobotModel) -> RobotModel:
     """The simulated world's robot model (build_robot with ``world``): ``told`` itself when the true mount is the
     told one (the very same object, so nothing changes), else a model with the camera frame at the true mount."""
-    return build_robot(scn, world=True) if scn.mount_error else told
+    return build_robot(scn, world=True) if mount_error(scn) else told
 
 
 def command_joints(scn: Scenario, robot: RobotModel) -> list[str]:
@@ -152,7 +177,7 @@ def build_simulator(scn: Scenario, robot: RobotModel) -> tuple[ArmSimulator, Twi
         sim = mujoco_plant.MujocoArmSimulator(
             robot, friction, q0, dq0, scn.control_dt, v['torque_limit_scale'], window,
             urdf_path=scn.resolve(s['robot_file']), integrator=v['mujoco_integrator'], ee_frame=s['ee_frame'],
-            camera_xyz=scn.true_mount[0], camera_rpy=scn.true_mount[1], mismatch=mismatch)
+            camera_xyz=true_mount(scn)[0], camera_rpy=true_mount(scn)[1], mismatch=mismatch)
     else:
         if any(v[k] for k in mismatch_keys):
             key = next(k for k in mismatch_keys if v[k])

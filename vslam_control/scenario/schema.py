@@ -95,7 +95,7 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
         _p('latency_seed', 'int', 3, 'seed of the latency jitter', min=0, max=2**31 - 1),
         # The simulated world's camera clock (issue 27): one meaning in every mode, the frame stamped t shows the world
         # at the arm's time t minus this. realtime: the camera stamps each exposure this far ahead; lockstep and
-        # offline: the frame of step k shows the pose of step k − offset/dt (Scenario.camera_offset_steps).
+        # offline: the frame of step k shows the pose of step k − offset/dt (components.camera_offset_steps).
         _p('camera_clock_offset_s', 'float', 0.0, "the simulated camera's true clock minus the arm's: the frame it "
            "stamps t shows the world at the arm's time t minus this (observer_node.camera_time_offset_s is what the "
            'observer is told). realtime: any value; lockstep and offline: a whole number of control steps >= 0 (the '
@@ -541,30 +541,6 @@ class Scenario:
         """Control steps per camera frame, rounded (at least 1): the grid's value where the rate divides."""
         s = self.sections[SHARED]
         return max(1, int(round(s['control_rate_hz'] / s['camera_rate_hz'])))
-
-    @property
-    def camera_offset_steps(self) -> int:
-        """/**.camera_clock_offset_s in control steps: the lockstep and offline camera's frame of step k shows the
-        pose of step k minus this (ConfigError unless it is a whole number of steps >= 0)."""
-        offset = self.sections[SHARED]['camera_clock_offset_s']
-        steps = offset / self.control_dt
-        if offset < 0 or abs(steps - round(steps)) > 1e-6:
-            raise ConfigError(f'{SHARED}.camera_clock_offset_s',
-                              f'{offset:g} s must be a whole number of control steps ({self.control_dt:g} s) >= 0 in '
-                              'lockstep and offline runs (a frame cannot show the future; realtime takes any value)')
-        return int(round(steps))
-
-    @property
-    def true_mount(self) -> tuple[list[float], list[float]]:
-        """The simulated world's camera mount (xyz, rpy): simulator_node.true_camera_xyz/rpy, or the told one."""
-        s, v = self.sections[SHARED], self.sections['simulator_node']
-        return (list(v['true_camera_xyz'] or s['camera_xyz']), list(v['true_camera_rpy'] or s['camera_rpy']))
-
-    @property
-    def mount_error(self) -> bool:
-        """Whether the simulated world's camera mount differs from the told one."""
-        s = self.sections[SHARED]
-        return self.true_mount != (list(s['camera_xyz']), list(s['camera_rpy']))
 
     def resolve(self, relative: str) -> Path:
         return resolve_data_file(relative, self.path.parent if self.path else None)

@@ -31,6 +31,7 @@ from vslam_control.scenario.components import (
     build_robot,
     build_simulator,
     build_world_robot,
+    camera_offset_steps,
 )
 from vslam_control.scenario.schema import SHARED, Scenario
 from vslam_control.world.sensors import CameraClockDelay
@@ -53,7 +54,7 @@ class ClosedLoop:
         self.world_robot = build_world_robot(scn, self.robot)  # the simulated world's (the true camera mount)
         self.sim, self.twist_sensor = build_simulator(scn, self.world_robot)
         self.camera = build_landmark_sensor(scn)
-        self.clock_delay = CameraClockDelay(scn.camera_offset_steps)   # the camera's true clock offset
+        self.clock_delay = CameraClockDelay(camera_offset_steps(scn))   # the camera's true clock offset
         self.directions = build_direction_sensor(scn)
         self.observer = build_observer(scn, self.world_robot.camera_pose(self.sim.q))
         self.fusion = build_delayed_correction(scn, self.observer)
