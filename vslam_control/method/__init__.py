@@ -7,7 +7,7 @@ Geometry and the arm:
   [v; ω] ↔ [ω; v] swap, quaternions (the wire format).
 - :mod:`.robot`: :class:`~.robot.RobotModel`, Pinocchio's model/data: the camera frame, J, J̇q̇, RNEA, ABA, limits,
   friction.
-- :mod:`.trajectory`: the desired pose: the 50 cm square with a quintic time law.
+- :mod:`.trajectory`: the desired pose: the 50 cm square, or the calibration motion, with a quintic time law.
 
 Estimation:
 - :mod:`.observer`: the hybrid VSLAM observer on SLAM_n(3) (spec §2-§6), anchors, jumps.
