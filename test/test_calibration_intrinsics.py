@@ -155,7 +155,7 @@ def test_the_board_geometry_is_opencvs_and_the_rendered_layouts():
 
 # --------------------------------------------------------------------------- files
 
-def test_camera_info_round_trips_and_the_overlay_loads_into_the_scenario(package_result):
+def test_camera_info_round_trips_and_the_overlay_loads_into_the_scenario(package_result, tmp_path):
     res = package_result
     text = ci.camera_info_yaml(res, 'my_cam')
     data = yaml.safe_load(text)
@@ -170,8 +170,9 @@ def test_camera_info_round_trips_and_the_overlay_loads_into_the_scenario(package
     np.testing.assert_array_equal(back.K, res.K)
     np.testing.assert_array_equal(back.D, res.D)
     np.testing.assert_array_equal(np.reshape(data['projection_matrix']['data'], (3, 4))[:, :3], res.K)
-    overrides = ci.overlay_overrides(ci.overlay_yaml(res))
-    scn = load_scenario('camera.yaml', overrides)
+    overlay = tmp_path / 'camera_overlay.yaml'
+    overlay.write_text(ci.overlay_yaml(res))
+    scn = load_scenario('camera.yaml', [], [overlay])
     cam = scn.sections['camera_node']
     assert (cam['fx'], cam['fy'], cam['cx'], cam['cy']) == (res.K[0, 0], res.K[1, 1], res.K[0, 2], res.K[1, 2])
     assert cam['distortion'] == [float(v) for v in res.D]

@@ -276,25 +276,9 @@ def camera_node_params(result: IntrinsicsResult) -> dict:
 def overlay_yaml(result: IntrinsicsResult) -> str:
     """The ``camera_node`` section as a ROS 2 parameter file (a second ``--params-file`` after the scenario's)."""
     head = ('# vslam_calibrate intrinsics: the camera_node section of a scenario for the calibrated camera.\n'
-            '# ROS 2: a second --params-file after the scenario; vslam_run/vslam_sim: the --set options of\n'
-            '# overlay_overrides (printed by vslam_calibrate).\n')
+            '# ROS 2: a second --params-file after the scenario; vslam_run / vslam_sim: --overlay this file.\n')
     body = {'camera_node': {'ros__parameters': camera_node_params(result)}}
     return head + yaml.safe_dump(body, sort_keys=False, default_flow_style=None, width=1000)
-
-
-def overlay_overrides(text: str) -> list[str]:
-    """A parameter-file overlay as ``section.key=value`` overrides of ``load_scenario`` (and ``--set``)."""
-    data = yaml.safe_load(text) or {}
-    out = []
-    for section, body in data.items():
-        for key, value in ((body or {}).get('ros__parameters') or {}).items():
-            out.append(f'{section}.{key}={yaml.safe_dump(value, default_flow_style=True, width=10000).strip()}'
-                       .replace('\n...', ''))
-    return out
-
-
-def fmt_set(overrides: list[str]) -> str:
-    return ' '.join(f"--set '{o}'" if any(ch in o for ch in ' []') else f'--set {o}' for o in overrides)
 
 
 def finite(result: IntrinsicsResult) -> bool:

@@ -31,6 +31,8 @@ PROG = 'vslam_calibrate'
 #: subcommand → (module with add_arguments and run, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     'intrinsics': (__name__, 'K and distortion from views of a marker board'),
+    'mount': ('vslam_control.cli.calibrate_mount', 'the camera mount on the flange (and the anchors, the time offset) '
+              'from a recorded calibration motion'),
 }
 
 
@@ -109,18 +111,17 @@ def run(args: argparse.Namespace) -> int:
     if not ci.finite(result):
         raise ConfigError('SOURCE', f'{args.source}: the calibration did not converge (K or D not finite)')
     files = {'camera_info.yaml': ci.camera_info_yaml(result, args.camera_name)}
-    overrides: list[str] = []
     if result.model == 'plumb_bob':
         files['camera_overlay.yaml'] = ci.overlay_yaml(result)
-        overrides = ci.overlay_overrides(files['camera_overlay.yaml'])
     prepare_out_dir(PROG, str(out))
     _write_all(out, files)
     print(f'board: {board.describe()}')
     print(result.report())
     for name in files:
         print(f'wrote {out / name}')
-    if overrides:
-        print(f'simulate this camera: vslam_sim --config config/camera.yaml {ci.fmt_set(overrides)}')
+    if 'camera_overlay.yaml' in files:
+        print(f"use it: vslam_run --config config/camera.yaml --overlay {out / 'camera_overlay.yaml'} "
+              '(a node: a second --params-file)')
     else:
         print('note: the camera_node section of a scenario holds plumb_bob distortion only; camera_overlay.yaml '
               'not written (camera_info.yaml holds the rational_polynomial calibration)')

@@ -30,6 +30,7 @@ from vslam_control.scenario.components import (
     build_measurement_delay,
     build_observer,
     build_robot,
+    told_camera_offset_steps,
 )
 
 # Physically implausible inputs are dropped before they reach the filter state (a 1e300 twist is finite but
@@ -71,6 +72,8 @@ class ObserverNode(PipelineNode):
         self._last_twist: tuple[int, np.ndarray] | None = None
         obs = self.scn.sections['observer_node']
         self.camera_offset_ns = int(round(obs['camera_time_offset_s'] * 1e9))
+        # lockstep: the frame stamped at step j is applied as the exposure of step j − this (as the offline loop)
+        self.camera_offset_steps = 0 if self.realtime else told_camera_offset_steps(self.scn)
         self.origin_ns: int | None = None     # realtime: the first twist's stamp (the estimator's t = 0)
         self._report_ns = -1                  # realtime: the stamp of the last status
         self.frames_done = 0
@@ -234,7 +237,8 @@ class ObserverNode(PipelineNode):
             due = self.delay.frames_arriving(k)
             if any(j not in self.frames for j in due):
                 return
-            corrected = bool(due) and self._correct(k, [(j, *self.frames.pop(j)) for j in due])
+            told = self.camera_offset_steps
+            corrected = bool(due) and self._correct(k, [(max(j - told, 0), *self.frames.pop(j)) for j in due])
             self._publish_pose(k)
             if corrected:
                 self._publish_map(k)               # after the pose: no step waits for the map

@@ -47,16 +47,26 @@ def pipeline_topics(scn: Scenario, mode: str):
 
 
 # --------------------------------------------------------------------------- the simulated world's truth
+def _whole_steps(scn: Scenario, param: str, offset: float) -> int:
+    steps = offset / scn.control_dt
+    if offset < 0 or abs(steps - round(steps)) > 1e-6:
+        raise ConfigError(param, f'{offset:g} s must be a whole number of control steps ({scn.control_dt:g} s) >= 0 '
+                          'in lockstep and offline runs (a frame cannot show the future; realtime takes any value)')
+    return int(round(steps))
+
+
 def camera_offset_steps(scn: Scenario) -> int:
     """/**.camera_clock_offset_s in control steps: the lockstep and offline camera's frame of step k shows the
     pose of step k minus this (ConfigError unless it is a whole number of steps >= 0)."""
-    offset = scn.sections[SHARED]['camera_clock_offset_s']
-    steps = offset / scn.control_dt
-    if offset < 0 or abs(steps - round(steps)) > 1e-6:
-        raise ConfigError(f'{SHARED}.camera_clock_offset_s',
-                          f'{offset:g} s must be a whole number of control steps ({scn.control_dt:g} s) >= 0 in '
-                          'lockstep and offline runs (a frame cannot show the future; realtime takes any value)')
-    return int(round(steps))
+    return _whole_steps(scn, f'{SHARED}.camera_clock_offset_s', scn.sections[SHARED]['camera_clock_offset_s'])
+
+
+def told_camera_offset_steps(scn: Scenario) -> int:
+    """observer_node.camera_time_offset_s in control steps (what the observer is told of the camera's clock, e.g.
+    by vslam_calibrate mount): in lockstep and offline runs the frame stamped at step k is applied as the exposure
+    of step k minus this (ConfigError unless it is a whole number of steps >= 0)."""
+    return _whole_steps(scn, 'observer_node.camera_time_offset_s',
+                        scn.sections['observer_node']['camera_time_offset_s'])
 
 
 def true_mount(scn: Scenario) -> tuple[list[float], list[float]]:
@@ -431,8 +441,11 @@ def build_delayed_correction(scn: Scenario, observer, tick_s: float | None = Non
     """The observer with the pose history that applies late frames at their stamp (spec §12); stamps in control
     steps, or (``tick_s``: realtime, 1e-9) in that many seconds each."""
     v = scn.sections['observer_node']
-    return DelayedCorrection(observer, int(math.ceil(v['latency_horizon_s'] / scn.control_dt)),
-                             enabled=v['latency_compensation'], tick_s=scn.control_dt if tick_s is None else tick_s)
+    horizon = int(math.ceil(v['latency_horizon_s'] / scn.control_dt))
+    if tick_s is None:             # lockstep and offline: a frame told m steps older is m steps later
+        horizon += told_camera_offset_steps(scn)
+    return DelayedCorrection(observer, horizon, enabled=v['latency_compensation'],
+                             tick_s=scn.control_dt if tick_s is None else tick_s)
 
 
 def law_config(scn: Scenario):

@@ -32,6 +32,7 @@ from vslam_control.scenario.components import (
     build_simulator,
     build_world_robot,
     camera_offset_steps,
+    told_camera_offset_steps,
 )
 from vslam_control.scenario.schema import SHARED, Scenario
 from vslam_control.world.sensors import CameraClockDelay
@@ -107,6 +108,7 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
     twist_from_joints = scn.value(SHARED, 'twist_source') == 'joint_states'
     world_robot = loop.world_robot
     clock = loop.clock_delay
+    told = told_camera_offset_steps(scn)   # the observer applies the frame stamped k at step k − told
     fusion.start(0)
     wall0 = time.perf_counter()
     for k in range(n):
@@ -122,7 +124,7 @@ def _run(loop: ClosedLoop, progress) -> RunResult:
         if k % every == 0:
             ids, pts = cam.measure(r_c, p_c, t)
             dirs = loop.directions.measure(r_c) if loop.directions is not None else None
-            in_flight.append((delay.arrival(k), (k, ids, pts, dirs)))
+            in_flight.append((delay.arrival(k), (max(k - told, 0), ids, pts, dirs)))
         if in_flight and in_flight[0][0] <= k:
             due = []
             while in_flight and in_flight[0][0] <= k:
