@@ -64,9 +64,14 @@ def camera_offset_steps(scn: Scenario) -> int:
 def told_camera_offset_steps(scn: Scenario) -> int:
     """observer_node.camera_time_offset_s in control steps (what the observer is told of the camera's clock, e.g.
     by vslam_calibrate mount): in lockstep and offline runs the frame stamped at step k is applied as the exposure
-    of step k minus this (ConfigError unless it is a whole number of steps >= 0)."""
-    return _whole_steps(scn, 'observer_node.camera_time_offset_s',
-                        scn.sections['observer_node']['camera_time_offset_s'])
+    of step k minus this. A calibrated offset is rounded to the nearest step (frames are applied at steps); one that
+    rounds below 0 (a frame from the future) is a ConfigError."""
+    offset = scn.sections['observer_node']['camera_time_offset_s']
+    steps = int(round(offset / scn.control_dt))
+    if steps < 0:
+        raise ConfigError('observer_node.camera_time_offset_s', f'{offset:g} s: lockstep and offline runs take '
+                          'offsets >= 0 (a frame stamped t cannot show the world after t; realtime takes any value)')
+    return steps
 
 
 def true_mount(scn: Scenario) -> tuple[list[float], list[float]]:

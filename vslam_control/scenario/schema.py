@@ -292,8 +292,8 @@ SCHEMA: dict[str, tuple[Param, ...]] = {
            'now (exact, spec §12); false: correct the current estimate (the latency error stays)'),
         _p('camera_time_offset_s', 'float', 0.0, "the camera's clock minus the arm's; a frame stamped t on the "
            "camera's clock was exposed at t minus this on the arm's (a driver stamping the host receive time: its mean "
-           'latency; a camera on its boot clock: about minus the epoch; lockstep and offline: whole control steps '
-           '>= 0) [s]', min=-4e9, max=4e9),
+           'latency; a camera on its boot clock: about minus the epoch; lockstep and offline: >= 0, rounded to the '
+           'control step) [s]', min=-4e9, max=4e9),
         _p('latency_horizon_s', 'float', 0.25, 'how far back poses are kept for late frames [s]', min=0.0, max=10.0),
         _p('initial_position', 'float[]', [3.6, 1.0, 0.0], 'initial position estimate p̂(0) [m]', length=3),
         _p('initial_rpy', 'float[]', [0.0, 0.0, 0.0], 'initial attitude estimate R̂(0) (rpy, base frame) [rad]',
