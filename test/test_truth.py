@@ -131,6 +131,22 @@ def test_a_time_offset_lags_the_tracking_by_the_velocity_times_the_offset():
     assert 0.012 < m['tracking']['max_position_error_m'] < 0.018, m['tracking']
 
 
+def test_the_told_offset_takes_the_lag_out_offline():
+    """observer_node.camera_time_offset_s (what vslam_calibrate mount writes) applies offline too: told the true
+    40 ms, the frames are applied at their exposure and the lag is gone; a calibrated 40.4 ms rounds to the same
+    40 steps; a negative offset is one line."""
+    true = ['/**.camera_clock_offset_s=0.04']
+    told = compute_metrics(run_closed_loop(load_scenario('paper.yaml', true + [
+        'observer_node.camera_time_offset_s=0.04'])).log)['tracking']
+    assert told['max_position_error_m'] < 1e-3, told            # untold: 12-18 mm (the test above)
+    rounded = compute_metrics(run_closed_loop(load_scenario('paper.yaml', true + [
+        'observer_node.camera_time_offset_s=0.0404'])).log)['tracking']
+    assert rounded['max_position_error_m'] == told['max_position_error_m']
+    with pytest.raises(ConfigError) as info:
+        ClosedLoop(load_scenario('paper.yaml', ['observer_node.camera_time_offset_s=-0.01']))
+    assert info.value.param == 'observer_node.camera_time_offset_s'
+
+
 # --------------------------------------------------------------------------- the calibration motion
 def test_the_calibration_motion_is_smooth_and_its_twist_is_the_derivative_of_its_pose():
     r0 = exp_so3(np.array([0.3, -0.2, 1.0]))
@@ -182,12 +198,15 @@ def test_the_calibration_motion_stays_within_the_arms_limits_offline():
 
 # --------------------------------------------------------------------------- lockstep
 @pytest.mark.alone
-def test_lockstep_with_every_truth_error_reproduces_the_offline_loop(tmp_path):
+@pytest.mark.parametrize('told_offset', [0.0, 0.04], ids=['untold', 'told'])
+def test_lockstep_with_every_truth_error_reproduces_the_offline_loop(tmp_path, told_offset):
     """config/calibration.yaml (the camera path, the mount, anchor and clock errors on), composed lockstep, without
-    the start-up hold so that the arm moves at once (the clock offset shows): the offline loop to 1e-9."""
+    the start-up hold so that the arm moves at once (the clock offset shows): the offline loop to 1e-9, with the
+    observer told the clock offset or not (observer_node applies it at the exposure as the offline loop does)."""
     from vslam_control.recording.bag_replay import read_run_log
 
-    sets = ['simulator_node.duration_s=1.0', 'controller_node.startup_hold=false']
+    sets = ['simulator_node.duration_s=1.0', 'controller_node.startup_hold=false',
+            f'observer_node.camera_time_offset_s={told_offset}']
     bag = tmp_path / 'truth'
     proc = subprocess.run([sys.executable, '-m', 'vslam_control.cli.run', '--config', 'config/calibration.yaml',
                            '--composed', '--bag', str(bag), '--no-metrics', *[a for s in sets for a in ('--set', s)]],
