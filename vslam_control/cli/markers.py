@@ -154,6 +154,16 @@ def _run(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------------------------- validation
 
+def _dpi_and_page(args: argparse.Namespace) -> tuple[int, str]:
+    dpi = parse_int('--dpi', args.dpi)
+    if not 0 < dpi <= MAX_DPI:
+        raise ConfigError('--dpi', f'must be between 1 and {MAX_DPI} (got {dpi})')
+    page = args.page.lower()
+    if page not in PAGE_CHOICES:
+        raise ConfigError('--page', f"unknown page size '{args.page}' (known: {', '.join(PAGE_CHOICES)})")
+    return dpi, page
+
+
 def validate(args: argparse.Namespace) -> Request:
     family = args.family
     if family not in FAMILIES:
@@ -162,12 +172,7 @@ def validate(args: argparse.Namespace) -> Request:
     size_mm = parse_float('--size-mm', args.size_mm)
     if not size_mm > 0.0:
         raise ConfigError('--size-mm', f'must be positive (got {args.size_mm})')
-    dpi = parse_int('--dpi', args.dpi)
-    if not 0 < dpi <= MAX_DPI:
-        raise ConfigError('--dpi', f'must be between 1 and {MAX_DPI} (got {dpi})')
-    page = args.page.lower()
-    if page not in PAGE_CHOICES:
-        raise ConfigError('--page', f"unknown page size '{args.page}' (known: {', '.join(PAGE_CHOICES)})")
+    dpi, page = _dpi_and_page(args)
     out, kind = _output_kind(args.out)
     req = Request(family, ids, size_mm, dpi, page, out, kind)
     if kind == 'pdf':
@@ -418,12 +423,7 @@ def _run_board(args: argparse.Namespace) -> int:
         raise ConfigError('--size-mm', f'must be positive (got {args.size_mm})')
     board = MarkerBoard(rows, cols, size_mm * 1e-3, gap_mm * 1e-3, parse_int('--first-id', args.first_id),
                         args.family)
-    dpi = parse_int('--dpi', args.dpi)
-    if not 0 < dpi <= MAX_DPI:
-        raise ConfigError('--dpi', f'must be between 1 and {MAX_DPI} (got {dpi})')
-    page = args.page.lower()
-    if page not in PAGE_CHOICES:
-        raise ConfigError('--page', f"unknown page size '{args.page}' (known: {', '.join(PAGE_CHOICES)})")
+    dpi, page = _dpi_and_page(args)
     out, kind = _output_kind(args.out)
     if kind == 'dir':
         raise ConfigError('--out', f"a board is one file: '{args.out}' must end in .pdf or .png")
