@@ -237,12 +237,9 @@ def test_simulator_node_counts_each_dropped_command(probe, idx, subtests):
         st = _collect(probe, '/simulator/status', lambda x: m.status_values(x, 'vslam_simulator')['done'] == 'true')
         vals = _values(m, st, 'vslam_simulator')
         assert vals['intrusions'] == '1' and topic in vals['intrusion'] and CONFLICT in vals['intrusion']
-        moved = _moved(before, _drops(vals))
-        if not moved:
-            # Known node bug: InputGate.accept calls on_conflict (→ SimulatorNode.intruded → _finish, which publishes
-            # this final status) before it counts the drop, so the simulator's last word misses it.
-            pytest.xfail('the final status is published before the conflicting_message is counted')
-        assert moved == {f'{topic}:{CONFLICT}': 1}
+        # InputGate.accept counts the drop before on_conflict (→ SimulatorNode.intruded → _finish, which publishes
+        # this final status): the simulator's last word includes it. Strict: the other order fails here.
+        assert _moved(before, _drops(vals)) == {f'{topic}:{CONFLICT}': 1}
 
 
 # --------------------------------------------------------------------------- controller_node (lockstep)

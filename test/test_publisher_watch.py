@@ -142,3 +142,20 @@ def test_an_impersonators_messages_are_refused_once_its_duplicate_name_is_an_int
     clock.t += 5.1
     assert not guard.source_ok(TOPIC)
     assert [(f.topic, f.kind, f.publisher) for f in found] == [(TOPIC, DUPLICATE, OWNER)]
+
+
+def test_a_conflicting_message_is_counted_before_the_node_hears_of_the_conflict():
+    """InputGate.accept: a lockstep simulator ends the run (and publishes its last status) inside on_conflict, so
+    the conflicting_message drop must already be counted when on_conflict is called."""
+    import logging
+
+    from vslam_control.ros.input_gate import InputGate
+
+    gate = InputGate(SimpleNamespace(get_logger=lambda: logging.getLogger('test_publisher_watch')))
+    heard = []
+    gate.on_conflict = lambda topic, k: heard.append((topic, k, dict(gate.drops)))
+    assert gate.accept(TOPIC, 7, 7, 7, digest=1)
+    assert gate.accept(TOPIC, 7, 8, 8, digest=1) is False            # the same message again: a duplicate
+    assert heard == [] and gate.drops == {f'{TOPIC}:duplicate': 1}
+    assert gate.accept(TOPIC, 7, 8, 8, digest=2) is False
+    assert heard == [(TOPIC, 7, {f'{TOPIC}:duplicate': 1, f'{TOPIC}:conflicting_message': 1})]
