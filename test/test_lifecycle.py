@@ -264,3 +264,77 @@ def test_the_lifecycle_manager_configures_then_activates_and_survives_a_lost_ans
     # a refused configure is reported once, by node and transition
     mgr, failures, change, _ = _bring_up([ChangeState.Response(success=False)], [], monkeypatch)
     assert [(f.node, f.transition) for f in failures] == [('n', 'configure')] and not mgr.active
+
+
+def test_a_deactivated_realtime_simulator_publishes_nothing_until_it_is_activated_again(context):
+    """Spun in-process across deactivate: while inactive no message is published (the node's own publish calls
+    and counts, and the joint states a subscriber receives), and after activate the arm continues from the step it
+    stopped at. The graph check is answered by hand (no other pipeline node runs here)."""
+    import rclpy
+    from rclpy.clock import Clock, ClockType
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.lifecycle import TransitionCallbackReturn as R
+    from sensor_msgs.msg import JointState
+
+    from vslam_control.ros.qos import topic_qos
+
+    node = _make('simulator_node', context, '-p', 'mode:=realtime', '-p', 'duration_s:=600.0')
+    listener = rclpy.create_node('lifecycle_listener', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    try:
+        node.subscriber_count = lambda topic: 99          # every pipeline node and recorder "is there"
+        node.count_publishers = lambda topic: 1
+        got = []                                           # (stamp, phase it was received in)
+        phase = ['active']
+        listener.create_subscription(JointState, '/joint_states',
+                                     lambda msg: got.append((_stamp(msg), phase[0])), topic_qos('/joint_states'))
+        executor.add_node(node)
+        executor.add_node(listener)
+        assert node.trigger_configure() == R.SUCCESS, node.configure_error
+        published_while_inactive = []
+        for pub in node._counted:
+            original = pub.publish
+
+            def publish(msg, _original=original, _topic=pub._pub.topic_name):
+                if _state(node) != 'active':
+                    published_while_inactive.append(_topic)
+                _original(msg)
+            pub.publish = publish
+
+        def spin_until(cond, what, limit_s=120.0):
+            t_end = time.monotonic() + limit_s            # a bound for a failing run only, never a wait
+            while not cond():
+                assert time.monotonic() < t_end, f'no {what} in {limit_s} s'
+                executor.spin_once(timeout_sec=0.1)
+
+        assert node.trigger_activate() == R.SUCCESS
+        spin_until(lambda: len(got) >= 50, '50 joint states')
+        assert node.trigger_deactivate() == R.SUCCESS and _state(node) == 'inactive'
+        phase[0] = 'inactive'
+        step0, ns0, sent0 = node.sim.step_index, node.state_ns, dict(node.published)
+        # While inactive, give a 1 ms timer of the node (the realtime tick period) 300 chances to fire: count the
+        # firings of a timer of the same period in the same executor.
+        ticks = []
+        timer = listener.create_timer(node.clock_steps.dt, lambda: ticks.append(1),
+                                      clock=Clock(clock_type=ClockType.STEADY_TIME))
+        spin_until(lambda: len(ticks) >= 300, '300 ticks of the listener timer')
+        listener.destroy_timer(timer)
+        assert published_while_inactive == []
+        assert node.published == sent0
+        assert (node.sim.step_index, node.state_ns) == (step0, ns0)
+        assert not [ns for ns, ph in got if ph == 'inactive' and ns > ns0]
+        # activated again: it republishes the state it stopped at, then steps on from there
+        phase[0] = 'again'
+        assert node.trigger_activate() == R.SUCCESS
+        spin_until(lambda: any(ns > ns0 for ns, _ in got), 'joint state after the activate')
+        stamps = [ns for ns, _ in got]
+        first_new = next(i for i, ns in enumerate(stamps) if ns > ns0)
+        # DDS keeps one topic's order: everything published before this one has arrived; what came between the
+        # deactivate and it is the state at ns0 (last before, first again after), never a step made while inactive
+        assert stamps[first_new - 2:first_new] == [ns0, ns0], stamps[first_new - 5:first_new + 2]
+        assert all(b > a for a, b in zip(stamps[:first_new - 1], stamps[1:first_new - 1])), 'out of order'
+        assert stamps[first_new] - ns0 >= node.clock_steps.dt_ns and published_while_inactive == []
+    finally:
+        executor.shutdown()
+        listener.destroy_node()
+        node.destroy_node()
