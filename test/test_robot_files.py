@@ -1,6 +1,6 @@
 """Robot files are checked when they are loaded (robot.py): each bad URDF is one ConfigError naming the key and the
 reason, never a numpy error mid-run. Every case is a copy of long_arm.urdf with one defect, written to tmp_path;
-two go through the vslam_sim command line (exit 2, exactly one stderr line, no traceback), the rest through
+some go through the vslam_sim command line (exit 2, exactly one stderr line, no traceback), the rest through
 RobotModel / build_robot directly. Also: an empty or all-comments scenario file is an error, and every shipped
 scenario and robot file still loads."""
 
@@ -89,6 +89,30 @@ def test_cli_empty_scenario_file_is_one_line(tmp_path):
                            str(tmp_path / 'out')], capture_output=True, text=True, timeout=120)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1 and 'empty' in lines[0] and '--config' in lines[0]
+
+
+BASE_MASS = '<mass value="500"/>'
+BASE_IXX = 'ixx="28.3333"'
+
+
+@pytest.mark.parametrize('text,needle', [
+    (edit(PITCH_MASS, ''), "link 'wrist_pitch_link': <inertial> has no <mass>"),
+    (edit(BASE_MASS, ''), "link 'base_link': <inertial> has no <mass>"),          # a link that does not move too
+    (edit(PITCH_INERTIA, PITCH_INERTIA.replace('ixx="0.01"', 'ixx="nan"')),
+     "link 'wrist_pitch_link': ixx='nan' is not finite"),
+    (edit(BASE_IXX, 'ixx="nan"'), "link 'base_link': ixx='nan' is not finite"),
+    (edit(BASE_MASS, '<mass value="inf"/>'), "link 'base_link': value='inf' is not finite"),
+    # a zero-mass, zero-inertia end of the chain: the last joint moves nothing, M(q) is singular everywhere
+    (drop_inertial(drop_inertial(TEXT, 'wrist_roll_link'), 'camera_payload').replace(
+        '<link name="tool0"/>', '<link name="tool0"><inertial><mass value="0"/><inertia ixx="0" ixy="0" ixz="0" '
+        'iyy="0" iyz="0" izz="0"/></inertial></link>'), "joint 'wrist_roll' moves no mass"),
+])
+def test_cli_missing_mass_non_finite_inertia_and_singular_mass_matrix_are_one_line(tmp_path, text, needle):
+    """Issue 28: each is exactly one stderr line naming the robot file's key, exit 2 (run_sim), never urdfdom's
+    own lines or a traceback."""
+    lines = run_sim(tmp_path, text).stderr.strip().splitlines()
+    assert len(lines) == 1, lines
+    assert lines[0].startswith('vslam_sim: error: /**.robot_file: ') and needle in lines[0], lines[0]
 
 
 # --------------------------------------------------------------------------- directly

@@ -236,7 +236,8 @@ def _check_urdf_xml(path: Path, text: str, locked: set[str]) -> None:
       (a massless link, e.g. a flange frame), an all-zero one, or a mass > 0 with a positive-definite <inertia>
       about its centre of mass. Pinocchio fills a missing <inertia> with zeros and accepts negative or indefinite
       matrices, which make M(q) singular or indefinite: the forward dynamics then give NaN or nonsense mid-run.
-    Links that do not move (the base plate) never enter the dynamics and are not checked.
+    Links that do not move (the base plate) never enter the dynamics: only their numbers are checked (a <mass>
+    with a finite value, finite <inertia> attributes), as urdfdom cannot parse them otherwise.
     """
     try:
         root = ET.fromstring(text)
@@ -275,12 +276,20 @@ def _check_urdf_xml(path: Path, text: str, locked: set[str]) -> None:
     for link in root.findall('link'):
         name = link.get('name', '?')
         inertial = link.find('inertial')
-        if inertial is None or not moves(name):
+        if inertial is None:
             continue
         where = f"link '{name}'"
         mass_el, inertia_el = inertial.find('mass'), inertial.find('inertia')
         if mass_el is None:
             raise ConfigError('robot_file', f'{path}: {where}: <inertial> has no <mass>')
+        # Every link, moving or not: urdfdom cannot parse an <inertial> with a missing or non-finite number (it
+        # prints its own lines to stderr), whether or not the link enters the dynamics.
+        _number(path, where, mass_el, 'value')
+        if inertia_el is not None:
+            for key in _INERTIA_KEYS:
+                _number(path, where, inertia_el, key)
+        if not moves(name):
+            continue
         if inertia_el is None:
             raise ConfigError('robot_file', f'{path}: {where}: <inertial> has no <inertia> (Pinocchio would use '
                               'zeros); give the inertia about the centre of mass, or remove <inertial> for a '
