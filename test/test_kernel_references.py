@@ -221,3 +221,56 @@ def test_landmark_noise_equals_range_times_bearing_noise_per_point(bearing):
                 axis = np.cross(u, db[j])
                 u = rot(bearing * np.linalg.norm(axis), axis / np.linalg.norm(axis)) @ u
             np.testing.assert_allclose(out[j], u * (ranges[j] + (0.01 + 0.05 * ranges[j]) * dr[j]), atol=1e-13)
+
+
+# --------------------------------------------------------------------------- the plant and the torque (spec §8)
+def test_plant_rk4_stages_equal_textbook_rk4_with_friction():
+    """The plant kernels (plant_begin, plant_stage ×3, plant_finish), with q̈ = f(q, τ − F(q̇)) a stand-in linear
+    dynamics in place of pin.aba, against the classical RK4 on (q, q̇) under a held τ written out here, with
+    F(q̇) = viscous·q̇ + coulomb·tanh(q̇/v_s) (spec §8, the F term); limits far away (no stop, no saturation)."""
+    from vslam_control.method import kernels_arm as ka
+
+    rng = np.random.default_rng(13)
+    n, vs = 6, 0.05
+    for _ in range(20):
+        a_q, a_t = rng.normal(size=(n, n)), rng.normal(size=(n, n))
+        visc, coul = rng.uniform(0, 2, size=n), rng.uniform(0, 1, size=n)
+        q, dq, tau, h = rng.normal(size=n), rng.normal(size=n) * 0.3, rng.normal(size=n), 1e-2
+
+        def f(qq, vv, a_q=a_q, a_t=a_t, tau=tau, visc=visc, coul=coul):
+            return a_q @ qq + a_t @ (tau - (visc * vv + coul * np.tanh(vv / vs)))
+
+        k1q, k1v = dq, f(q, dq)
+        k2q, k2v = dq + h / 2 * k1v, f(q + h / 2 * k1q, dq + h / 2 * k1v)
+        k3q, k3v = dq + h / 2 * k2v, f(q + h / 2 * k2q, dq + h / 2 * k2v)
+        k4q, k4v = dq + h * k3v, f(q + h * k3q, dq + h * k3v)
+        q_ref = q + h / 6 * (k1q + 2 * k2q + 2 * k3q + k4q)
+        dq_ref = dq + h / 6 * (k1v + 2 * k2v + 2 * k3v + k4v)
+
+        w = np.zeros((ka.PLANT_ROWS, n))
+        w[ka.P_VISC], w[ka.P_COUL], w[ka.P_TAU_MAX], w[ka.P_V_MAX] = visc, coul, 1e9, 1e9
+        w[ka.P_Q_LO], w[ka.P_Q_HI] = -1e9, 1e9
+        assert ka.plant_begin(w, q, dq, tau, 1.0, vs) == 0
+        acc = a_q @ w[ka.P_Q] + a_t @ w[ka.P_TAUS]
+        for stage in (1, 2, 3):
+            ka.plant_stage(w, acc, stage, h, vs)
+            acc = a_q @ w[ka.P_QS] + a_t @ w[ka.P_TAUS]
+        q_out, dq_out = np.empty(n), np.empty(n)
+        assert ka.plant_finish(w, acc, h, q_out, dq_out) == 0
+        np.testing.assert_allclose(q_out, q_ref, atol=1e-12)
+        np.testing.assert_allclose(dq_out, dq_ref, atol=1e-12)
+
+
+def test_computed_torque_adds_the_friction_of_each_joint():
+    """τ = τ_rnea + F̂(q̇) joint by joint (spec §8), and the limit flag is |τ_i| ≤ τ_max,i."""
+    from vslam_control.method import kernels_control as kc
+
+    rng = np.random.default_rng(14)
+    for _ in range(30):
+        tau, dq = rng.normal(size=6) * 5, rng.normal(size=6)
+        fc = np.stack([rng.uniform(0, 2, 6), rng.uniform(0, 1, 6), rng.uniform(3, 9, 6)])
+        out = np.empty(6)
+        ok = kc.computed_torque(tau, dq, fc, 0.05, out)
+        ref = tau + fc[0] * dq + fc[1] * np.tanh(dq / 0.05)
+        np.testing.assert_allclose(out, ref, atol=1e-13)
+        assert ok == bool(np.all(np.abs(ref) <= fc[2]))
