@@ -274,3 +274,33 @@ def test_computed_torque_adds_the_friction_of_each_joint():
         ref = tau + fc[0] * dq + fc[1] * np.tanh(dq / 0.05)
         np.testing.assert_allclose(out, ref, atol=1e-13)
         assert ok == bool(np.all(np.abs(ref) <= fc[2]))
+
+
+def test_camera_kinematics_equal_finite_differences_of_the_camera_pose():
+    """z = J q̇ = [ω; v] with ω^ = RᵀṘ, v = Rᵀṗ (spec §1, body twist [ω; v]), and J̇q̇ = d/dt (J(q) q̇) at q̈ = 0
+    (spec §8: the spatial acceleration, not the classical one), by central differences of the pose alone."""
+    from vslam_control.scenario.components import build_robot
+    from vslam_control.scenario.schema import load_scenario
+
+    robot = build_robot(load_scenario('paper.yaml'))
+    rng = np.random.default_rng(15)
+
+    def body_twist(q, dq, e=1e-6):
+        (r0, p0), (r1, p1) = robot.camera_pose(q - e * dq), robot.camera_pose(q + e * dq)
+        r = robot.camera_pose(q)[0]
+        w = r.T @ (r1 - r0) / (2 * e)
+        return np.r_[0.5 * (w[2, 1] - w[1, 2]), 0.5 * (w[0, 2] - w[2, 0]), 0.5 * (w[1, 0] - w[0, 1]),
+                     r.T @ (p1 - p0) / (2 * e)]
+
+    def jacobian(q):
+        return np.stack([body_twist(q, np.eye(robot.nv)[k]) for k in range(robot.nv)], axis=1)
+
+    for _ in range(5):
+        q = rng.uniform(robot.q_lower, robot.q_upper)
+        dq = rng.normal(size=robot.nv)
+        kin = robot.kinematics(q, dq)
+        np.testing.assert_allclose(kin.z, body_twist(q, dq), atol=1e-7)
+        np.testing.assert_allclose(kin.z, kin.J @ dq, atol=1e-12)
+        e = 1e-5
+        jdot_dq = (jacobian(q + e * dq) - jacobian(q - e * dq)) @ dq / (2 * e)
+        np.testing.assert_allclose(kin.jdot_dq, jdot_dq, atol=1e-4)      # FD error: 1.3e-5
